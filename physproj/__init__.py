@@ -1,0 +1,19 @@
+"""physproj: project kinematic human motion onto physically plausible motion."""
+
+from .errors import FormatError, InputError, OutputError, PhysProjError, SimulationError, UsageError
+from .motion import Motion, Skeleton, forward_kinematics
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Motion",
+    "Skeleton",
+    "forward_kinematics",
+    "PhysProjError",
+    "InputError",
+    "FormatError",
+    "OutputError",
+    "UsageError",
+    "SimulationError",
+    "__version__",
+]

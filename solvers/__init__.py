@@ -1,0 +1,1 @@
+"""Trajectory optimisation (installed as ``physproj.solvers``)."""

@@ -1,0 +1,1 @@
+"""Tracking controllers (installed as ``physproj.trackers``)."""
