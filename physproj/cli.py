@@ -1,0 +1,197 @@
+"""The ``physproj`` command line: a thin layer over the library.
+
+Exit codes: 0 success; 2 bad input or usage (nothing written); 3 a run over several clips finished
+but some clips failed (the report says which); 1 internal failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from . import __version__
+from .errors import PhysProjError, UsageError
+from .io import FORMATS, ReadOptions, WriteOptions, format_for_extension, load, save
+from .paths import collect_inputs, resolve_output
+
+EXIT_OK, EXIT_INTERNAL, EXIT_USAGE, EXIT_PARTIAL = 0, 1, 2, 3
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports usage errors in one line with exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"physproj: error: {message} (see '{self.prog} --help')\n")
+
+
+def _add_read_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("input interpretation")
+    g.add_argument("--from", dest="from_format", choices=FORMATS, help="input format (default: detected)")
+    g.add_argument("--units", default="auto", help="input length unit: auto, m, cm, mm, inch, cmu (default: auto)")
+    g.add_argument("--up", default="auto", choices=("auto", "y", "z"), help="input up axis (default: format's)")
+    g.add_argument("--skeleton", help="DeepMimic character file (default: built-in humanoid3d)")
+    g.add_argument("--mean", help="HumanML3D mean .npy for normalised 263 features")
+    g.add_argument("--std", help="HumanML3D std .npy for normalised 263 features")
+
+
+def _read_options(a: argparse.Namespace) -> ReadOptions:
+    if (a.mean is None) != (a.std is None):
+        raise UsageError("--mean and --std come together")
+    return ReadOptions(units=a.units, up=a.up, skeleton=a.skeleton, mean=a.mean, std=a.std)
+
+
+def _write_options(a: argparse.Namespace) -> WriteOptions:
+    return WriteOptions(mean=getattr(a, "mean", None), std=getattr(a, "std", None))
+
+
+def _output_name(inp: Path, rel: Path, out_dir: Path, fmt: str, in_fmt: str) -> Path:
+    """An output in a folder keeps its input's relative name; the extension follows the format."""
+    ext = {"bvh": ".bvh", "npz": ".npz", "deepmimic": inp.suffix if inp.suffix in (".txt", ".json") else ".txt"}.get(fmt, ".npy")
+    return out_dir / rel.with_suffix(ext)
+
+
+# ----------------------------------------------------------------------------------- commands
+def cmd_convert(a: argparse.Namespace) -> int:
+    inp = Path(a.input)
+    opts = _read_options(a)
+    from .io import detect_format
+
+    in_fmt = a.from_format or detect_format(inp)
+    motions = load(inp, in_fmt, opts)
+    target = resolve_output(a.output, create=False)
+    if target.is_file:
+        fmt = a.to or format_for_extension(target.path, default=in_fmt if target.path.suffix == ".npy" else None)
+        out = target.path
+    else:
+        fmt = a.to or in_fmt
+        target = resolve_output(a.output)
+        out = _output_name(inp, Path(inp.name), target.path, fmt, in_fmt)
+    written = save(motions, out, fmt, _write_options(a), inputs=[inp])
+    for w in written:
+        print(w)
+    return EXIT_OK
+
+
+def cmd_humanoid(a: argparse.Namespace) -> int:
+    from .humanoid import build_humanoid
+
+    inp = Path(a.input)
+    motions = load(inp, a.from_format, _read_options(a))
+    m = motions[0]
+    target = resolve_output(a.output, create=False)
+    if not target.is_file:
+        target = resolve_output(a.output)
+        out = target.path / (inp.stem + ".xml")
+    else:
+        out = target.path
+    if out.suffix.lower() not in (".xml", ".mjcf") and target.is_file:
+        raise UsageError(f"{out}: the humanoid is written as MJCF: use an .xml file name")
+    hum = build_humanoid(m.skeleton, reference=m)
+    from .io.atomic import write_atomic
+
+    write_atomic({out: hum.mjcf.encode()}, inputs=[inp])
+    print(out)
+    return EXIT_OK
+
+
+def _resolve_out_file(path: str) -> Path:
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise UsageError(f"{p}: output folder {parent} does not exist")
+    return p
+
+
+def cmd_metrics(a: argparse.Namespace) -> int:
+    from .metrics.cli import metrics_report
+
+    opts = _read_options(a)
+    items = collect_inputs(a.files)
+    ref = load(Path(a.ref), None, opts) if a.ref else None
+    report = metrics_report([f for f, _ in items], opts, ref=ref, fmt=a.from_format, physics=not a.joints_only)
+    if a.json:
+        print(json.dumps(report, indent=2, sort_keys=False))
+    else:
+        from .metrics.cli import format_table
+
+        print(format_table(report))
+    return EXIT_OK
+
+
+def cmd_demo(a: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    return run_demo(Path(a.output), seed=a.seed, kind=a.kind)
+
+
+# ----------------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="physproj", description="Project kinematic human motion onto physically plausible motion.")
+    p.add_argument("--version", action="version", version=f"physproj {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    c = sub.add_parser("convert", help="convert a motion file between formats", description="Convert between motion formats: " + ", ".join(FORMATS) + ".")
+    c.add_argument("input", help="input motion file")
+    c.add_argument("-o", "--output", required=True, help="output file (.bvh .npy .npz .txt .json) or folder")
+    c.add_argument("--to", choices=FORMATS, help="output format (default: from the extension, else the input's)")
+    _add_read_options(c)
+    c.set_defaults(func=cmd_convert)
+
+    h = sub.add_parser("humanoid", help="export the simulated humanoid built for a clip's skeleton (MJCF)")
+    h.add_argument("input", help="motion file whose skeleton (and first frame's feet) size the humanoid")
+    h.add_argument("-o", "--output", required=True, help="output .xml file or folder")
+    _add_read_options(h)
+    h.set_defaults(func=cmd_humanoid)
+
+    m = sub.add_parser("metrics", help="physical plausibility metrics of motion files")
+    m.add_argument("files", nargs="+", help="motion files or folders")
+    m.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    m.add_argument("--ref", help="reference motion for deviation_mm (MPJPE)")
+    m.add_argument("--joints-only", action="store_true", help="only the joint-based metrics (no humanoid, no dynamics)")
+    _add_read_options(m)
+    m.set_defaults(func=cmd_metrics)
+
+    d = sub.add_parser("demo", help="run the main job on an embedded procedural clip")
+    d.add_argument("-o", "--output", default="physproj-demo", help="output folder (default: physproj-demo)")
+    d.add_argument("--kind", default="walk", help="procedural clip: walk, run, jump, stand (default: walk)")
+    d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    d.set_defaults(func=cmd_demo)
+
+    _register_optional(sub)
+    return p
+
+
+def _register_optional(sub: argparse._SubParsersAction) -> None:
+    """Commands whose implementation lives in other modules register themselves here."""
+    try:
+        from .clean_cli import add_clean_parser
+    except ImportError:
+        return
+    add_clean_parser(sub)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except PhysProjError as e:
+        print(f"physproj: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("physproj: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # an internal failure: one line, details on request
+        if os.environ.get("PHYSPROJ_DEBUG"):
+            raise
+        print(f"physproj: internal error: {type(e).__name__}: {e} (set PHYSPROJ_DEBUG=1 for a traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
