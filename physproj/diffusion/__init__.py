@@ -1,0 +1,23 @@
+"""Physics projection inside diffusion samplers (PhysDiff-style).
+
+* :class:`ProjectionSchedule` -- when to project, in the sampler's own timestep values.
+* :func:`ddim_sample` -- a reference DDIM sampler with the hook.
+* :class:`PhysicsGuidedScheduler` -- wraps a diffusers scheduler.
+* :class:`ProjectingDenoisedFn` -- a guided-diffusion / MDM ``denoised_fn``.
+"""
+
+from .ddim import ddim_sample, ddim_step, eps_from_x0, model_output_from_x0, predict_x0
+from .guided import ProjectingDenoisedFn
+from .schedule import ProjectionSchedule
+from .scheduler import PhysicsGuidedScheduler
+
+__all__ = [
+    "ProjectionSchedule",
+    "ddim_sample",
+    "ddim_step",
+    "predict_x0",
+    "eps_from_x0",
+    "model_output_from_x0",
+    "PhysicsGuidedScheduler",
+    "ProjectingDenoisedFn",
+]
