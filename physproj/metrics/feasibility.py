@@ -1,0 +1,253 @@
+"""Contact feasibility: can floor contacts alone explain how the body moves?
+
+An independent check that trusts no controller and no simulator log: from ``qpos`` alone it asks
+whether some set of unilateral, friction-limited floor forces could have produced the motion. What
+they cannot explain had to come from somewhere else (a residual "hand of god" force on the root, a
+tracker cheating, a kinematic clip that is not physical).
+
+Per frame ``t`` of ``qpos (T, nq)`` at its rate ``fps`` (``dt = 1 / fps``):
+
+1. Velocities and accelerations by central finite differences in the tangent space, with
+   ``mj_differentiatePos`` (so quaternions are handled on SO(3)):
+   ``v[t+1/2] = diffpos(q[t], q[t+1]) / dt``, ``qvel[t] = (v[t-1/2] + v[t+1/2]) / 2``,
+   ``qacc[t] = (v[t+1/2] - v[t-1/2]) / dt``; at the ends the nearest one-sided value
+   (``qvel[0] = v[1/2]``, ``qacc[0] = qacc[1]``, likewise at ``T - 1``).
+2. Inverse dynamics with contacts disabled (``mj_inverse`` on a copy of the model with
+   ``mjDSBL_CONTACT``): ``qfrc_inverse`` is the generalised force the motion requires. Its six rows
+   of the root free joint are the wrench the environment must supply: rows 0-2 the force ``f`` in
+   world coordinates; rows 3-5 the torque about the body origin ``o`` *in the root body's frame*
+   (MuJoCo's free-joint angular velocity is body-frame), so ``tau_o = R_root @ qfrc[3:6]``. The
+   torque is moved to the centre of mass ``c`` (``subtree_com`` of the root):
+   ``tau_c = tau_o + (o - c) x f``.
+3. Candidate contact points: points of the collision geometry within ``contact_margin`` (2 cm) of
+   the floor (or below it): geom lowest points, box corners, capsule end-sphere bottoms, cylinder
+   rims, mesh vertices. Each acts at its ground projection ``(x, y, 0)`` (the floor pushes at the
+   floor).
+4. Non-negative friction-pyramid forces: at each point the 4 edges ``b = (n +/- mu t_i) /
+   sqrt(1 + mu^2)`` with ``n = e_z``, ``t_1 = e_x``, ``t_2 = e_y``, contributing
+   ``[b; (p - c) x b]`` to the wrench. ``scipy.optimize.nnls`` fits
+   ``min_{lambda >= 0} |W/(m g) - A lambda|`` (force rows in units of body weight, torque rows in
+   body weight x 1 m, so they weigh equally); the residual is the unexplained wrench.
+
+Reported: ``unexplained_force`` = mean_t |residual force| / (m g), ``unexplained_force_p95`` its 95th
+percentile over frames, ``unexplained_torque`` = mean_t |residual torque| / (m g * 1 m), with ``m``
+the mass of the root's subtree (or the mass given) and ``g = |model.opt.gravity|``.
+
+A body standing still needs ``m g`` upwards: explained when its feet touch the floor (0), entirely
+unexplained 0.5 m above it (1). A body in free fall needs no wrench at all (0).
+
+Caveats. At low rates (30 fps) a landing's impulse is spread by the central difference over the
+frame before touchdown, when the foot may still be more than ``contact_margin`` up: such frames
+show as spikes (``unexplained_force_p95`` catches them; evaluate simulator output at its own rate
+where possible). Equality constraints acting on the root (welds to the world) are part of the
+inverse dynamics and so count as "required" here; a floating humanoid has none.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from scipy.optimize import nnls
+
+from ..errors import InputError
+from .geometry import check_qpos, collision_geoms, geom_support_local
+
+__all__ = ["FeasibilityResult", "finite_differences", "root_wrench", "required_wrench", "contact_feasibility"]
+
+
+@dataclass(frozen=True, eq=False)
+class FeasibilityResult:
+    """Outcome of :func:`contact_feasibility`.
+
+    Attributes:
+        unexplained_force: mean over frames of |residual force| / (m g).
+        unexplained_force_p95: 95th percentile over frames of the same.
+        unexplained_torque: mean over frames of |residual torque about the CoM| / (m g * 1 m).
+        force_per_frame: ``(T,)`` |residual force| / (m g).
+        torque_per_frame: ``(T,)`` |residual torque| / (m g * 1 m).
+        required: ``(T, 6)`` required wrench ``[force (N, world); torque about the CoM (N m, world)]``.
+        explained: ``(T, 6)`` the best contact wrench (same layout).
+        num_candidates: ``(T,)`` contact points within the margin.
+        com: ``(T, 3)`` centre of mass, m.
+        total_mass: ``m``, kg.
+        gravity: ``g``, m/s^2.
+    """
+
+    unexplained_force: float
+    unexplained_force_p95: float
+    unexplained_torque: float
+    force_per_frame: np.ndarray
+    torque_per_frame: np.ndarray
+    required: np.ndarray
+    explained: np.ndarray
+    num_candidates: np.ndarray
+    com: np.ndarray
+    total_mass: float
+    gravity: float
+
+
+def finite_differences(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Central-difference ``qvel (T, nv)`` and ``qacc (T, nv)`` of ``qpos (T, nq)`` (T >= 3).
+
+    Formulas in the module docstring; quaternions are differenced by ``mj_differentiatePos``.
+    """
+    q = check_qpos(model, qpos, fps)
+    T = q.shape[0]
+    if T < 3:
+        raise InputError(None, f"finite differences need at least 3 frames, got {T}")
+    dt = 1.0 / fps
+    half = np.empty((T - 1, model.nv))
+    for t in range(T - 1):
+        mujoco.mj_differentiatePos(model, half[t], dt, q[t], q[t + 1])
+    qvel = np.empty((T, model.nv))
+    qvel[1:-1] = 0.5 * (half[:-1] + half[1:])
+    qvel[0], qvel[-1] = half[0], half[-1]
+    qacc = np.empty((T, model.nv))
+    qacc[1:-1] = (half[1:] - half[:-1]) / dt
+    qacc[0], qacc[-1] = qacc[1], qacc[-2]
+    return qvel, qacc
+
+
+def _root_joint(model: mujoco.MjModel) -> int:
+    free = np.nonzero(model.jnt_type == mujoco.mjtJoint.mjJNT_FREE)[0]
+    if free.size == 0:
+        raise InputError(None, "contact feasibility needs a floating-base model (no free joint found)")
+    return int(free[0])
+
+
+def root_wrench(
+    model: mujoco.MjModel, data: mujoco.MjData, jnt: int | None = None, qfrc: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """A generalised force's free-joint rows as a world wrench about the root subtree's CoM.
+
+    Args:
+        data: with positions computed (after ``mj_inverse``, ``mj_forward`` or ``mj_kinematics`` +
+            ``mj_comPos``).
+        jnt: the free joint (default: the first).
+        qfrc: ``(nv,)`` generalised force (default ``data.qfrc_inverse``).
+
+    Returns:
+        ``(6,)`` ``[force (world); torque about the CoM (world)]`` and the ``(3,)`` CoM.
+    """
+    jnt = _root_joint(model) if jnt is None else int(jnt)
+    qfrc = data.qfrc_inverse if qfrc is None else np.asarray(qfrc, dtype=float)
+    body = int(model.jnt_bodyid[jnt])
+    dof = int(model.jnt_dofadr[jnt])
+    qf = qfrc[dof : dof + 6]
+    f = qf[:3].copy()
+    R = data.xmat[body].reshape(3, 3)
+    tau_o = R @ qf[3:6]  # body-frame generalised torque -> world torque about the body origin
+    com = data.subtree_com[body].copy()
+    tau_c = tau_o + np.cross(data.xpos[body] - com, f)
+    return np.concatenate([f, tau_c]), com
+
+
+def required_wrench(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, 6)`` wrench the environment must supply to the root (force; torque about the CoM) and ``(T, 3)`` CoM.
+
+    Inverse dynamics of the finite-difference trajectory with contacts disabled.
+    """
+    q = check_qpos(model, qpos, fps)
+    qvel, qacc = finite_differences(model, q, fps)
+    jnt = _root_joint(model)
+    m = copy.deepcopy(model)
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    d = mujoco.MjData(m)
+    T = q.shape[0]
+    W = np.empty((T, 6))
+    com = np.empty((T, 3))
+    for t in range(T):
+        d.qpos[:], d.qvel[:], d.qacc[:] = q[t], qvel[t], qacc[t]
+        mujoco.mj_inverse(m, d)
+        W[t], com[t] = root_wrench(m, d, jnt)
+    return W, com
+
+
+def _candidates(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray, margin: float) -> np.ndarray:
+    pts = []
+    for g in geoms:
+        R = data.geom_xmat[g].reshape(3, 3)
+        local = geom_support_local(model, int(g), R)
+        world = data.geom_xpos[g] + local @ R.T
+        pts.append(world[world[:, 2] <= margin])
+    p = np.concatenate(pts) if pts else np.zeros((0, 3))
+    p[:, 2] = 0.0  # the floor pushes at the floor
+    return p
+
+
+def _pyramid(mu: float) -> np.ndarray:
+    b = np.array([[mu, 0.0, 1.0], [-mu, 0.0, 1.0], [0.0, mu, 1.0], [0.0, -mu, 1.0]])
+    return b / np.sqrt(1.0 + mu * mu)
+
+
+def contact_feasibility(
+    model: mujoco.MjModel,
+    qpos: np.ndarray,
+    fps: float,
+    mu: float = 1.0,
+    contact_margin: float = 0.02,
+    *,
+    total_mass: float | None = None,
+) -> FeasibilityResult:
+    """How much of the wrench a motion needs can floor contacts not supply (module docstring).
+
+    Args:
+        model: floating-base humanoid (first free joint is the root), floor plane at ``z = 0``.
+        qpos: ``(T, nq)`` trajectory, ``T >= 3``.
+        fps: rate of ``qpos``.
+        mu: friction coefficient of the 4-sided pyramid.
+        contact_margin: points at most this high (m) are contact candidates.
+        total_mass: normalising mass (kg); default the mass of the root's subtree.
+    """
+    if not (np.isfinite(mu) and mu >= 0):
+        raise InputError(None, f"friction coefficient must be >= 0, got {mu}")
+    if not (np.isfinite(contact_margin) and contact_margin >= 0):
+        raise InputError(None, f"contact margin must be >= 0, got {contact_margin}")
+    q = check_qpos(model, qpos, fps)
+    W, com = required_wrench(model, q, fps)
+    jnt = _root_joint(model)
+    mass = float(model.body_subtreemass[int(model.jnt_bodyid[jnt])]) if total_mass is None else float(total_mass)
+    g = float(np.linalg.norm(model.opt.gravity)) or 9.81
+    if not mass > 0:
+        raise InputError(None, f"total mass must be positive, got {mass}")
+    scale = mass * g
+
+    geoms = collision_geoms(model)
+    basis = _pyramid(float(mu))  # (4, 3)
+    data = mujoco.MjData(model)
+    T = q.shape[0]
+    explained = np.zeros((T, 6))
+    ncand = np.zeros(T, dtype=np.int64)
+    for t in range(T):
+        data.qpos[:] = q[t]
+        mujoco.mj_kinematics(model, data)
+        p = _candidates(model, data, geoms, contact_margin)
+        ncand[t] = len(p)
+        if not len(p):
+            continue
+        lever = p - com[t]  # (P, 3)
+        forces = np.broadcast_to(basis, (len(p), 4, 3))
+        torques = np.cross(lever[:, None, :], forces)
+        A = np.concatenate([forces, torques], axis=2).reshape(-1, 6).T  # (6, 4P)
+        lam, _ = nnls(A, W[t] / scale, maxiter=50 * A.shape[1])
+        explained[t] = (A @ lam) * scale
+
+    res = W - explained
+    fpf = np.linalg.norm(res[:, :3], axis=1) / scale
+    tpf = np.linalg.norm(res[:, 3:], axis=1) / scale  # per (m g * 1 m)
+    return FeasibilityResult(
+        unexplained_force=float(fpf.mean()),
+        unexplained_force_p95=float(np.percentile(fpf, 95)),
+        unexplained_torque=float(tpf.mean()),
+        force_per_frame=fpf,
+        torque_per_frame=tpf,
+        required=W,
+        explained=explained,
+        num_candidates=ncand,
+        com=com,
+        total_mass=mass,
+        gravity=g,
+    )

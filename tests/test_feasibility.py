@@ -1,0 +1,216 @@
+"""Contact feasibility on real MuJoCo simulations of a small free-floating biped."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from physproj.errors import InputError
+from physproj.metrics import contact_feasibility, finite_differences, required_wrench, root_wrench
+
+G = mujoco.mjtGeom
+DT = 0.002
+
+
+def biped(floor: bool = True, z0: float = 0.98) -> mujoco.MjModel:
+    """Torso capsule on two legs (ball hips, hinge knees/ankles, box feet); feet 3 cm up at z0 = 0.98."""
+    s = mujoco.MjSpec()
+    s.compiler.degree = False
+    s.option.timestep = DT
+    if floor:
+        s.worldbody.add_geom(name="floor", type=G.mjGEOM_PLANE, size=[5, 5, 0.1])
+    torso = s.worldbody.add_body(name="torso", pos=[0, 0, z0])
+    torso.add_freejoint(name="root")
+    torso.add_geom(type=G.mjGEOM_CAPSULE, fromto=[0, 0, 0.05, 0, 0, 0.5], size=[0.1, 0, 0])
+    for side, sgn in (("l", 1), ("r", -1)):
+        thigh = torso.add_body(name=f"thigh_{side}", pos=[0, 0.1 * sgn, 0])
+        # joint damping is integrated implicitly by MuJoCo's Euler step, so stiff feet stay stable
+        thigh.add_joint(name=f"hip_{side}", type=mujoco.mjtJoint.mjJNT_BALL, damping=5.0, range=[0, 1.5])
+        thigh.add_geom(type=G.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, -0.42], size=[0.05, 0, 0])
+        shin = thigh.add_body(name=f"shin_{side}", pos=[0, 0, -0.45])
+        shin.add_joint(name=f"knee_{side}", axis=[0, 1, 0], damping=5.0, range=[-0.3, 2.5])
+        shin.add_geom(type=G.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, -0.40], size=[0.045, 0, 0])
+        foot = shin.add_body(name=f"foot_{side}", pos=[0, 0, -0.45])
+        foot.add_joint(name=f"ankle_{side}", axis=[0, 1, 0], damping=2.0, range=[-0.8, 0.8])
+        foot.add_geom(type=G.mjGEOM_BOX, pos=[0.04, 0, -0.025], size=[0.1, 0.05, 0.025])
+    return s.compile()
+
+
+def simulate(model, seconds: float, q0=None, v0=None, kp: float = 400.0):
+    """PD (stiffness kp towards the model's rest pose, damping in the joints) on every non-root dof.
+
+    Returns the recorded ``qpos (N+1, nq)`` and ``qvel (N+1, nv)``, initial state included.
+    """
+    d = mujoco.MjData(model)
+    if q0 is not None:
+        d.qpos[:] = q0
+    if v0 is not None:
+        d.qvel[:] = v0
+    ref = model.qpos0.copy()
+    err = np.zeros(model.nv)
+    Q, V = [d.qpos.copy()], [d.qvel.copy()]
+    for _ in range(int(round(seconds / model.opt.timestep))):
+        mujoco.mj_differentiatePos(model, err, 1.0, d.qpos, ref)
+        tau = kp * err
+        tau[:6] = 0.0  # nothing pushes the root: only gravity and the floor
+        d.qfrc_applied[:] = tau
+        mujoco.mj_step(model, d)
+        Q.append(d.qpos.copy())
+        V.append(d.qvel.copy())
+    return np.array(Q), np.array(V)
+
+
+@pytest.fixture(scope="module")
+def settle():
+    """1 s of the biped dropping 3 cm with bent knees and PD-straightening on the floor."""
+    model = biped()
+    q0 = model.qpos0.copy()
+    for s in "lr":
+        q0[model.joint(f"knee_{s}").qposadr[0]] = 0.2
+        q0[model.joint(f"ankle_{s}").qposadr[0]] = -0.1
+    Q, V = simulate(model, 1.0, q0=q0)
+    return model, Q, V
+
+
+def test_standing_settling_is_explained_by_the_floor(settle):
+    model, Q, _ = settle
+    res = contact_feasibility(model, Q, 1.0 / DT)
+    assert res.unexplained_force < 0.02
+    assert res.unexplained_force_p95 < 0.02
+    assert res.unexplained_torque < 0.02
+    # not trivially: the floor carried the weight plus an impact of several body weights
+    fz = res.required[:, 2] / (res.total_mass * res.gravity)
+    assert fz.max() > 3.0 and abs(np.median(fz) - 1.0) < 0.05
+    assert res.num_candidates.min() == 0 and res.num_candidates.max() >= 8  # airborne, then 2 feet x 4 corners
+    np.testing.assert_allclose(res.explained[fz > 0.5, 2], res.required[fz > 0.5, 2], rtol=0.02)
+    assert res.total_mass == pytest.approx(model.body_subtreemass[1])
+
+
+def test_lifted_is_unexplained(settle):
+    model, Q, _ = settle
+    lifted = Q.copy()
+    lifted[:, 2] += 0.5
+    res = contact_feasibility(model, lifted, 1.0 / DT)
+    assert res.num_candidates.max() == 0
+    assert 0.9 < res.unexplained_force < 1.1
+    np.testing.assert_array_equal(res.explained, 0.0)
+
+
+def test_free_fall_needs_no_wrench():
+    model = biped(floor=False, z0=10.0)
+    v0 = np.zeros(model.nv)
+    v0[:6] = [1.0, 0.5, 3.0, 2.0, -1.0, 3.0]  # thrown and spinning
+    v0[6:] = np.random.default_rng(0).normal(size=model.nv - 6)  # limbs flailing under PD
+    Q, _ = simulate(model, 0.5, v0=v0)
+    res = contact_feasibility(model, Q, 1.0 / DT)
+    # qfrc_inverse of the root is ~0: gravity alone explains a ballistic body (the residual is the
+    # finite-difference error); compare with the ~1 of a body that needs support.
+    assert res.unexplained_force < 0.01 and res.unexplained_torque < 0.01
+    assert np.abs(res.required[:, :3]).max() / (res.total_mass * res.gravity) < 0.05
+    # the same flight sampled at 100 fps is still ballistic
+    assert contact_feasibility(model, Q[::5], 1.0 / (5 * DT)).unexplained_force < 0.01
+
+
+def test_finite_differences_match_recorded_velocities(settle):
+    model, Q, V = settle
+    qvel, qacc = finite_differences(model, Q, 1.0 / DT)
+    # MuJoCo's semi-implicit Euler: q[k+1] = q[k] (+) dt * v[k+1], so the half-step velocity is the
+    # recorded v[k+1] exactly and the central velocity is the mean of two recorded ones.
+    np.testing.assert_allclose(qvel[1:-1], 0.5 * (V[1:-1] + V[2:]), atol=1e-9)
+    np.testing.assert_allclose(qvel[0], V[1], atol=1e-9)
+    np.testing.assert_allclose(qacc[1:-1], (V[2:] - V[1:-1]) / DT, atol=1e-5 * np.abs(qacc).max())
+    # the central velocity leads the recorded one by exactly dt/2 * qacc
+    np.testing.assert_allclose(qvel[1:-1] - V[1:-1], 0.5 * DT * qacc[1:-1], atol=1e-8)
+
+
+def test_root_wrench_matches_apply_ft():
+    """A known force at a known point, pushed through MuJoCo's generalised forces and back."""
+    model = biped(floor=False, z0=2.0)
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(1)
+    data.qpos[:] = model.qpos0
+    quat = rng.normal(size=4)
+    data.qpos[3:7] = quat / np.linalg.norm(quat)
+    data.qpos[7:] += 0.1 * rng.normal(size=model.nq - 7)
+    mujoco.mj_normalizeQuat(model, data.qpos)
+    mujoco.mj_forward(model, data)
+    F = np.array([30.0, -12.0, 250.0])
+    tau = np.array([3.0, 4.0, -5.0])
+    body = model.body("foot_l").id
+    point = data.xpos[body] + [0.05, 0.01, -0.03]
+    qfrc = np.zeros(model.nv)
+    mujoco.mj_applyFT(model, data, F, tau, point, body, qfrc)
+    W, com = root_wrench(model, data, qfrc=qfrc)
+    np.testing.assert_allclose(W[:3], F, atol=1e-9)
+    np.testing.assert_allclose(W[3:], tau + np.cross(point - com, F), atol=1e-9)
+    np.testing.assert_allclose(com, data.subtree_com[1])
+
+
+def slab() -> mujoco.MjModel:
+    s = mujoco.MjSpec()
+    s.worldbody.add_geom(type=G.mjGEOM_PLANE, size=[5, 5, 0.1])
+    b = s.worldbody.add_body(name="slab", pos=[0, 0, 0.01])
+    b.add_freejoint()
+    b.add_geom(type=G.mjGEOM_BOX, size=[0.1, 0.1, 0.01])
+    return s.compile()
+
+
+@pytest.mark.parametrize(("accel", "mu", "expected"), [(0.5, 1.0, 0.0), (2.0, 1.0, 1 / np.sqrt(2)), (2.0, 3.0, 0.0)])
+def test_friction_pyramid_limit(accel, mu, expected):
+    """A thin slab on the floor dragged at accel * g: friction can supply at most mu * N.
+
+    Required force (a, 0, g) * m; the closest force of the pyramid |f_t| <= mu f_n is at distance
+    (a - mu g) / sqrt(1 + mu^2) when a > mu g, else 0 (the slab's corners can balance the torque).
+    """
+    model = slab()
+    g = 9.81
+    fps = 100.0
+    t = np.arange(30) / fps
+    q = np.zeros((len(t), 7))
+    q[:, 0] = 0.5 * accel * g * t**2
+    q[:, 2] = 0.01
+    q[:, 3] = 1.0
+    res = contact_feasibility(model, q, fps, mu=mu)
+    assert res.unexplained_force == pytest.approx(expected, abs=1e-6)
+    assert res.unexplained_torque == pytest.approx(0.0, abs=1e-6)
+    W, _ = required_wrench(model, q, fps)
+    m = model.body_subtreemass[1]
+    np.testing.assert_allclose(W, np.tile([m * accel * g, 0, m * g, 0, 0, 0], (len(t), 1)), atol=1e-6)
+
+
+def test_torque_beyond_support_is_unexplained():
+    """A slab frozen mid-fall, resting on one edge with its CoM 9 cm beside it, cannot be balanced."""
+    model = slab()
+    ang = 0.3
+    # rotate about x and lift so one long edge touches the floor (z = 0) and the other side is 6 cm up
+    quat = [np.cos(ang / 2), np.sin(ang / 2), 0, 0]
+    R = np.array([[1, 0, 0], [0, np.cos(ang), -np.sin(ang)], [0, np.sin(ang), np.cos(ang)]])
+    edge = R @ [0, -0.1, -0.01]
+    q = np.tile(np.concatenate([[0, 0.0, -edge[2]], quat]), (5, 1))
+    res = contact_feasibility(model, q, 30.0)
+    lever = -edge[1]  # horizontal distance from CoM to the edge
+    assert lever > 0.05
+    # all support lies on (two) lines about `lever` beside the CoM: carrying the weight there leaves
+    # a torque of about m g * lever unexplained (nnls trades a little force shortfall against it)
+    assert res.num_candidates.tolist() == [4] * 5
+    assert 0.8 * lever < res.unexplained_torque < lever
+    assert res.unexplained_force < 0.02
+    # on a level floor the same slab is fully supported
+    flat = q.copy()
+    flat[:, 2], flat[:, 3:] = 0.01, [1, 0, 0, 0]
+    assert contact_feasibility(model, flat, 30.0).unexplained_force < 1e-9
+
+
+def test_input_checks():
+    model = slab()
+    with pytest.raises(InputError):
+        contact_feasibility(model, np.zeros((2, 7)) + [0, 0, 0, 1, 0, 0, 0], 30.0)  # < 3 frames
+    with pytest.raises(InputError):
+        contact_feasibility(model, np.zeros((5, 6)), 30.0)
+    with pytest.raises(InputError):
+        contact_feasibility(model, np.full((5, 7), np.nan), 30.0)
+    xml = "<mujoco><worldbody><body><joint/><geom size='.1'/></body></worldbody></mujoco>"
+    fixed = mujoco.MjModel.from_xml_string(xml)
+    with pytest.raises(InputError):
+        contact_feasibility(fixed, np.zeros((5, 1)), 30.0)
