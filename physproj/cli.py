@@ -107,7 +107,7 @@ def _resolve_out_file(path: str) -> Path:
 
 
 def cmd_metrics(a: argparse.Namespace) -> int:
-    from .metrics.cli import metrics_report
+    from .reporting import format_report_table, metrics_report
 
     opts = _read_options(a)
     items = collect_inputs(a.files)
@@ -116,9 +116,7 @@ def cmd_metrics(a: argparse.Namespace) -> int:
     if a.json:
         print(json.dumps(report, indent=2, sort_keys=False))
     else:
-        from .metrics.cli import format_table
-
-        print(format_table(report))
+        print(format_report_table(report))
     return EXIT_OK
 
 
@@ -183,6 +181,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except PhysProjError as e:
         print(f"physproj: error: {e}", file=sys.stderr)
         return e.exit_code
+    except BrokenPipeError:  # output piped into head & co.
+        return EXIT_OK
     except KeyboardInterrupt:
         print("physproj: interrupted", file=sys.stderr)
         return 130
