@@ -1,0 +1,319 @@
+"""``physproj clean``: plan outputs, project every clip, write atomically, report, and resume.
+
+The unit of work is one input file (an MDM file's samples are projected in the same job and
+written back as one results file). Jobs run in this process, in a local process pool
+(``workers > 1``), or on a Ray cluster (``engine="ray"``); each clip's projection depends only on
+the clip, the options and the seed, so results are identical whatever the engine and worker count.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from .errors import InputError, PhysProjError, UsageError
+from .io import ReadOptions, detect_format, dump, format_for_extension, load
+from .io.atomic import check_not_input, write_atomic
+from .paths import OutputTarget, collect_inputs, resolve_output
+
+__all__ = ["CleanOptions", "FileJob", "FileOutcome", "plan_jobs", "run_job", "clean", "CleanSummary", "ENGINES"]
+
+ENGINES = ("local", "ray")
+_EXT = {"bvh": ".bvh", "npz": ".npz", "hml-joints": ".npy", "hml263": ".npy", "mdm": ".npy"}
+
+
+@dataclass(frozen=True)
+class CleanOptions:
+    """Options of a clean run (``physproj clean`` flags)."""
+
+    method: str = "auto"
+    to: str | None = None
+    seed: int = 0
+    keep_failed: bool = False
+    read: ReadOptions = field(default_factory=ReadOptions)
+    backend: str = "mujoco"
+    workers: int = 1
+    engine: str = "local"
+    address: str | None = None
+    force: bool = False
+    plot: str | None = None
+    progress: bool = False
+
+
+@dataclass(frozen=True)
+class FileJob:
+    """One input file and where its output goes."""
+
+    input: Path
+    rel: Path
+    in_format: str
+    output: Path
+    out_format: str
+
+
+@dataclass(frozen=True)
+class FileOutcome:
+    """What a job produced: per-clip report records and the files to write (path -> bytes)."""
+
+    job: FileJob
+    records: list[dict[str, Any]]
+    files: dict[Path, bytes]
+    plots: dict[Path, bytes] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class CleanSummary:
+    records: list[dict[str, Any]]
+    written: list[Path]
+    exit_code: int
+
+
+def _out_path(inp: Path, rel: Path, folder: Path, fmt: str) -> Path:
+    ext = _EXT.get(fmt) or (inp.suffix if inp.suffix.lower() in (".txt", ".json") else ".txt")
+    return folder / rel.with_suffix(ext)
+
+
+def plan_jobs(inputs: Sequence[str | Path], output: str | Path, options: CleanOptions, *, strict: bool = True) -> tuple[list[FileJob], OutputTarget, list[dict[str, Any]]]:
+    """Jobs for ``inputs``; output path rules of the foundation issue.
+
+    With ``strict`` (one input file) an undetectable input raises; otherwise it becomes a failed
+    record and the batch goes on.
+    """
+    items = collect_inputs(inputs)
+    target = resolve_output(output, create=False)
+    failed: list[dict[str, Any]] = []
+    jobs: list[FileJob] = []
+    if target.is_file and len(items) != 1:
+        raise UsageError(f"{target.path}: {len(items)} inputs need an output folder, not a file name")
+    for f, rel in items:
+        try:
+            in_fmt = detect_format(f)
+        except InputError as e:
+            if strict:
+                raise
+            failed.append({"input": str(f), "index": 0, "output": None, "status": "failed", "error": str(e), "success": False})
+            continue
+        if target.is_file:
+            fmt = options.to or format_for_extension(target.path, default=in_fmt if target.path.suffix.lower() == ".npy" else None)
+            jobs.append(FileJob(f, rel, in_fmt, target.path, fmt))
+        else:
+            fmt = options.to or in_fmt
+            jobs.append(FileJob(f, rel, in_fmt, _out_path(f, rel, target.path, fmt), fmt))
+    outs = [j.output for j in jobs]
+    if len(set(outs)) != len(outs):
+        raise UsageError("two inputs would write the same output file; rename one or use separate output folders")
+    check_not_input(outs, [j.input for j in jobs])
+    return jobs, target, failed
+
+
+def _project_clip(motion: Any, options: CleanOptions) -> Any:
+    from .project import project
+
+    return project(motion, method=options.method, seed=options.seed, backend=options.backend)
+
+
+def run_job(job: FileJob, options: CleanOptions) -> FileOutcome:
+    """Load, project every clip, and encode the outputs (no disk writes)."""
+    motions = load(job.input, job.in_format, options.read)
+    records: list[dict[str, Any]] = []
+    results = []
+    for i, m in enumerate(motions):
+        t0 = time.perf_counter()
+        res = _project_clip(m, options)
+        results.append(res)
+        rec = {"input": str(job.input), "output": None, "index": int(m.meta.get("index", i)) if isinstance(m.meta.get("index", i), int) else i}
+        rec.update(res.report())
+        rec["status"] = "ok" if res.success else "failed"
+        rec["error"] = None if res.success else (res.fail_reason or "projection failed")
+        rec.setdefault("wall_s", round(time.perf_counter() - t0, 4))
+        records.append(rec)
+    keep = [r.motion for r in results if r.success or options.keep_failed]
+    files: dict[Path, bytes] = {}
+    if keep:
+        files = dump(keep, job.output, job.out_format)
+        names = sorted(files)
+        k = 0
+        for rec, r in zip(records, results):
+            if r.success or options.keep_failed:
+                rec["output"] = str(names[min(k, len(names) - 1)])
+                k += 1
+    plots: dict[Path, bytes] = {}
+    if options.plot:
+        plots = _plots(job, motions, results, options)
+    return FileOutcome(job, records, files, plots)
+
+
+def _plots(job: FileJob, motions: list, results: list, options: CleanOptions) -> dict[Path, bytes]:
+    try:
+        from .plots import diff
+    except ImportError:  # pragma: no cover - plots are part of the package
+        return {}
+    import tempfile
+
+    out: dict[Path, bytes] = {}
+    plot = Path(options.plot)
+    ext = plot.suffix.lower() or ".html"
+    for i, (m, r) in enumerate(zip(motions, results)):
+        name = plot if (plot.suffix and len(motions) == 1 and not plot.is_dir()) else None
+        with tempfile.TemporaryDirectory() as d:
+            tmp = Path(d) / f"plot{ext}"
+            diff(m, r.motion, tmp)
+            data = tmp.read_bytes()
+        if name is None:
+            folder = plot if not plot.suffix else plot.parent
+            stem = job.rel.with_suffix("")
+            name = folder / (f"{stem}_{i:03d}{ext}" if len(motions) > 1 else f"{stem}{ext}")
+        out[name] = data
+    return out
+
+
+# --------------------------------------------------------------------------- manifest / resume
+def _manifest_path(target: OutputTarget) -> Path | None:
+    return None if target.is_file else target.path / "manifest.jsonl"
+
+
+def _read_manifest(path: Path | None) -> dict[tuple[str, int], dict[str, Any]]:
+    if path is None or not path.exists():
+        return {}
+    out = {}
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+            out[(rec["input"], int(rec.get("index", 0)))] = rec
+        except (ValueError, KeyError, TypeError):
+            continue  # a damaged line just means that clip is redone
+    return out
+
+
+def _up_to_date(job: FileJob, old: dict[tuple[str, int], dict[str, Any]]) -> list[dict[str, Any]] | None:
+    recs = [r for (inp, _), r in sorted(old.items()) if inp == str(job.input)]
+    if not recs or any(r.get("status") not in ("ok", "skipped") for r in recs):
+        return None
+    outs = {r.get("output") for r in recs}
+    try:
+        t_in = job.input.stat().st_mtime
+        for o in outs:
+            if not o or not Path(o).exists() or Path(o).stat().st_mtime < t_in:
+                return None
+    except OSError:
+        return None
+    return [dict(r, status="skipped") for r in recs]
+
+
+def _manifest_line(rec: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "input": rec.get("input"),
+        "index": rec.get("index", 0),
+        "output": rec.get("output"),
+        "status": rec.get("status"),
+        "error": rec.get("error"),
+        "metrics": rec.get("after", rec.get("metrics", {})),
+        "wall_s": rec.get("wall_s"),
+    }
+
+
+# --------------------------------------------------------------------------- engines
+def _run_local(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[FileJob, FileOutcome | BaseException], None]) -> None:
+    if options.workers <= 1 or len(jobs) <= 1:
+        for j in jobs:
+            try:
+                on_done(j, run_job(j, options))
+            except PhysProjError as e:
+                on_done(j, e)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    ctx = mp.get_context("spawn")  # MuJoCo and BLAS threads do not survive fork reliably
+    with ProcessPoolExecutor(max_workers=options.workers, mp_context=ctx) as pool:
+        futs = [(j, pool.submit(_job_or_error, j, options)) for j in jobs]
+        for j, f in futs:  # in submission order: deterministic outputs and manifest
+            on_done(j, f.result())
+
+
+def _job_or_error(job: FileJob, options: CleanOptions) -> FileOutcome | PhysProjError:
+    try:
+        return run_job(job, options)
+    except PhysProjError as e:
+        return e
+
+
+def _run_ray(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[FileJob, FileOutcome | BaseException], None]) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise UsageError("--engine ray needs Ray: pip install 'physproj[ray]'") from None
+    started = False
+    if not ray.is_initialized():
+        kw: dict[str, Any] = {"address": options.address} if options.address else {"num_cpus": max(1, options.workers)}
+        ray.init(ignore_reinit_error=True, log_to_driver=False, include_dashboard=False, **kw)
+        started = True
+    try:
+        remote = ray.remote(_job_or_error)
+        refs = [(j, remote.remote(j, options)) for j in jobs]
+        for j, r in refs:
+            on_done(j, ray.get(r))
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOptions, *, log: Callable[[str], None] | None = None) -> CleanSummary:
+    """Project every clip of ``inputs`` into ``output``; see the module docstring."""
+    if options.engine not in ENGINES:
+        raise UsageError(f"unknown engine {options.engine!r}; choose one of: {', '.join(ENGINES)}")
+    items = collect_inputs(inputs)
+    single = len(items) == 1 and Path(inputs[0]).is_file() if len(inputs) == 1 else False
+    jobs, target, failed = plan_jobs(inputs, output, options, strict=single)
+    # Validate single-input runs fully before creating anything (bad input: exit 2, nothing written).
+    if single:
+        load(jobs[0].input, jobs[0].in_format, options.read)
+    if not target.is_file:
+        target = resolve_output(target.path)
+    manifest = _manifest_path(target)
+    old = {} if options.force else _read_manifest(manifest)
+    todo: list[FileJob] = []
+    records: list[dict[str, Any]] = list(failed)
+    for j in jobs:
+        prev = _up_to_date(j, old)
+        if prev is not None:
+            records.extend(prev)
+        else:
+            todo.append(j)
+    written: list[Path] = []
+    order = {j.input: k for k, j in enumerate(jobs)}
+
+    def on_done(job: FileJob, res: FileOutcome | BaseException) -> None:
+        if isinstance(res, BaseException):
+            if single:
+                raise res
+            records.append({"input": str(job.input), "index": 0, "output": None, "status": "failed", "error": str(res), "success": False})
+            return
+        for p in list(res.files) + list(res.plots):
+            p.parent.mkdir(parents=True, exist_ok=True)
+        if res.files:
+            written.extend(write_atomic(res.files, inputs=[j.input for j in jobs]))
+        if res.plots:
+            written.extend(write_atomic(res.plots, inputs=[j.input for j in jobs]))
+        records.extend(res.records)
+        if log:
+            for r in res.records:
+                state = "ok" if r.get("success") else f"FAILED ({r.get('error')})"
+                log(f"{job.input}[{r.get('index', 0)}]: {state} method={r.get('method')} wall={r.get('wall_s')}s")
+
+    if options.engine == "ray":
+        _run_ray(todo, options, on_done)
+    else:
+        _run_local(todo, options, on_done)
+    records.sort(key=lambda r: (order.get(Path(r["input"]), -1), str(r["input"]), int(r.get("index", 0))))
+    if manifest is not None:
+        lines = "".join(json.dumps(_manifest_line(r), sort_keys=False) + "\n" for r in records)
+        write_atomic({manifest: lines.encode()})
+    bad = [r for r in records if r.get("status") == "failed"]
+    return CleanSummary(records, written, 3 if bad else 0)

@@ -1,0 +1,107 @@
+"""The ``physproj clean`` and ``physproj diff`` commands (thin layers over :mod:`physproj.clean`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import UsageError
+from .io import FORMATS
+
+__all__ = ["add_clean_parser"]
+
+
+def add_clean_parser(sub: argparse._SubParsersAction) -> None:
+    from .cli import _add_read_options
+    from .project import METHODS
+
+    c = sub.add_parser(
+        "clean",
+        help="project clips onto physically plausible motion",
+        description=(
+            "Project each clip onto what a simulated humanoid can do (forward MuJoCo simulation, joint torques only). "
+            "With one input and an output file name the output is that file; otherwise OUTPUT is a folder and each output "
+            "keeps its input's name and format. A clip that still fails is left out unless --keep-failed (exit code 3)."
+        ),
+    )
+    c.add_argument("inputs", nargs="+", metavar="INPUT", help="motion files or folders")
+    c.add_argument("-o", "--output", required=True, help="output file (one input) or folder")
+    c.add_argument("--method", default="auto", choices=METHODS, help="tracking method (default: auto = first residual-free method that succeeds)")
+    c.add_argument("--to", choices=FORMATS, help="output format (default: the input's, or the output file's extension)")
+    c.add_argument("--report", help="write the per-clip JSON report here")
+    c.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    c.add_argument("--keep-failed", action="store_true", help="write clips that failed too (marked failed in the report)")
+    c.add_argument("--plot", help="write a visual diff per clip: .png, .gif, .mp4, .html file or a folder")
+    c.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    c.add_argument("--engine", default="local", choices=("local", "ray"), help="local process pool or a Ray cluster")
+    c.add_argument("--address", help="Ray cluster address (default: start a local one)")
+    c.add_argument("--force", action="store_true", help="redo clips whose outputs are up to date")
+    _add_read_options(c)
+    c.set_defaults(func=cmd_clean)
+
+    d = sub.add_parser("diff", help="visual diff of two motions (before/after)")
+    d.add_argument("before", help="motion before projection")
+    d.add_argument("after", help="motion after projection")
+    d.add_argument("-o", "--output", required=True, help="output .png (filmstrip), .gif/.mp4 (animation) or .html (report)")
+    _add_read_options(d)
+    d.set_defaults(func=cmd_diff)
+
+
+def cmd_clean(a: argparse.Namespace) -> int:
+    from .clean import CleanOptions, clean
+    from .cli import _read_options
+
+    if a.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {a.workers}")
+    report = Path(a.report) if a.report else None
+    if report is not None and not (report.parent if str(report.parent) else Path(".")).is_dir():
+        raise UsageError(f"{report}: report folder {report.parent} does not exist")
+    opts = CleanOptions(
+        method=a.method,
+        to=a.to,
+        seed=a.seed,
+        keep_failed=a.keep_failed,
+        read=_read_options(a),
+        workers=a.workers,
+        engine=a.engine,
+        address=a.address,
+        force=a.force,
+        plot=a.plot,
+        progress=sys.stderr.isatty(),
+    )
+    summary = clean(a.inputs, a.output, opts, log=lambda s: print(s, file=sys.stderr) if sys.stderr.isatty() else None)
+    if report is not None:
+        from .io.atomic import write_atomic
+
+        clips = [{k: r.get(k) for k in ("input", "output", "index", "success", "frames", "frames_tracked", "method", "wall_s", "residual_force_max", "residual_torque_max", "deviation_mm", "before", "after", "status", "error", "attempts") if k in r} for r in summary.records]
+        write_atomic({report: (json.dumps({"clips": clips}, indent=2) + "\n").encode()}, inputs=[Path(i) for i in a.inputs])
+    for p in summary.written:
+        print(p)
+    n_bad = sum(1 for r in summary.records if r.get("status") == "failed")
+    if n_bad:
+        print(f"physproj: {n_bad} of {len(summary.records)} clips failed (see the report)", file=sys.stderr)
+    return summary.exit_code
+
+
+def cmd_diff(a: argparse.Namespace) -> int:
+    from .cli import _read_options
+    from .io import load
+    from .plots import diff
+
+    opts = _read_options(a)
+    before = load(a.before, None, opts)
+    after = load(a.after, None, opts)
+    out = Path(a.output)
+    if not (out.parent if str(out.parent) else Path(".")).is_dir():
+        raise UsageError(f"{out}: output folder {out.parent} does not exist")
+    if len(before) != len(after):
+        raise UsageError(f"{a.before} holds {len(before)} clips but {a.after} holds {len(after)}")
+    written = []
+    for i, (b, f) in enumerate(zip(before, after)):
+        target = out if len(before) == 1 else out.with_name(f"{out.stem}_{i:03d}{out.suffix}")
+        written.extend(diff(b, f, target))
+    for w in written:
+        print(w)
+    return 0

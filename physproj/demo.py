@@ -1,0 +1,70 @@
+"""``physproj demo``: the main job on the embedded procedural clip (no downloaded data).
+
+Generates a walk with known ground truth and artifacts of the kind diffusion models produce (foot
+skating, floating, jitter), writes it, projects it with the default method, and writes the
+projected clip, the report and a visual diff into one folder.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from .errors import OutputError
+
+__all__ = ["run_demo"]
+
+
+def run_demo(folder: Path, *, seed: int = 0, kind: str = "walk", duration: float = 4.0) -> int:
+    from .io import save
+    from .io.atomic import write_atomic
+    from .metrics import compute_metrics
+    from .paths import resolve_output
+    from .procedural import Artifacts, generate
+    from .project import project
+
+    target = resolve_output(folder)
+    if target.is_file:
+        raise OutputError(f"{folder}: the demo writes a folder; give a folder name")
+    out = target.path
+    art = Artifacts(skate=0.3, float=0.04, jitter=0.004)
+    clip = generate(kind, duration=duration, fps=30.0, artifacts=art, seed=seed)
+    written = save([clip.motion], out / "input.npz", "npz")
+    written += save([clip.clean], out / "ground_truth.npz", "npz")
+    res = project(clip.motion, seed=seed)
+    written += save([res.motion], out / "output.npz", "npz")
+    try:
+        written += save([res.motion.replace(qpos=None, qpos_fps=None, mjcf=None)], out / "output.bvh", "bvh")
+    except Exception:  # a position-only clip has no BVH form; the npz holds everything
+        pass
+    gt = compute_metrics(clip.clean, ref=None)
+    rec = {"input": str(out / "input.npz"), "output": str(out / "output.npz"), "index": 0}
+    rec.update(res.report())
+    rec["ground_truth_joint_metrics"] = gt
+    rec["deviation_from_ground_truth_mm"] = float(
+        __import__("physproj.metrics", fromlist=["mpjpe"]).mpjpe(res.motion.positions, clip.clean.positions[: res.motion.num_frames])
+    )
+    written += write_atomic({out / "report.json": (json.dumps({"clips": [rec]}, indent=2) + "\n").encode()})
+    try:
+        from .plots import diff
+
+        written += diff(clip.motion, res.motion, out / "diff.png")
+        written += diff(clip.motion, res.motion, out / "diff.html")
+    except ImportError:  # pragma: no cover
+        pass
+    b, a = res.before, res.after
+    lines = [
+        f"physproj demo: procedural {kind} ({clip.motion.num_frames} frames at {clip.motion.fps:g} fps) with artifacts skate={art.skate} m/s float={art.float} m jitter={art.jitter} m",
+        f"  method: {res.method}  success: {res.success}  frames tracked: {res.frames_tracked}/{res.frames}  wall: {res.wall_s:.2f} s",
+        f"  residual root force (max): {res.residual_force_max:.3g} N   deviation from input: {res.deviation_mm:.1f} mm",
+        "  metric                 before      after",
+    ]
+    for k in ("penetrate", "float", "skate", "phys_err", "skate_ratio", "geo_penetrate", "geo_float", "geo_skate", "unexplained_force", "unexplained_force_p95"):
+        if k in b or k in a:
+            lines.append(f"  {k:<20} {b.get(k, float('nan')):>9.4f} {a.get(k, float('nan')):>10.4f}")
+    lines.append(f"  outputs in {out}/")
+    print("\n".join(lines))
+    for w in written:
+        print(f"  wrote {w}", file=sys.stderr)
+    return 0 if res.success else 3

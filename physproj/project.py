@@ -1,0 +1,117 @@
+"""``physproj.project``: a kinematic clip in, what a simulated humanoid actually did out.
+
+Pipeline:
+
+1. Build (or fetch from the cache) the humanoid for the clip's skeleton, feet sized from the clip.
+2. Retarget: rotation data maps directly onto qpos; position-only data goes through IK
+   (:mod:`physproj.retarget`).
+3. Track the reference with a residual-free controller in MuJoCo. ``method="auto"`` (the default)
+   tries the whole-body QP controller, then PD with inverse-dynamics feed-forward, and keeps the
+   first that succeeds (else the one that tracked the most frames). The residual baseline
+   ``pd+residual`` is never chosen automatically; it reports the root wrench it applied.
+4. Map the simulated trajectory back to the input's skeleton, rate and format, and score the
+   input and the output with the same metrics, including the independent contact-feasibility
+   check.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from .errors import UsageError
+from .motion import Motion
+from .qpos import resample_qpos
+from .result import Attempt, ProjectionResult
+
+__all__ = ["project", "METHODS", "AUTO_CHAIN"]
+
+METHODS = ("auto", "qp", "pd", "pd+residual")
+#: What ``auto`` tries, in order (residual-free methods only).
+AUTO_CHAIN = ("qp", "pd")
+BACKENDS = ("mujoco",)
+
+
+def _track(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any]) -> Any:
+    from .trackers import track
+
+    if method == "pd+residual":
+        return track(model, ref, method="pd", residual=True, seed=seed, **options)
+    return track(model, ref, method=method, seed=seed, **options)
+
+
+def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True, **options: Any) -> ProjectionResult:
+    """Project ``motion`` onto what the simulated humanoid can do.
+
+    Args:
+        motion: any clip (rotation or position-only data, any skeleton).
+        method: ``auto`` (default), ``qp``, ``pd`` or the residual baseline ``pd+residual``.
+        seed: random seed (the result is deterministic for a given input and seed).
+        backend: ``mujoco`` (CPU).
+        metrics: compute the before/after metrics (the feasibility check costs a little time).
+        **options: passed to the tracker.
+    """
+    if method not in METHODS:
+        raise UsageError(f"unknown method {method!r}; choose one of: {', '.join(METHODS)}")
+    if backend not in BACKENDS:
+        raise UsageError(f"unknown backend {backend!r}; choose one of: {', '.join(BACKENDS)}")
+    from .humanoid import build_humanoid
+    from .retarget import with_rotations
+    from .trackers import Reference
+
+    t0 = time.perf_counter()
+    hum = build_humanoid(motion.skeleton, reference=motion)
+    kin = with_rotations(motion)
+    ref_qpos = hum.qpos_from_motion(kin)
+    model = hum.model
+    ref = Reference.from_qpos(model, ref_qpos, motion.fps, duration=motion.num_frames / motion.fps)
+    chain = AUTO_CHAIN if method == "auto" else (method,)
+    attempts: list[Attempt] = []
+    best = None
+    best_method = chain[0]
+    for m in chain:
+        tr = _track(m, model, ref, seed, dict(options))
+        attempts.append(Attempt(m, bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s)))
+        if best is None or (tr.success and not best.success) or (not best.success and tr.frames_tracked > best.frames_tracked):
+            best, best_method = tr, m
+        if tr.success:
+            break
+    assert best is not None
+    sim_fps = 1.0 / float(model.opt.timestep)
+    n_out = motion.num_frames if best.success else max(1, min(motion.num_frames, int(best.frames_tracked)))
+    qpos_frames = resample_qpos(model, best.qpos, sim_fps, motion.fps, n_out=n_out)
+    out = hum.motion_from_qpos(qpos_frames, motion.fps, motion.slice(0, n_out) if n_out < motion.num_frames else motion)
+    out = out.replace(qpos=best.qpos, qpos_fps=sim_fps, mjcf=hum.mjcf)
+    wall = time.perf_counter() - t0
+    from .metrics import compute_metrics, mpjpe
+
+    dev = float(mpjpe(out.positions, motion.positions[:n_out]) if n_out else float("nan"))
+    before: dict[str, float] = {}
+    after: dict[str, float] = {}
+    if metrics:
+        before = compute_metrics(motion, humanoid=hum, qpos=ref_qpos.copy())
+        if "deviation_mm" not in before:
+            before["deviation_mm"] = 0.0
+        after = compute_metrics(out, humanoid=hum, qpos=best.qpos, ref=motion.slice(0, n_out))
+    cf = best.contact_forces[..., 2].sum(axis=-1) if best.contact_forces.size else np.zeros(best.num_steps)
+    return ProjectionResult(
+        motion=out,
+        qpos=best.qpos,
+        qpos_fps=sim_fps,
+        torques=best.torques,
+        contact_force=cf,
+        success=bool(best.success),
+        frames=motion.num_frames,
+        frames_tracked=int(motion.num_frames if best.success else best.frames_tracked),
+        method=best_method,
+        fail_reason=best.fail_reason,
+        residual_force_max=float(best.residual_force_max),
+        residual_torque_max=float(best.residual_torque_max),
+        deviation_mm=dev,
+        wall_s=wall,
+        before=before,
+        after=after,
+        attempts=tuple(attempts),
+    )
