@@ -42,6 +42,42 @@ def _track(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any]
     return track(model, ref, method=method, seed=seed, **options)
 
 
+#: Formats whose convention puts the planted foot joints on the floor (HumanML3D: y = 0 at the
+#: lowest foot joint), so a clip that floats or sinks as a whole must not resize the feet.
+_FLOOR_AT_FOOT_JOINTS = ("hml-joints", "hml263", "mdm")
+
+
+def sizing_reference(motion: Motion) -> Motion:
+    """The clip the humanoid's feet are sized from.
+
+    The humanoid's soles go where the data's feet meet the floor. For mocap that is where the
+    planted feet are (their low percentile). For HumanML3D-convention data the planted foot joints
+    are *on* the floor by definition, and for procedural clips their height is known
+    (``meta["foot_height"]``); a clip that floats or sinks as a whole is then shifted back before
+    sizing, so the artifact stays visible to the projection instead of being absorbed by thicker or
+    thinner soles.
+    """
+    fmt = motion.meta.get("format")
+    target = None
+    if fmt in _FLOOR_AT_FOOT_JOINTS:
+        target = 0.0
+    elif isinstance(motion.meta.get("foot_height"), (int, float)):
+        target = float(motion.meta["foot_height"])
+    if target is None:
+        return motion
+    from .metrics import foot_joints
+
+    feet = list(foot_joints(motion.skeleton, motion.positions))
+    low = float(np.percentile(motion.positions[:, feet, 2], 5))
+    dz = low - target
+    if abs(dz) < 1e-4:
+        return motion
+    pos = motion.positions.copy()
+    pos[..., 2] -= dz
+    root = None if motion.root_pos is None else motion.root_pos - np.array([0.0, 0.0, dz])
+    return motion.replace(positions=pos, root_pos=root)
+
+
 def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True, **options: Any) -> ProjectionResult:
     """Project ``motion`` onto what the simulated humanoid can do.
 
@@ -62,7 +98,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     from .trackers import Reference
 
     t0 = time.perf_counter()
-    hum = build_humanoid(motion.skeleton, reference=motion)
+    hum = build_humanoid(motion.skeleton, reference=sizing_reference(motion))
     kin = with_rotations(motion)
     ref_qpos = hum.qpos_from_motion(kin)
     model = hum.model

@@ -30,9 +30,10 @@ def physics_trajectory(motion: Motion) -> tuple[Any, np.ndarray, float]:
         model = mujoco.MjModel.from_xml_string(motion.mjcf)
         return model, motion.qpos, float(motion.qpos_fps or motion.fps)
     from .humanoid import build_humanoid
+    from .project import sizing_reference
     from .retarget import with_rotations
 
-    hum = build_humanoid(motion.skeleton, reference=motion)
+    hum = build_humanoid(motion.skeleton, reference=sizing_reference(motion))
     qpos = hum.qpos_from_motion(with_rotations(motion))
     return hum, qpos, motion.fps
 
