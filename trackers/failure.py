@@ -1,0 +1,185 @@
+"""Fall and divergence detection while tracking.
+
+:class:`FailureMonitor` is polled by the trackers every ``FailureCriteria.check_every``
+simulation steps (a check costs tens of microseconds: polling every step would slow the PD loop
+by a third; at 10 steps a failure is caught within 20 ms). A check fires, in this order, on:
+
+1. **divergence**: non-finite ``qpos``/``qvel``, any ``|qvel|`` above ``max_qvel``, or a MuJoCo
+   bad-qpos/qvel/qacc warning (MuJoCo resets the state when its accelerations blow up, so the
+   warning counters are the only trace);
+2. **fall**: root height below ``min_height_ratio`` x the reference root height;
+3. **drift**: root position more than ``max_root_drift`` from the reference root;
+4. **pose**: mean root-relative body position error above ``max_pose_error`` (posture, not
+   placement: both poses are expressed relative to their root position);
+5. **contact**: a body touching the floor that may not: bodies other than the contact schedule's
+   (and their descendants) always count; schedule bodies not in ``allowed_contact_bodies`` count
+   when their flag is off.
+
+Trackers stop at the first failure and report ``fail_step``, ``frames_tracked`` and the
+reason, so a caller can re-plan from ``TrackResult.final_state`` (recovery hook).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from physproj.errors import UsageError
+
+from .contacts import ContactSchedule, contact_groups
+from .reference import Reference, kinematics
+
+__all__ = ["FailureCriteria", "FailureMonitor"]
+
+
+@dataclass(frozen=True)
+class FailureCriteria:
+    """Thresholds of :class:`FailureMonitor` (SI units).
+
+    Attributes:
+        min_height_ratio: fall when root z < ratio x reference root z.
+        max_root_drift: m, 3-D distance between root and reference root.
+        max_pose_error: m, mean over bodies of the root-relative position error.
+        max_qvel: any generalized velocity above this (m/s or rad/s) means divergence.
+        forbid_floor_contact: check rule 5 at all.
+        allowed_contact_bodies: schedule bodies allowed on the floor even when their flag is
+            off (a swing foot scuffing is not a failure). None: all schedule bodies.
+        check_every: poll interval in simulation steps.
+    """
+
+    min_height_ratio: float = 0.5
+    max_root_drift: float = 0.5
+    max_pose_error: float = 0.3
+    max_qvel: float = 100.0
+    forbid_floor_contact: bool = True
+    allowed_contact_bodies: tuple[str, ...] | None = None
+    check_every: int = 10
+
+    def __post_init__(self) -> None:
+        if self.check_every < 1:
+            raise UsageError(f"check_every must be >= 1, got {self.check_every}")
+        if not 0 <= self.min_height_ratio < 1:
+            raise UsageError(f"min_height_ratio must be in [0, 1), got {self.min_height_ratio}")
+
+
+_BAD_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+
+
+class FailureMonitor:
+    """Polls a running simulation against the reference.
+
+    Attributes (read after the run):
+        worst_deviation: largest body-origin distance to the reference seen in the checks (m).
+        checks: number of checks done.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        reference: Reference,
+        schedule: ContactSchedule | None,
+        criteria: FailureCriteria | None = None,
+        *,
+        root_body: int,
+    ) -> None:
+        self.model = model
+        self.reference = reference
+        self.c = criteria or FailureCriteria()
+        self.schedule = schedule
+        self.root_body = int(root_body)
+        self.dt = reference.dt
+        every = self.c.check_every
+        self.check_steps = np.arange(0, reference.num_steps, every)
+        kin = kinematics(model, reference.qpos[self.check_steps])
+        self.ref_xpos = kin.xpos  # (K, nbody, 3)
+        self.ref_root = kin.xpos[:, self.root_body]
+        self.ref_rel = kin.xpos[:, 1:] - self.ref_root[:, None]
+        self.worst_deviation = 0.0
+        self.checks = 0
+        # contact rule tables over bodies
+        nb = model.nbody
+        self.sched_col = np.full(nb, -1, dtype=np.int64)
+        self.always_ok = np.zeros(nb, bool)
+        if schedule is not None and len(schedule.body_ids):
+            grp = contact_groups(model, schedule.body_ids)
+            B = len(schedule.body_ids)
+            inside = grp < B
+            self.sched_col[inside] = grp[inside]
+            allowed: Sequence[str] = (
+                schedule.bodies if self.c.allowed_contact_bodies is None else self.c.allowed_contact_bodies
+            )
+            for k, n in enumerate(schedule.bodies):
+                if n in allowed:
+                    self.always_ok[grp == k] = True
+        self.warn0 = None
+
+    def start(self, data: mujoco.MjData) -> None:
+        """Record MuJoCo's warning counters before the run."""
+        self.warn0 = sum(int(data.warning[w].number) for w in _BAD_WARNINGS)
+
+    def _where(self, step: int) -> str:
+        return f"at t = {step * self.dt:.3f} s (step {step})"
+
+    def check(self, data: mujoco.MjData, step: int) -> str | None:
+        """Failure reason at simulation ``step`` (state in ``data``; kinematics need not be current)."""
+        self.checks += 1
+        m = self.model
+        qpos, qvel = data.qpos, data.qvel
+        if not (np.all(np.isfinite(qpos)) and np.all(np.isfinite(qvel))):
+            return f"diverged: non-finite state {self._where(step)}"
+        if self.warn0 is not None and sum(int(data.warning[w].number) for w in _BAD_WARNINGS) > self.warn0:
+            return f"diverged: MuJoCo found bad qpos/qvel/qacc and reset the state {self._where(step)}"
+        vmax = float(np.max(np.abs(qvel))) if qvel.size else 0.0
+        if vmax > self.c.max_qvel:
+            return f"diverged: |qvel| = {vmax:.3g} > {self.c.max_qvel:g} {self._where(step)}"
+        k = min(step // self.c.check_every, len(self.check_steps) - 1)
+        # fresh kinematics of the current state (after mj_step, data.xpos belongs to the previous step)
+        mujoco.mj_kinematics(m, data)
+        xpos = data.xpos
+        dev = float(np.max(np.linalg.norm(xpos[1:] - self.ref_xpos[k, 1:], axis=1)))
+        self.worst_deviation = max(self.worst_deviation, dev)
+        root = xpos[self.root_body]
+        ref_root = self.ref_root[k]
+        if root[2] < self.c.min_height_ratio * ref_root[2]:
+            return (
+                f"fall: root height {root[2]:.3f} m < {self.c.min_height_ratio:g} x reference "
+                f"{ref_root[2]:.3f} m {self._where(step)}"
+            )
+        drift = float(np.linalg.norm(root - ref_root))
+        if drift > self.c.max_root_drift:
+            return f"drift: root {drift:.3f} m from the reference (> {self.c.max_root_drift:g} m) {self._where(step)}"
+        pose = float(np.mean(np.linalg.norm((xpos[1:] - root) - self.ref_rel[k], axis=1)))
+        if pose > self.c.max_pose_error:
+            return f"pose: mean body error {pose:.3f} m (> {self.c.max_pose_error:g} m) {self._where(step)}"
+        if self.c.forbid_floor_contact and data.ncon:
+            bad = self._bad_contact(data, step)
+            if bad is not None:
+                name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, bad) or f"body{bad}"
+                return f"contact: body {name!r} touches the floor, the schedule does not allow it {self._where(step)}"
+        return None
+
+    def _bad_contact(self, data: mujoco.MjData, step: int) -> int | None:
+        m = self.model
+        n = data.ncon
+        con = data.contact  # one struct view (each attribute access allocates)
+        geom = con.geom[:n]
+        dist = con.dist[:n]
+        b = m.geom_bodyid[geom]  # (n, 2)
+        floor = m.body_weldid[b] == 0  # geoms welded to the world (the floor plane) are the floor
+        # the moving side of floor contacts; body-body contacts are not this rule's business
+        sel = floor[:, 0] ^ floor[:, 1]
+        sel &= dist < 1e-3  # touching (within 1 mm), not merely inside a collision margin
+        if not sel.any():
+            return None
+        other = np.where(floor[sel, 0], b[sel, 1], b[sel, 0])
+        ok = self.always_ok[other].copy()
+        col = self.sched_col[other]
+        if self.schedule is not None:
+            srow = self.schedule.steps[min(step, self.schedule.steps.shape[0] - 1)]
+            ok |= (col >= 0) & srow[np.maximum(col, 0)]
+        if ok.all():
+            return None
+        return int(other[~ok][0])

@@ -1,0 +1,652 @@
+"""Contact-aware whole-body QP tracking controller (the default tracker).
+
+Every ``ctrl_every`` simulation steps (default 2, i.e. 250 Hz at dt = 2 ms; the torques are held
+in between) one QP is solved over
+
+    x = [qacc (nv), tau (nu), beta (4 P)]
+
+where ``beta >= 0`` are friction-pyramid coefficients at ``P`` support points: the corners of the
+contact bodies' box geoms (lowest points of rounded geoms) within ``contact_tol`` of the floor,
+for the bodies that the schedule puts in contact *and* that MuJoCo has touching the floor (a foot
+hovering a few millimetres up cannot push), reduced to their convex hull in the floor plane. The
+force at point ``p`` is ``f_p = G beta_p`` with the 4 generators of :func:`~.pd.pyramid`, friction
+``mu_scale`` x MuJoCo's.
+
+Constraints (hard):
+
+* floating-base equations of motion, all ``nv`` rows: ``M qacc + c = B tau + Jc^T f``
+  (``c = qfrc_bias - qfrc_passive``, ``B = moment.T``; the 6 root rows have no actuation);
+* actuator limits ``force_lo <= tau <= force_hi``; ``beta >= 0``.
+
+Objective (weighted least squares, :class:`QPWeights`), all targets PD at the acceleration
+level, ``a* = a_ref + w^2 e + 2 zeta w e_dot`` with ``w = 2 pi f`` from :class:`QPGains`:
+
+* pose: joint dofs' ``qacc`` toward the reference's (``e`` from ``mj_differentiatePos``);
+* root position / orientation dofs likewise (weak: the CoM task places the body);
+* centre of mass toward the reference CoM, written through the contact forces (exact given the
+  equations of motion): ``sum_p f_p / m + g = a*_com``;
+* angular momentum about the CoM damped toward zero: ``sum_p (p - com) x f_p = -k L`` (weak);
+* no slip of each support point, ``J_p qacc + Jdot_p qvel = -k_v v_p`` (a foot on its heel or
+  toes can still roll over them; a flat foot is held in all 6 directions). Soft but heavily
+  weighted: as a hard constraint it can make the QP infeasible when the reference asks for more
+  than friction or the torque limits allow;
+* contact bodies not in stance (swing, or scheduled but not yet down): 6-D pose toward the
+  reference pose, the reference foot moved vertically so that a scheduled foot's lowest point is
+  2 mm into the floor (it lands and becomes stance) and a swing foot's is not below it, and
+  sideways by the capture-point error while another body stands (foot placement,
+  :class:`QPGains`);
+* small regularisation of ``tau / limit``, ``beta`` and ``qacc`` (also makes the Hessian
+  positive definite, which DAQP requires).
+
+Formulation: by default ``tau`` is substituted from the joint rows of the equations of motion
+(``tau = B_J^-1 (M_J qacc + c_J - (Jc^T f)_J)``, exact when every joint dof has one actuator), so
+the QP is over ``(beta, qacc)`` with the 6 root rows as equality constraints and the torque limits
+as two-sided linear constraints: the same optimum with ``nu`` fewer variables, about 2x faster
+(``eliminate_tau=False`` keeps all three blocks and the full ``nv`` equality rows; a test checks
+that both agree). Eliminating ``qacc`` instead (``qacc = M^-1(...)``, bounds only) was tried and
+rejected: light segments make that Hessian ill-conditioned (1e14) and DAQP's iterations cycle.
+
+Solver: DAQP (called directly for the two-sided rows of the default formulation, through
+qpsolvers otherwise; ``solver=`` takes any installed qpsolvers name, e.g. ``"proxqp"``,
+``"osqp"``). Why DAQP: the problem is small and dense (100-200 variables), and a dual
+active-set method solves it exactly (equations of motion to ~1e-11; proxqp ~1e-6, OSQP's ADMM
+~1e-2 at default tolerances) and fastest: on the physproj humanoid (nv = 60, nu = 54) the full
+formulation took about 1.2 ms per solve in DAQP against 5 ms in proxqp and 4 ms in OSQP, and the
+default one 0.7 ms.
+
+The torques are applied through the actuators (``ctrl = tau / gain``) and MuJoCo resolves the
+actual contacts; nothing is applied to the root.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import mujoco
+import numpy as np
+import daqp
+import qpsolvers
+
+from physproj.errors import SimulationError, UsageError
+
+from .base import ModelLayout, TrackResult, _Run
+from .contacts import ContactSchedule, contact_groups, support_geometry, support_points
+from .failure import FailureCriteria
+from .pd import _skew, floor_friction, pyramid
+from .reference import Reference
+
+__all__ = ["QPWeights", "QPGains", "QPSolution", "QPController", "track_qp"]
+
+
+@dataclass(frozen=True)
+class QPWeights:
+    """Objective weights (dimensionless multipliers on squared acceleration errors, m/s^2 or rad/s^2)."""
+
+    pose: float = 1.0
+    root_pos: float = 1.0
+    root_rot: float = 10.0
+    com: float = 100.0
+    angmom: float = 0.05
+    stance: float = 300.0
+    swing: float = 30.0
+    torque: float = 1e-4
+    force: float = 1e-7
+    qacc: float = 1e-6
+
+
+@dataclass(frozen=True)
+class QPGains:
+    """Task PD frequencies (Hz) and damping ratio; ``stance_damping``, ``angmom`` in 1/s.
+
+    ``step_adjust``: gain on the sideways (perpendicular to the root's heading) capture-point error
+    ``(c - c_ref) + (v - v_ref) / w0`` (``w0 = sqrt(g / h_com)``) added to the swing-foot targets
+    while another foot stands: foot placement, the only way to undo a lateral drift while walking
+    (the ankles act only within the width of the foot). Capped at ``step_adjust_max`` metres; 0
+    disables it. Without it the physproj humanoid's 10 s procedural walk fell after 5.5 s.
+    """
+
+    pose: float = 4.0
+    root: float = 2.0
+    com: float = 1.5
+    swing: float = 4.0
+    zeta: float = 1.0
+    stance_damping: float = 20.0
+    angmom: float = 5.0
+    step_adjust: float = 0.5
+    step_adjust_max: float = 0.25
+
+    def kp_kd(self, f: float) -> tuple[float, float]:
+        w = 2 * np.pi * f
+        return w * w, 2 * self.zeta * w
+
+
+@dataclass(frozen=True, eq=False)
+class QPSolution:
+    """One solved QP.
+
+    Attributes:
+        qacc: ``(nv,)``; tau: ``(nu,)`` actuator forces; beta: ``(4 P,)`` pyramid coefficients.
+        forces: ``(P, 3)`` world contact forces at ``points (P, 3)`` on bodies ``point_bodies (P,)``.
+        stance: ``(B,)`` bool, contact bodies treated as stance in this solve.
+        eom_residual: max abs of ``M qacc + c - B tau - Jc^T f`` with the matrices of the QP.
+        solve_s: solver time; build_s: time to build the matrices.
+        status: "optimal" or "failed" (then ``tau`` falls back to the previous solve's).
+    """
+
+    qacc: np.ndarray
+    tau: np.ndarray
+    beta: np.ndarray
+    forces: np.ndarray
+    points: np.ndarray
+    point_bodies: np.ndarray
+    stance: np.ndarray
+    eom_residual: float
+    solve_s: float
+    build_s: float
+    status: str
+
+
+def _rot_err(q_ref: np.ndarray, q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """World-frame rotation vector taking orientation ``q`` to ``q_ref``."""
+    res = np.zeros(3)
+    mujoco.mju_subQuat(res, q_ref, q)  # q * quat(res) = q_ref, res in q's frame
+    return R @ res
+
+
+@dataclass
+class _RefCache:
+    com: np.ndarray
+    comvel: np.ndarray
+    comacc: np.ndarray
+    bpos: np.ndarray  # (K, B, 3)
+    bquat: np.ndarray  # (K, B, 4)
+    bvel: np.ndarray  # (K, B, 6) [ang; lin] world
+    bacc: np.ndarray  # (K, B, 6)
+    steps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+class QPController:
+    """The whole-body QP (module docstring): :meth:`solve` one state at a time.
+
+    Precomputes the reference CoM and contact-body trajectories at the control steps. Stateless
+    across calls except ``tau_prev``, the torques reused when a solve fails.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        layout: ModelLayout,
+        reference: Reference,
+        schedule: ContactSchedule,
+        *,
+        weights: QPWeights | None = None,
+        gains: QPGains | None = None,
+        solver: str = "daqp",
+        contact_tol: float = 0.005,
+        mu_scale: float = 0.8,
+        ctrl_every: int = 2,
+        eliminate_tau: bool = True,
+    ) -> None:
+        if solver not in qpsolvers.available_solvers:
+            choices = ", ".join(qpsolvers.available_solvers)
+            raise UsageError(f"QP solver {solver!r} is not available; choose one of: {choices}")
+        self.m = model
+        self.lay = layout
+        self.ref = reference
+        self.sched = schedule
+        self.w = weights or QPWeights()
+        self.g = gains or QPGains()
+        self.solver = solver
+        self.tol = float(contact_tol)
+        self.ctrl_every = int(ctrl_every)
+        self.geo = support_geometry(model, schedule.body_ids)
+        self.group = contact_groups(model, schedule.body_ids)
+        self.G = pyramid(mu_scale * floor_friction(model, schedule.body_ids))
+        self.rxg = np.stack([-_skew(g) for g in self.G.T])  # r x g_k = rxg[k] @ r
+        nv, nu = model.nv, model.nu
+        self.nv, self.nu = nv, nu
+        self.B = layout.moment.T  # (nv, nu)
+        # the CoM task is about the humanoid (the root's subtree), not any other body in the model
+        self.mass = float(model.body_subtreemass[layout.root_body])
+        self.lo = layout.force_lo
+        self.hi = layout.force_hi
+        lim = np.maximum(np.abs(self.lo), np.abs(self.hi))
+        self.tau_scale = np.where(np.isfinite(lim) & (lim > 0), lim, 100.0)
+        self._M = np.zeros((nv, nv))
+        self._jacp = np.zeros((3, nv))
+        self._jacr = np.zeros((3, nv))
+        self._jdp = np.zeros((3, nv))
+        self._jdr = np.zeros((3, nv))
+        self._dq = np.zeros(nv)
+        self.tau_prev = np.zeros(nu)
+        self.nb = len(schedule.body_ids)
+        # tau elimination needs every joint dof driven by exactly one actuator (square, invertible
+        # actuation of the joint rows); otherwise the full formulation is used
+        self.eliminate_tau = bool(eliminate_tau)
+        Bj = self.B[layout.joint_dofs]
+        if self.eliminate_tau:
+            if Bj.shape[0] == Bj.shape[1] and np.linalg.matrix_rank(Bj) == nu:
+                self._Binv = np.linalg.inv(Bj)
+            else:
+                self.eliminate_tau = False
+        # per-dof joint-space task gains and weights (pose for joints, root position/orientation)
+        kp, kd = self.g.kp_kd(self.g.pose)
+        krp, krd = self.g.kp_kd(self.g.root)
+        rd = layout.root_dofs
+        self._kp_joint = np.full(nv, kp)
+        self._kd_joint = np.full(nv, kd)
+        self._kp_joint[rd], self._kd_joint[rd] = krp, krd
+        self._w_joint = np.full(nv, self.w.pose)
+        self._w_joint[rd[:3]] = self.w.root_pos
+        self._w_joint[rd[3:]] = self.w.root_rot
+        # reference lowest-point heights per step, for grounding the foot targets
+        self.ref_low = schedule.heights[reference.frame_of_step(np.arange(reference.num_steps))]
+        self.cache = self._reference_cache()
+
+    # ------------------------------------------------------------------ reference quantities
+    def _reference_cache(self) -> _RefCache:
+        m, ref = self.m, self.ref
+        steps = np.arange(0, ref.num_steps, self.ctrl_every)
+        K, Bn = len(steps), self.nb
+        d = mujoco.MjData(m)
+        com = np.zeros((K, 3))
+        comvel = np.zeros((K, 3))
+        bpos = np.zeros((K, Bn, 3))
+        bquat = np.zeros((K, Bn, 4))
+        bvel = np.zeros((K, Bn, 6))
+        rb = self.lay.root_body
+        v6 = np.zeros(6)
+        for n, i in enumerate(steps):
+            d.qpos[:] = ref.qpos[i]
+            d.qvel[:] = ref.qvel[i]
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_comVel(m, d)
+            mujoco.mj_subtreeVel(m, d)
+            com[n] = d.subtree_com[rb]
+            comvel[n] = d.subtree_linvel[rb]
+            for k, b in enumerate(self.sched.body_ids):
+                bpos[n, k] = d.xpos[b]
+                bquat[n, k] = d.xquat[b]
+                mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, int(b), v6, 0)
+                bvel[n, k] = v6
+        h = self.ctrl_every * ref.dt
+        comacc = np.gradient(comvel, h, axis=0) if K > 1 else np.zeros_like(comvel)
+        bacc = np.gradient(bvel, h, axis=0) if K > 1 else np.zeros_like(bvel)
+        return _RefCache(com, comvel, comacc, bpos, bquat, bvel, bacc, steps)
+
+    def _touching(self, d: mujoco.MjData) -> np.ndarray:
+        """``(B,)`` bool: contact bodies (with descendants) touching the floor (a MuJoCo contact
+        closer than 1 mm: the reference's feet start exactly at z = 0, distance -0.0)."""
+        out = np.zeros(self.nb, bool)
+        n = d.ncon
+        if not n:
+            return out
+        geom = d.contact.geom[:n]
+        b = self.m.geom_bodyid[geom]
+        floor = self.m.body_weldid[b] == 0
+        sel = (floor[:, 0] ^ floor[:, 1]) & (d.contact.dist[:n] < 1e-3)
+        other = np.where(floor[sel, 0], b[sel, 1], b[sel, 0])
+        col = self.group[other]
+        out[col[col < self.nb]] = True
+        return out
+
+    # ------------------------------------------------------------------ one QP
+    def solve(self, data: mujoco.MjData, step: int) -> QPSolution:
+        """Solve the QP for the state in ``data`` at simulation ``step``.
+
+        Position- and velocity-dependent quantities must be current (``mj_step1`` or
+        ``mj_forward`` on this state).
+        """
+        t0 = time.perf_counter()
+        m, d, lay, w, g = self.m, data, self.lay, self.w, self.g
+        nv, nu = self.nv, self.nu
+        ref = self.ref
+        i = min(int(step), ref.num_steps - 1)
+        kc = min(i // self.ctrl_every, len(self.cache.steps) - 1)
+        cache = self.cache
+
+        mujoco.mj_subtreeVel(m, d)
+        M = self._M
+        mujoco.mj_fullM(m, d, M)
+        c = d.qfrc_bias - d.qfrc_passive
+
+        # support points of the scheduled bodies that MuJoCo has touching the floor (a foot
+        # hovering a few millimetres up cannot push: it stays in landing mode until it touches)
+        sched = self.sched.steps[i]
+        touching = self._touching(d)
+        pts, pbod, pgrp = support_points(m, d, self.geo, sched & touching, self.tol, hull=True)
+        P = len(pts)
+        nb4 = 4 * P
+        stance = np.zeros(self.nb, bool)
+        stance[np.unique(pgrp)] = True
+
+        # Objective in two parts: Hq/fq over qacc (nv), Hx/fx over x = [tau (nu), beta (4P)].
+        Hq = np.zeros((nv, nv))
+        fq = np.zeros(nv)
+        nx = nu + nb4
+        Hx = np.zeros((nx, nx))
+        fx = np.zeros(nx)
+
+        # ---- joint-space targets: pose (joints) and root
+        dq = self._dq
+        mujoco.mj_differentiatePos(m, dq, 1.0, d.qpos, ref.qpos[i])
+        dv = ref.qvel[i] - d.qvel
+        kpv, kdv, wj = self._kp_joint, self._kd_joint, self._w_joint
+        a_star = ref.qacc[i] + kpv * dq + kdv * dv
+        di = np.arange(nv)
+        Hq[di, di] += wj + w.qacc
+        fq -= wj * a_star
+
+        # ---- regularisation of tau (relative to the limits) and beta
+        du = np.arange(nu)
+        Hx[du, du] += w.torque / self.tau_scale**2
+        if P:
+            db = np.arange(nu, nx)
+            Hx[db, db] += w.force
+            com = d.subtree_com[lay.root_body]
+            comvel = d.subtree_linvel[lay.root_body]
+            kcp, kcd = g.kp_kd(g.com)
+            a_com = cache.comacc[kc] + kcp * (cache.com[kc] - com) + kcd * (cache.comvel[kc] - comvel)
+            # CoM through the contact forces: sum f / m + gravity = a_com
+            Acom = np.tile(self.G, P) / self.mass  # (3, 4P)
+            bcom = a_com - lay.gravity
+            Hx[nu:, nu:] += w.com * Acom.T @ Acom
+            fx[nu:] -= w.com * Acom.T @ bcom
+            # angular momentum about the CoM: sum (p - com) x f = -k L
+            Aam = np.einsum("kij,pj->ipk", self.rxg, pts - com).reshape(3, nb4)
+            bam = -g.angmom * d.subtree_angmom[lay.root_body]
+            Hx[nu:, nu:] += w.angmom * Aam.T @ Aam
+            fx[nu:] -= w.angmom * Aam.T @ bam
+
+        # ---- foot placement: swing targets shifted by the capture-point error
+        step_shift = np.zeros(2)
+        if g.step_adjust and stance.any() and not stance.all():
+            com = d.subtree_com[lay.root_body]
+            h = max(float(com[2] - pts[:, 2].mean()), 0.1)
+            w0 = np.sqrt(-lay.gravity[2] / h) if lay.gravity[2] < 0 else 1.0
+            dv_com = d.subtree_linvel[lay.root_body, :2] - cache.comvel[kc, :2]
+            e_cp = (com[:2] - cache.com[kc, :2]) + dv_com / w0
+            # sideways part only (perpendicular to the root's heading): forward errors are
+            # corrected well enough by the stance leg, and shortening or lengthening steps made
+            # slow walks fall
+            fwd = d.xmat[lay.root_body].reshape(3, 3)[:2, 0]
+            fwd = fwd / max(float(np.linalg.norm(fwd)), 1e-9)
+            side = np.array([-fwd[1], fwd[0]])
+            step_shift = g.step_adjust * side * float(side @ e_cp)
+            nrm = float(np.linalg.norm(step_shift))
+            if nrm > g.step_adjust_max:
+                step_shift *= g.step_adjust_max / nrm
+
+        # ---- body tasks: contact bodies not in stance track their (grounded) reference pose
+        jacp, jacr, jdp, jdr = self._jacp, self._jacr, self._jdp, self._jdr
+        body_J: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        qvel = d.qvel
+        ksp, ksd = g.kp_kd(g.swing)
+        for k, b in enumerate(self.sched.body_ids):
+            if stance[k]:
+                continue
+            b = int(b)
+            x = d.xpos[b]
+            mujoco.mj_jac(m, d, jacp, jacr, x, b)
+            mujoco.mj_jacDot(m, d, jdp, jdr, x, b)
+            J = np.vstack([jacr, jacp])  # (6, nv) [ang; lin]
+            bias = np.r_[jdr @ qvel, jdp @ qvel]
+            vel = J @ qvel
+            pos_ref = cache.bpos[kc, k].copy()
+            pos_ref[:2] += step_shift
+            low = self.ref_low[i, k]
+            # ground the target: scheduled feet go down to (2 mm into) the floor, so that they
+            # touch and become stance; swing feet not below it
+            pos_ref[2] -= (low + 0.002) if sched[k] else min(low, 0.0)
+            R = d.xmat[b].reshape(3, 3)
+            e_rot = _rot_err(cache.bquat[kc, k], d.xquat[b], R)
+            e_pos = pos_ref - x
+            target = cache.bacc[kc, k] + ksp * np.r_[e_rot, e_pos] + ksd * (cache.bvel[kc, k] - vel)
+            Hq += w.swing * J.T @ J
+            fq -= w.swing * J.T @ (target - bias)
+
+        # ---- support points: contact Jacobian Jc^T G (nv, 4P), and no slip of each point in
+        # contact, Jp qacc + Jdot_p qvel = -k v_p (only the touching points: a foot can still roll
+        # over its heel or toes)
+        JcTG = np.zeros((nv, nb4))
+        if P:
+            Jp = np.empty((P, 3, nv))
+            for p in range(P):
+                b = int(pbod[p])
+                pt = pts[p]
+                mujoco.mj_jac(m, d, jacp, None, pt, b)
+                mujoco.mj_jacDot(m, d, jdp, None, pt, b)
+                Jp[p] = jacp
+                vel = jacp @ qvel
+                target = -g.stance_damping * vel - jdp @ qvel
+                Hq += w.stance * jacp.T @ jacp
+                fq -= w.stance * jacp.T @ target
+            JcTG = np.einsum("pin,ik->npk", Jp, self.G).reshape(nv, nb4)
+
+        t1 = time.perf_counter()
+        if self.eliminate_tau:
+            ok, qacc, tau_x, beta_x = self._solve_eliminated(Hq, fq, Hx, fx, M, c, JcTG, nb4)
+        else:
+            ok, qacc, tau_x, beta_x = self._solve_full(Hq, fq, Hx, fx, M, c, JcTG, nb4)
+        t2 = time.perf_counter()
+        if ok:
+            status = "optimal"
+            # the solver meets the limits to its tolerance (~1e-9 relative); clip the round-off
+            tau = np.clip(tau_x, self.lo, self.hi)
+            beta = np.maximum(beta_x, 0.0)
+        else:
+            status = "failed"
+            tau = self.tau_prev.copy()
+            beta = np.zeros(nb4)
+            qacc = np.full(nv, np.nan)
+        self.tau_prev = tau.copy()
+        forces = (self.G @ beta.reshape(P, 4).T).T if P else np.zeros((0, 3))
+        eom = M @ qacc + c - self.B @ tau - JcTG @ beta
+        return QPSolution(
+            qacc=qacc,
+            tau=tau,
+            beta=beta.copy(),
+            forces=forces,
+            points=pts,
+            point_bodies=pbod,
+            stance=stance,
+            eom_residual=float(np.max(np.abs(eom))) if ok else float("nan"),
+            solve_s=t2 - t1,
+            build_s=t1 - t0,
+            status=status,
+        )
+
+
+    def _solve_full(self, Hq, fq, Hx, fx, M, c, JcTG, nb4):
+        """x = [qacc, tau, beta]; all nv rows of the equations of motion as equality constraints."""
+        nv = self.nv
+        n = nv + Hx.shape[0]
+        H = np.zeros((n, n))
+        H[:nv, :nv] = Hq
+        H[nv:, nv:] = Hx
+        f = np.r_[fq, fx]
+        Aeq = np.hstack([M, -self.B, -JcTG])
+        lb = np.r_[np.full(nv, -np.inf), self.lo, np.zeros(nb4)]
+        ub = np.r_[np.full(nv, np.inf), self.hi, np.full(nb4, np.inf)]
+        sol = qpsolvers.solve_problem(qpsolvers.Problem(H, f, None, None, Aeq, -c, lb, ub), solver=self.solver)
+        ok = bool(sol.found) and sol.x is not None and bool(np.all(np.isfinite(sol.x)))
+        if not ok:
+            return False, None, None, None
+        x = sol.x
+        return True, x[:nv], x[nv : nv + self.nu], x[nv + self.nu :]
+
+    def _solve_eliminated(self, Hq, fq, Hx, fx, M, c, JcTG, nb4):
+        """z = [beta, qacc]; the joint rows of the equations of motion give tau exactly,
+
+            tau = Binv (M_J qacc + c_J - (Jc^T G)_J beta) = T z + t0,
+
+        the 6 root rows stay equality constraints and the torque limits become two-sided linear
+        constraints ``lo - t0 <= T z <= hi - t0``. Same optimum as :meth:`_solve_full`, with
+        ``nu`` fewer variables and ``nv - 6`` fewer equality constraints (about 2x faster in DAQP,
+        whose dense setup dominates)."""
+        nv, nu = self.nv, self.nu
+        Jd, Rd = self.lay.joint_dofs, self.lay.root_dofs
+        Binv = self._Binv
+        Tq = Binv @ M[Jd]
+        Tb = -Binv @ JcTG[Jd]
+        t0 = Binv @ c[Jd]
+        n = nb4 + nv
+        T = np.empty((nu, n))
+        T[:, :nb4] = Tb
+        T[:, nb4:] = Tq
+        H = np.zeros((n, n))
+        H[:nb4, :nb4] = Hx[nu:, nu:]
+        H[nb4:, nb4:] = Hq
+        f = np.r_[fx[nu:], fq]
+        wt = np.diag(Hx)[:nu]  # the tau block of Hx is diagonal (regularisation only)
+        H += T.T @ (wt[:, None] * T)
+        f += T.T @ (wt * t0 + fx[:nu])
+        Aeq = np.empty((len(Rd), n))
+        Aeq[:, :nb4] = -JcTG[Rd]
+        Aeq[:, nb4:] = M[Rd]
+        beq = -c[Rd]
+        if self.solver == "daqp":
+            # DAQP directly: two-sided rows and simple bounds (beta >= 0, first in z) natively
+            A = np.vstack([T, Aeq])
+            bu = np.r_[np.full(nb4, np.inf), self.hi - t0, beq]
+            bl = np.r_[np.zeros(nb4), self.lo - t0, beq]
+            sense = np.zeros(nb4 + nu + len(Rd), dtype=np.intc)
+            sense[nb4 + nu :] = 5  # equality
+            z, _, flag, _ = daqp.solve(H, f, A, bu, bl, sense)
+            ok = flag > 0 and bool(np.all(np.isfinite(z)))
+        else:
+            G = np.vstack([T, -T])
+            h = np.r_[self.hi - t0, t0 - self.lo]
+            fin = np.isfinite(h)
+            lb = np.r_[np.zeros(nb4), np.full(nv, -np.inf)]
+            ub = np.full(n, np.inf)
+            prob = qpsolvers.Problem(H, f, G[fin], h[fin], Aeq, beq, lb, ub)
+            sol = qpsolvers.solve_problem(prob, solver=self.solver)
+            z = sol.x
+            ok = bool(sol.found) and z is not None and bool(np.all(np.isfinite(z)))
+        if not ok:
+            return False, None, None, None
+        return True, z[nb4:], T @ z + t0, z[:nb4]
+
+
+def track_qp(
+    model: mujoco.MjModel,
+    reference: Reference,
+    *,
+    ctrl_every: int = 2,
+    weights: QPWeights | None = None,
+    gains: QPGains | None = None,
+    solver: str = "daqp",
+    contact_tol: float = 0.005,
+    mu_scale: float = 0.8,
+    contact_bodies: Sequence[str] | None = None,
+    schedule: ContactSchedule | None = None,
+    criteria: FailureCriteria | None = None,
+    init_qpos: np.ndarray | None = None,
+    init_qvel: np.ndarray | None = None,
+    stop_on_failure: bool = True,
+    record_contacts: bool = True,
+    keep_solutions: bool = False,
+    eliminate_tau: bool = True,
+    seed: int = 0,
+) -> TrackResult:
+    """Track with the whole-body QP (module docstring); residual-free.
+
+    Args:
+        ctrl_every: simulation steps per QP solve (torques held in between).
+        weights, gains: objective weights and task PD frequencies.
+        solver: qpsolvers solver name.
+        contact_tol: support points below this height (m) carry force.
+        mu_scale: fraction of MuJoCo's friction coefficient used for the pyramid (margin).
+        keep_solutions: store every :class:`QPSolution` in ``info["solutions"]``.
+        eliminate_tau: solve the equivalent smaller QP with ``tau`` substituted from the joint rows
+            of the equations of motion (:meth:`QPController._solve_eliminated`; needs one actuator
+            per joint dof, else the full formulation is used).
+        Others as in :func:`~.pd.track_pd`; ``seed`` is accepted for the common interface (the
+        method is deterministic).
+
+    ``info``: ``solve_ms_mean``, ``solve_ms_max``, ``build_ms_mean``, ``qp_failures``,
+    ``eom_residual_max``, ``steps_per_s``, ``ctrl_every``.
+    """
+    del seed
+    t_start = time.perf_counter()
+    if ctrl_every < 1:
+        raise UsageError(f"ctrl_every must be >= 1, got {ctrl_every}")
+    run = _Run(
+        model, reference, contact_bodies=contact_bodies, schedule=schedule, criteria=criteria,
+        init_qpos=init_qpos, init_qvel=init_qvel, record_contacts=record_contacts,
+    )
+    ctl = QPController(
+        model, run.layout, reference, run.schedule, weights=weights, gains=gains, solver=solver,
+        contact_tol=contact_tol, mu_scale=mu_scale, ctrl_every=ctrl_every, eliminate_tau=eliminate_tau,
+    )
+    t_setup = time.perf_counter() - t_start
+    m, d = model, run.data
+    lay = run.layout
+    N = run.N
+    monitor = run.monitor
+    monitor.start(d)
+    every = run.check_every
+    solve_t, build_t, eom_res = [], [], []
+    failures = 0
+    sols = [] if keep_solutions else None
+    ctrl = d.ctrl
+    cpf = lay.ctrl_per_force
+    tau = np.zeros(model.nu)
+    fail_step, reason = None, None
+    n = N
+    t_loop = time.perf_counter()
+    for i in range(N):
+        run.qpos[i] = d.qpos
+        run.qvel[i] = d.qvel
+        if i % every == 0:
+            r = monitor.check(d, i)
+            if r is not None and reason is None:
+                fail_step, reason = i, r
+                if stop_on_failure:
+                    n = i + 1
+                    break
+        if i % ctrl_every == 0:
+            mujoco.mj_step1(m, d)
+            sol = ctl.solve(d, i)
+            solve_t.append(sol.solve_s)
+            build_t.append(sol.build_s)
+            if sol.status != "optimal":
+                failures += 1
+            else:
+                eom_res.append(sol.eom_residual)
+            if sols is not None:
+                sols.append(sol)
+            tau = sol.tau
+            np.multiply(tau, cpf, out=ctrl)
+            run.torques[i] = tau
+            mujoco.mj_step2(m, d)
+        else:
+            run.torques[i] = tau
+            mujoco.mj_step(m, d)
+        run.store_contacts(i)
+    t_loop = time.perf_counter() - t_loop
+    if np.any(d.qfrc_applied != 0) or np.any(d.xfrc_applied != 0):
+        raise SimulationError("internal: the QP tracker must not apply root forces")
+    st = np.asarray(solve_t) if solve_t else np.zeros(1)
+    bt = np.asarray(build_t) if build_t else np.zeros(1)
+    info: dict[str, Any] = {
+        "ctrl_every": ctrl_every,
+        "solver": solver,
+        "setup_s": t_setup,
+        "loop_s": t_loop,
+        "steps_per_s": n / t_loop if t_loop > 0 else float("inf"),
+        "solves": len(solve_t),
+        "solve_ms_mean": 1e3 * float(st.mean()),
+        "solve_ms_max": 1e3 * float(st.max()),
+        "build_ms_mean": 1e3 * float(bt.mean()),
+        "qp_failures": failures,
+        "eom_residual_max": float(max(eom_res)) if eom_res else float("nan"),
+    }
+    if sols is not None:
+        info["solutions"] = sols
+    return run.result("qp", n, fail_step, reason, wall_s=time.perf_counter() - t_start, info=info)
