@@ -78,7 +78,7 @@ def sizing_reference(motion: Motion) -> Motion:
     return motion.replace(positions=pos, root_pos=root)
 
 
-def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True, **options: Any) -> ProjectionResult:
+def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True, ground: bool = True, **options: Any) -> ProjectionResult:
     """Project ``motion`` onto what the simulated humanoid can do.
 
     Args:
@@ -87,6 +87,8 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         seed: random seed (the result is deterministic for a given input and seed).
         backend: ``mujoco`` (CPU).
         metrics: compute the before/after metrics (the feasibility check costs a little time).
+        ground: pre-correct the reference's floor offset and planted-foot sliding before tracking
+            (:mod:`physproj.preprocess`); the deviation is still measured against ``motion``.
         **options: passed to the tracker.
     """
     if method not in METHODS:
@@ -94,6 +96,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     if backend not in BACKENDS:
         raise UsageError(f"unknown backend {backend!r}; choose one of: {', '.join(BACKENDS)}")
     from .humanoid import build_humanoid
+    from .preprocess import ground_reference
     from .retarget import with_rotations
     from .trackers import Reference
 
@@ -102,7 +105,11 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     kin = with_rotations(motion)
     ref_qpos = hum.qpos_from_motion(kin)
     model = hum.model
-    ref = Reference.from_qpos(model, ref_qpos, motion.fps, duration=motion.num_frames / motion.fps)
+    grounded = ground_reference(
+        model, ref_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
+        root_qpos=int(model.jnt_qposadr[0]), fix_floor=ground, fix_skate=ground,
+    )
+    ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
     chain = AUTO_CHAIN if method == "auto" else (method,)
     attempts: list[Attempt] = []
     best = None

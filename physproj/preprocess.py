@@ -1,0 +1,119 @@
+"""Kinematic pre-correction of a reference before it is tracked.
+
+A tracker that is asked to follow a clip floating 4 cm above the floor sees no foot contacts, and
+one asked to follow a skating clip sees its feet sliding at the contact speed; either way its
+contact schedule is wrong and it falls. Before tracking, the humanoid-retargeted reference is
+therefore *grounded*:
+
+1. **Floor**: per frame the lowest point of the humanoid's collision geometry, ``z_min(t)``. The
+   apparent floor is its rolling minimum over ``floor_window`` seconds (long enough to span a
+   jump's flight), smoothed; the root is shifted by minus that floor, so planted parts touch z = 0
+   and flight phases stay in the air.
+2. **Foot lock**: frames where a foot's lowest point is within ``contact_height`` of the floor
+   (in two consecutive frames, sliding slower than ``skate_speed``) mark it planted. The root's horizontal velocity is corrected by minus the mean horizontal
+   velocity of the planted feet' lowest points, integrated over time, so planted feet stop
+   sliding (the classic footskate clean-up; rotation-induced sliding stays for the tracker).
+
+The corrected reference is what the tracker follows; the projection's deviation is still measured
+against the untouched input.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+from scipy.ndimage import gaussian_filter1d, minimum_filter1d
+
+from .metrics.geometry import geom_lowest_local, kinematics
+
+__all__ = ["GroundedReference", "ground_reference"]
+
+
+class GroundedReference(NamedTuple):
+    """Result of :func:`ground_reference`.
+
+    Attributes:
+        qpos: ``(T, nq)`` corrected reference.
+        floor: ``(T,)`` apparent floor height removed, m.
+        slide: ``(T, 2)`` horizontal root offset applied by the foot lock, m.
+        planted: ``(T, F)`` bool, feet (``foot_groups`` order) taken as planted.
+    """
+
+    qpos: np.ndarray
+    floor: np.ndarray
+    slide: np.ndarray
+    planted: np.ndarray
+
+
+def _lowest_points(model: mujoco.MjModel, qpos: np.ndarray, geoms: np.ndarray) -> np.ndarray:
+    kin = kinematics(model, qpos)
+    local = np.stack([geom_lowest_local(model, g, kin.geom_xmat[:, g]) for g in geoms], axis=1)
+    return kin.geom_xpos[:, geoms] + np.einsum("tgij,tgj->tgi", kin.geom_xmat[:, geoms], local)
+
+
+def ground_reference(
+    model: mujoco.MjModel,
+    qpos: np.ndarray,
+    fps: float,
+    foot_groups: list[tuple[int, ...]],
+    *,
+    root_qpos: int = 0,
+    floor_window: float = 1.5,
+    contact_height: float = 0.015,
+    skate_speed: float = 1.0,
+    smooth_s: float = 0.1,
+    fix_floor: bool = True,
+    fix_skate: bool = True,
+) -> GroundedReference:
+    """Ground ``qpos (T, nq)`` at ``fps``; ``foot_groups`` lists each foot's geom ids.
+
+    ``root_qpos`` is the qpos address of the free joint (position xyz first).
+    """
+    q = np.array(qpos, dtype=float)
+    T = q.shape[0]
+    geoms = np.array([g for i in range(model.ngeom) if (g := i) >= 0 and model.geom_bodyid[i] > 0 and (model.geom_contype[i] or model.geom_conaffinity[i])])
+    floor = np.zeros(T)
+    if fix_floor and geoms.size:
+        low = _lowest_points(model, q, geoms)[..., 2].min(axis=1)
+        w = max(1, int(round(floor_window * fps)))
+        env = minimum_filter1d(low, size=w, mode="nearest")
+        floor = gaussian_filter1d(env, sigma=max(1.0, w / 6), mode="nearest") if T > 2 else env
+        # The smoothing must not push any frame below the floor it is meant to fix.
+        floor = np.minimum(floor, low)
+        q[:, root_qpos + 2] -= floor
+    slide = np.zeros((T, 2))
+    planted = np.zeros((T, len(foot_groups)), dtype=bool)
+    if fix_skate and foot_groups and T > 1:
+        kin = kinematics(model, q)
+        vel = []
+        low = []
+        for grp in foot_groups:
+            g = np.array(grp, dtype=int)
+            local = np.stack([geom_lowest_local(model, gi, kin.geom_xmat[:, gi]) for gi in g], axis=1)  # (T, G, 3)
+            world = kin.geom_xpos[:, g] + np.einsum("tgij,tgj->tgi", kin.geom_xmat[:, g], local)
+            # The material points lowest at t, seen at t + 1: their slide is the skate (not the
+            # jump of the lowest point from heel to toe as the foot rolls). A foot rolling over a
+            # pivot has one point that does not slide, so the foot's slide is that of its
+            # least-sliding geom among those touching.
+            nxt = kin.geom_xpos[1:, g] + np.einsum("tgij,tgj->tgi", kin.geom_xmat[1:, g], local[:-1])
+            d = nxt[..., :2] - world[:-1, :, :2]  # (T-1, G, 2)
+            touching = world[:-1, :, 2] < contact_height
+            speed = np.where(touching, np.linalg.norm(d, axis=-1), np.inf)
+            k = np.argmin(speed, axis=1)
+            vel.append(d[np.arange(T - 1), k])
+            low.append(world[..., 2].min(axis=1))
+        V = np.stack(vel, axis=1)  # (T-1, F, 2)
+        planted = np.stack(low, axis=1) < contact_height  # (T, F)
+        # Sliding faster than ``skate_speed`` is a swing foot passing low, not a skating stance.
+        both = planted[1:] & planted[:-1] & (np.linalg.norm(V, axis=-1) * fps < skate_speed)
+        n = both.sum(axis=1)
+        corr = np.where(n[:, None] > 0, -(V * both[..., None]).sum(axis=1) / np.maximum(n, 1)[:, None], 0.0)
+        slide[1:] = np.cumsum(corr, axis=0)
+        # Per-frame corrections carry the clip's jitter; a jagged root path would demand large
+        # accelerations of the tracker, so the offset is smoothed (``smooth_s`` seconds).
+        if smooth_s > 0 and T > 2:
+            slide = gaussian_filter1d(slide, sigma=smooth_s * fps, axis=0, mode="nearest")
+        q[:, root_qpos : root_qpos + 2] += slide
+    return GroundedReference(q, floor, slide, planted)
