@@ -78,6 +78,23 @@ def sizing_reference(motion: Motion) -> Motion:
     return motion.replace(positions=pos, root_pos=root)
 
 
+def retarget_to_humanoid(motion: Motion) -> tuple[Any, Motion, np.ndarray]:
+    """``(humanoid, motion, qpos (T, nq))``: the humanoid for the clip and the clip on it.
+
+    Rotation data maps directly. Position-only data first gets its skeleton's branching geometry
+    fitted to the data (:func:`physproj.retarget.fit_branch_offsets`; the returned motion carries
+    that skeleton), then IK (:func:`physproj.retarget.solve_ik`).
+    """
+    from .humanoid import build_humanoid
+    from .retarget import fit_branch_offsets, solve_ik
+
+    if not motion.has_rotations:
+        motion = motion.replace(skeleton=fit_branch_offsets(motion.skeleton, motion.positions))
+    hum = build_humanoid(motion.skeleton, reference=sizing_reference(motion))
+    qpos = hum.qpos_from_motion(motion) if motion.has_rotations else solve_ik(hum, motion).qpos
+    return hum, motion, qpos
+
+
 def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True, ground: bool = True, **options: Any) -> ProjectionResult:
     """Project ``motion`` onto what the simulated humanoid can do.
 
@@ -97,13 +114,10 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         raise UsageError(f"unknown backend {backend!r}; choose one of: {', '.join(BACKENDS)}")
     from .humanoid import build_humanoid
     from .preprocess import ground_reference
-    from .retarget import with_rotations
     from .trackers import Reference
 
     t0 = time.perf_counter()
-    hum = build_humanoid(motion.skeleton, reference=sizing_reference(motion))
-    kin = with_rotations(motion)
-    ref_qpos = hum.qpos_from_motion(kin)
+    hum, motion, ref_qpos = retarget_to_humanoid(motion)
     model = hum.model
     grounded = ground_reference(
         model, ref_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],

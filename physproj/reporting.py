@@ -29,12 +29,9 @@ def physics_trajectory(motion: Motion) -> tuple[Any, np.ndarray, float]:
     if motion.qpos is not None and motion.mjcf:
         model = mujoco.MjModel.from_xml_string(motion.mjcf)
         return model, motion.qpos, float(motion.qpos_fps or motion.fps)
-    from .humanoid import build_humanoid
-    from .project import sizing_reference
-    from .retarget import with_rotations
+    from .project import retarget_to_humanoid
 
-    hum = build_humanoid(motion.skeleton, reference=sizing_reference(motion))
-    qpos = hum.qpos_from_motion(with_rotations(motion))
+    hum, _, qpos = retarget_to_humanoid(motion)
     return hum, qpos, motion.fps
 
 

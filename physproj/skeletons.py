@@ -171,14 +171,19 @@ def hml22_skeleton(positions: np.ndarray | None = None) -> Skeleton:
             fall back to :data:`HML_DEFAULT_BONE_LENGTHS`. ``None``: the default lengths.
 
     The rest pose has HumanML3D's raw bone directions (legs straight down, arms hanging down,
-    toes and head forward); the pelvis rests at ``z = thigh + shin`` so the ankles touch z = 0.
+    toes and head forward), except the collar -> shoulder bones, which point outwards; the pelvis rests at ``z = thigh + shin`` so the ankles touch z = 0.
     """
     lengths = np.array(HML_DEFAULT_BONE_LENGTHS, dtype=float)
     if positions is not None:
         measured = hml_bone_lengths(positions)
         ok = np.isfinite(measured) & (measured > 1e-6)
         lengths[ok] = measured[ok]
-    offsets = (HML_RAW_OFFSETS_Y_UP @ Y_UP_TO_Z_UP.T) * lengths[:, None]
+    dirs = HML_RAW_OFFSETS_Y_UP.astype(float).copy()
+    # HumanML3D's raw offsets point the collar -> shoulder bones down; anatomically (and for the
+    # humanoid's joint ranges, which assume a standing rest pose) they point outwards.
+    dirs[16] = (1.0, 0.0, 0.0)
+    dirs[17] = (-1.0, 0.0, 0.0)
+    offsets = (dirs @ Y_UP_TO_Z_UP.T) * lengths[:, None]
     leg = 0.5 * (lengths[4] + lengths[7] + lengths[5] + lengths[8])
     offsets[0] = (0.0, 0.0, leg)
     return Skeleton(HML_JOINT_NAMES, HML_PARENTS.copy(), offsets)
