@@ -159,6 +159,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         qpos_fps=sim_fps,
         torques=best.torques,
         contact_force=cf,
+        qvel=best.qvel,
         success=bool(best.success),
         frames=motion.num_frames,
         frames_tracked=int(motion.num_frames if best.success else best.frames_tracked),

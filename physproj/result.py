@@ -32,8 +32,9 @@ class ProjectionResult:
             ``qpos``/``qpos_fps``/``mjcf`` set.
         qpos: ``(N, nq)`` the simulated humanoid trajectory at ``qpos_fps`` (the simulation rate).
         qpos_fps: rate of ``qpos``.
-        torques: ``(N, nu)`` joint torques applied, N*m (within the humanoid's limits).
-        contact_force: ``(N,)`` total normal contact force with the floor, N.
+        torques: ``(N, nu)`` actuator forces applied at each step (N*m; within the limits).
+        contact_force: ``(N,)`` total vertical contact force from the floor, N.
+        qvel: ``(N, nv)`` simulated velocities (row i with ``qpos[i]``: the state before step i).
         success: tracked to the end without a fall or divergence.
         frames: frames of the input clip.
         frames_tracked: input frames tracked before a failure (``frames`` on success).
@@ -54,6 +55,7 @@ class ProjectionResult:
     qpos_fps: float
     torques: np.ndarray
     contact_force: np.ndarray
+    qvel: np.ndarray | None
     success: bool
     frames: int
     frames_tracked: int

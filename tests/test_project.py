@@ -1,0 +1,76 @@
+"""physproj.project: the output is a forward simulation driven by joint torques only."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from physproj.errors import UsageError
+from physproj.procedural import Artifacts, generate
+from physproj.project import project
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return generate("walk", duration=2.0, fps=30, artifacts=Artifacts(skate=0.3, float=0.04, jitter=0.003), seed=1)
+
+
+@pytest.fixture(scope="module")
+def result(walk):
+    return project(walk.motion, seed=0)
+
+
+def test_default_method_succeeds_without_residual(result):
+    assert result.success and result.frames_tracked == result.frames
+    assert result.method in ("qp", "pd", "mpc")
+    assert result.residual_force_max == 0.0 and result.residual_torque_max == 0.0
+
+
+def test_output_is_a_forward_simulation_of_its_torques(result):
+    """Replaying the recorded torques from the first state in C MuJoCo reproduces the trajectory."""
+    model = mujoco.MjModel.from_xml_string(result.motion.mjcf)
+    data = mujoco.MjData(model)
+    data.qpos[:] = result.qpos[0]
+    data.qvel[:] = result.qvel[0]
+    gain = model.actuator_gainprm[:, 0]
+    n = 200
+    for i in range(n):
+        data.ctrl[:] = result.torques[i] / gain
+        mujoco.mj_step(model, data)
+    # the MJCF text rounds masses to 6 digits, so allow a small drift over 200 steps
+    assert np.abs(data.qpos[:3] - result.qpos[n, :3]).max() < 2e-3
+
+
+def test_torques_within_limits_and_root_unactuated(result):
+    model = mujoco.MjModel.from_xml_string(result.motion.mjcf)
+    lim = np.abs(model.actuator_ctrlrange[:, 1] * model.actuator_gainprm[:, 0])
+    # the MJCF text keeps 6 significant digits of the limits
+    assert np.all(np.abs(result.torques) <= lim * (1 + 1e-5))
+    assert np.abs(result.torques).max() > 1.0
+    free = np.nonzero(model.jnt_type == mujoco.mjtJoint.mjJNT_FREE)[0]
+    assert not np.any(np.isin(model.actuator_trnid[:, 0], free))
+
+
+def test_projection_removes_the_artifacts(result):
+    b, a = result.before, result.after
+    assert a["unexplained_force"] < 0.01 and a["unexplained_force_p95"] < 0.05
+    assert b["unexplained_force"] > 0.3  # the floating, skating input needs a hand of god
+    assert a["geo_float"] < 0.2 * b["geo_float"]
+    assert a["geo_penetrate"] < 1.0
+
+
+def test_deterministic_for_seed(walk, result):
+    again = project(walk.motion, seed=0)
+    assert np.array_equal(again.qpos, result.qpos)
+    assert np.array_equal(again.motion.positions, result.motion.positions)
+
+
+def test_residual_baseline_reports_its_root_wrench(walk):
+    clip = generate("stand", duration=1.0, fps=30, artifacts=Artifacts(float=0.3))
+    res = project(clip.motion, method="pd+residual", ground=False, metrics=False)
+    assert res.method == "pd+residual"
+    assert res.residual_force_max > 100.0  # holding a 60 kg body 0.3 m above the floor
+
+
+def test_unknown_method_lists_choices(walk):
+    with pytest.raises(UsageError, match="choose one of: auto"):
+        project(walk.motion, method="magic")
