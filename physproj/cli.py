@@ -77,21 +77,20 @@ def cmd_convert(a: argparse.Namespace) -> int:
 
 
 def cmd_humanoid(a: argparse.Namespace) -> int:
-    from .humanoid import build_humanoid
-
     inp = Path(a.input)
     motions = load(inp, a.from_format, _read_options(a))
     m = motions[0]
-    target = resolve_output(a.output, create=False)
-    if not target.is_file:
-        target = resolve_output(a.output)
-        out = target.path / (inp.stem + ".xml")
+    out = Path(a.output)
+    if out.suffix.lower() in (".xml", ".mjcf"):
+        parent = out.parent if str(out.parent) else Path(".")
+        if not parent.is_dir():
+            raise UsageError(f"{out}: output folder {parent} does not exist")
     else:
-        out = target.path
-    if out.suffix.lower() not in (".xml", ".mjcf") and target.is_file:
-        raise UsageError(f"{out}: the humanoid is written as MJCF: use an .xml file name")
-    hum = build_humanoid(m.skeleton, reference=m)
+        out = resolve_output(a.output).path / (inp.stem + ".xml")
     from .io.atomic import write_atomic
+    from .project import retarget_to_humanoid
+
+    hum = retarget_to_humanoid(m)[0]
 
     write_atomic({out: hum.mjcf.encode()}, inputs=[inp])
     print(out)

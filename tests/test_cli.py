@@ -1,0 +1,133 @@
+"""The physproj command line: exit codes, output path rules, reports."""
+
+import json
+import subprocess
+import sys
+
+import mujoco
+import numpy as np
+import pytest
+
+from physproj.cli import main
+from physproj.io import load, save
+from physproj.procedural import Artifacts, generate
+
+
+@pytest.fixture(scope="module")
+def walk_npz(tmp_path_factory):
+    d = tmp_path_factory.mktemp("in")
+    clip = generate("walk", duration=1.5, fps=30, artifacts=Artifacts(float=0.03, skate=0.2), seed=3)
+    save([clip.motion], d / "walk.npz", "npz")
+    return d / "walk.npz"
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "physproj", *map(str, args)], capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.parametrize("cmd", ["convert", "humanoid", "metrics", "clean", "diff", "demo"])
+def test_help_for_every_command(cmd, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([cmd, "--help"])
+    assert e.value.code == 0 and "usage: physproj " + cmd in capsys.readouterr().out
+
+
+def test_usage_error_is_one_line_exit_2(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["clean", "x.bvh", "-o", "o", "--method", "magic"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "auto" in err[0]
+
+
+def test_convert_round_trip_and_rules(shared_data, tmp_path):
+    src = shared_data / "bvh" / "cmu" / "131_03.bvh"
+    assert main(["convert", str(src), "-o", str(tmp_path / "a.npz")]) == 0
+    assert main(["convert", str(tmp_path / "a.npz"), "-o", str(tmp_path / "b.bvh")]) == 0
+    a, b = load(src)[0], load(tmp_path / "b.bvh")[0]
+    assert np.abs(a.positions - b.positions).max() < 1e-5
+    # folder output, created if missing
+    assert main(["convert", str(src), "-o", str(tmp_path / "out"), "--to", "npz"]) == 0
+    assert (tmp_path / "out" / "131_03.npz").is_file()
+
+
+def test_output_rules_exit_2(tmp_path, walk_npz, capsys):
+    assert main(["convert", str(walk_npz), "-o", str(tmp_path / "missing" / "x.npz")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["convert", str(walk_npz), "-o", str(walk_npz)]) == 2
+    assert main(["convert", str(walk_npz), "-o", str(tmp_path / "no" / "such" / "folder")]) == 2
+    assert main(["convert", str(tmp_path / "nope.bvh"), "-o", str(tmp_path / "x.npz")]) == 2
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_metrics_json_shape(shared_data, capsys):
+    f = shared_data / "mdm" / "results" / "toolbox_x3.npy"
+    assert main(["metrics", "--joints-only", "--json", str(f)]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert [c["index"] for c in rep["clips"]] == [0, 1, 2]
+    assert all(c["frames"] == 60 and c["fps"] == 20.0 for c in rep["clips"])
+    # CLoSD pooling: penetrate/float pooled over all frames (equal lengths: the mean of the clips)
+    fl = np.mean([c["metrics"]["float"] for c in rep["clips"]])
+    assert abs(rep["pooled"]["float"] - fl) < 1e-5
+
+
+def test_metrics_with_physics_and_ref(walk_npz, capsys):
+    assert main(["metrics", "--json", str(walk_npz), "--ref", str(walk_npz)]) == 0
+    m = json.loads(capsys.readouterr().out)["clips"][0]["metrics"]
+    assert m["deviation_mm"] == 0.0
+    assert m["unexplained_force"] > 0.2  # floating clip: no contact explains it
+    assert m["geo_float"] > 10.0
+
+
+def test_humanoid_export_loads(walk_npz, tmp_path):
+    assert main(["humanoid", str(walk_npz), "-o", str(tmp_path / "body.xml")]) == 0
+    model = mujoco.MjModel.from_xml_path(str(tmp_path / "body.xml"))
+    assert model.nu > 0 and model.jnt_type[0] == mujoco.mjtJoint.mjJNT_FREE
+
+
+def test_clean_one_file_with_report(walk_npz, tmp_path):
+    out, rep = tmp_path / "clean.npz", tmp_path / "report.json"
+    assert main(["clean", str(walk_npz), "-o", str(out), "--report", str(rep)]) == 0
+    m = load(out)[0]
+    assert m.qpos is not None and m.mjcf and m.qpos_fps == 500.0
+    clip = json.loads(rep.read_text())["clips"][0]
+    for k in ("input", "output", "index", "success", "frames", "frames_tracked", "method", "wall_s", "residual_force_max", "residual_torque_max", "deviation_mm", "before", "after"):
+        assert k in clip
+    assert clip["success"] and clip["residual_force_max"] == 0.0
+    assert clip["after"]["unexplained_force"] < 0.01 < clip["before"]["unexplained_force"]
+
+
+def test_clean_folder_with_bad_clip_exit_3_and_manifest(walk_npz, tmp_path):
+    src = tmp_path / "src"
+    (src / "sub").mkdir(parents=True)
+    (src / "sub" / "walk.npz").write_bytes(walk_npz.read_bytes())
+    (src / "broken.bvh").write_text("HIERARCHY\nROOT Hips\n{\n")
+    out = tmp_path / "out"
+    assert main(["clean", str(src), "-o", str(out)]) == 3
+    assert (out / "sub" / "walk.npz").is_file()
+    lines = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
+    status = {l["input"].split("/")[-1]: l["status"] for l in lines}
+    assert status == {"broken.bvh": "failed", "walk.npz": "ok"}
+    # resume: the good clip is skipped, the bad one still fails
+    assert main(["clean", str(src), "-o", str(out)]) == 3
+    lines = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
+    assert {l["input"].split("/")[-1]: l["status"] for l in lines} == {"broken.bvh": "failed", "walk.npz": "skipped"}
+
+
+def test_bad_input_one_line_exit_2(tmp_path):
+    bad = tmp_path / "bad.bvh"
+    bad.write_text("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0\n")
+    before = bad.read_bytes()
+    r = run("clean", bad, "-o", tmp_path / "o.bvh")
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "bad.bvh" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "o.bvh").exists() and bad.read_bytes() == before
+
+
+def test_demo(tmp_path):
+    from physproj.demo import run_demo
+
+    assert run_demo(tmp_path / "demo", duration=1.5) == 0
+    rep = json.loads((tmp_path / "demo" / "report.json").read_text())["clips"][0]
+    assert rep["success"] and rep["after"]["unexplained_force"] < 0.01
+    for name in ("input.npz", "output.npz", "output.bvh", "diff.png", "diff.html"):
+        assert (tmp_path / "demo" / name).stat().st_size > 0
