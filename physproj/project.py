@@ -42,6 +42,98 @@ def _track(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any]
     return track(model, ref, method=method, seed=seed, **options)
 
 
+#: Failure kinds after which tracking re-plans from the current state (the humanoid is upright
+#: but has fallen behind or aside of the reference); falls and divergence end the attempt.
+_REPLAN_ON = ("drift", "pose")
+
+
+def _yaw(q: np.ndarray) -> np.ndarray:
+    """Heading angle of root quaternions ``(..., 4)`` wxyz: the body x axis projected on the floor."""
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _reanchored(ref: Any, start: int, q_sim: np.ndarray) -> Any:
+    """``ref`` from simulation step ``start``, turned about the vertical and moved on the floor so its
+    root starts where the simulated humanoid's root is, facing where it faces."""
+    import dataclasses
+
+    from .rotations import quat_mul
+
+    sub = ref.slice_steps(start)
+    d = float(_yaw(q_sim[3:7]) - _yaw(sub.qpos[0, 3:7]))
+    c, s_ = np.cos(d), np.sin(d)
+    Rz = np.array([[c, -s_], [s_, c]])
+    qz = np.array([np.cos(d / 2), 0.0, 0.0, np.sin(d / 2)])
+    p0 = sub.qpos[0, 0:2].copy()
+
+    def move(q: np.ndarray) -> np.ndarray:
+        q = q.copy()
+        q[:, 0:2] = (q[:, 0:2] - p0) @ Rz.T + q_sim[0:2]
+        q[:, 3:7] = quat_mul(np.broadcast_to(qz, q[:, 3:7].shape), q[:, 3:7])
+        return q
+
+    def turn(v: np.ndarray) -> np.ndarray:  # world-frame linear parts; angular parts are local
+        v = v.copy()
+        v[:, 0:2] = v[:, 0:2] @ Rz.T
+        return v
+
+    return dataclasses.replace(sub, qpos=move(sub.qpos), qpos_frames=move(sub.qpos_frames), qvel=turn(sub.qvel), qacc=turn(sub.qacc))
+
+
+def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any], max_replans: int = 25) -> tuple[Any, int]:
+    """Track ``ref``; when the humanoid drifts from the reference without falling, re-plan.
+
+    Re-planning restarts the same tracker from the simulated state at the failure, on the rest of
+    the reference turned and moved on the floor so its root starts where the humanoid is. The stitched
+    trajectory is still one forward simulation (each segment starts from the previous one's
+    state). Returns ``(TrackResult, replans)``.
+    """
+    import dataclasses
+
+    segs = []
+    start = 0
+    init_q = init_v = None
+    replans = 0
+    while True:
+        sub = ref if init_q is None else _reanchored(ref, start, init_q)
+        opts = dict(options)
+        if init_q is not None:
+            opts.update(init_qpos=init_q, init_qvel=init_v)
+        tr = _track(method, model, sub, seed, opts)
+        segs.append(tr)
+        reason = tr.fail_reason or ""
+        fs = tr.fail_step
+        if tr.success or not reason.startswith(_REPLAN_ON) or fs is None or fs < 25 or replans >= max_replans:
+            break
+        init_q, init_v = tr.qpos[fs].copy(), tr.qvel[fs].copy()
+        start += fs
+        if start >= ref.num_steps - 1:
+            break
+        replans += 1
+    if len(segs) == 1:
+        return segs[0], 0
+    cut = [s.fail_step for s in segs[:-1]]
+    last = segs[-1]
+    cat = lambda name: np.concatenate([getattr(s, name)[:c] for s, c in zip(segs[:-1], cut)] + [getattr(last, name)], axis=0)  # noqa: E731
+    steps = sum(cut) + last.num_steps
+    frames = ref.frames_before_step(steps) if not last.success else int(ref.num_frames)
+    out = dataclasses.replace(
+        last,
+        qpos=cat("qpos"),
+        qvel=cat("qvel"),
+        torques=cat("torques"),
+        contact_forces=cat("contact_forces"),
+        frames_tracked=frames,
+        fail_step=None if last.success else sum(cut) + (last.fail_step or 0),
+        worst_deviation=max(s.worst_deviation for s in segs),
+        residual_force_max=max(s.residual_force_max for s in segs),
+        residual_torque_max=max(s.residual_torque_max for s in segs),
+        wall_s=sum(s.wall_s for s in segs),
+    )
+    return out, replans
+
+
 #: Formats whose convention puts the planted foot joints on the floor (HumanML3D: y = 0 at the
 #: lowest foot joint), so a clip that floats or sinks as a whole must not resize the feet.
 _FLOOR_AT_FOOT_JOINTS = ("hml-joints", "hml263", "mdm")
@@ -129,8 +221,8 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     best = None
     best_method = chain[0]
     for m in chain:
-        tr = _track(m, model, ref, seed, dict(options))
-        attempts.append(Attempt(m, bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s)))
+        tr, replans = track_with_replanning(m, model, ref, seed, dict(options))
+        attempts.append(Attempt(m, bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s), replans))
         if best is None or (tr.success and not best.success) or (not best.success and tr.frames_tracked > best.frames_tracked):
             best, best_method = tr, m
         if tr.success:

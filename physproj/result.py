@@ -21,6 +21,7 @@ class Attempt:
     frames_tracked: int
     fail_reason: str | None
     wall_s: float
+    replans: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,7 +85,7 @@ class ProjectionResult:
             "before": {k: float(v) for k, v in self.before.items()},
             "after": {k: float(v) for k, v in self.after.items()},
             "attempts": [
-                {"method": a.method, "success": a.success, "frames_tracked": a.frames_tracked, "fail_reason": a.fail_reason, "wall_s": round(a.wall_s, 4)}
+                {"method": a.method, "success": a.success, "frames_tracked": a.frames_tracked, "fail_reason": a.fail_reason, "wall_s": round(a.wall_s, 4), "replans": a.replans}
                 for a in self.attempts
             ],
         }
