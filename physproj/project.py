@@ -107,6 +107,9 @@ def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options:
         if tr.success or not reason.startswith(_REPLAN_ON) or fs is None or fs < 25 or replans >= max_replans:
             break
         init_q, init_v = tr.qpos[fs].copy(), tr.qvel[fs].copy()
+        # Only an upright humanoid is worth re-planning for: from a fall the next segment fails at once.
+        if init_q[2] < 0.8 * ref.qpos[min(start + fs, ref.num_steps - 1), 2]:
+            break
         start += fs
         if start >= ref.num_steps - 1:
             break

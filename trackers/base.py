@@ -129,6 +129,20 @@ def model_layout(model: mujoco.MjModel) -> ModelLayout:
     )
 
 
+#: Largest start velocities taken from a reference: root linear (m/s), other dofs (rad/s).
+SAFE_QVEL = (10.0, 25.0)
+
+
+def safe_qvel(layout: ModelLayout, qvel: np.ndarray) -> np.ndarray:
+    """``qvel (nv,)`` with the root's linear part clipped to ``SAFE_QVEL[0]`` (norm) and every other
+    dof to ``+-SAFE_QVEL[1]``."""
+    v = np.clip(np.asarray(qvel, float), -SAFE_QVEL[1], SAFE_QVEL[1])
+    lin = np.asarray(qvel, float)[layout.root_dofs[:3]]
+    n = float(np.linalg.norm(lin))
+    v[layout.root_dofs[:3]] = lin * min(1.0, SAFE_QVEL[0] / n) if n > 0 else lin
+    return v
+
+
 def _force_to_dof(moment: np.ndarray) -> np.ndarray:
     """``(nu, nv)`` pseudo-inverse of ``moment.T``; exact reciprocals when every actuator drives
     one dof and no dof has two actuators (the usual layout: no SVD needed)."""
@@ -268,7 +282,9 @@ class _Run:
         self.check_every = self.monitor.c.check_every
         d = mujoco.MjData(model)
         d.qpos[:] = reference.qpos[0] if init_qpos is None else init_qpos
-        d.qvel[:] = reference.qvel[0] if init_qvel is None else init_qvel
+        # the reference's first velocity is a one-sided difference: a glitch in the first frames
+        # (a limb flipping) makes it wild, so a start from the reference is clipped to SAFE_QVEL
+        d.qvel[:] = safe_qvel(self.layout, reference.qvel[0]) if init_qvel is None else init_qvel
         self.data = d
         N = reference.num_steps
         self.N = N

@@ -53,12 +53,17 @@ __all__ = [
     "H_OFF",
     "V_ON",
     "V_OFF",
+    "SUPPORT_ON",
+    "H_SUPPORT",
 ]
 
 H_ON = 0.03
 H_OFF = 0.05
 V_ON = 0.3
 V_OFF = 0.6
+#: Required vertical support (fraction of body weight) above which low feet count as planted.
+SUPPORT_ON = 1.1
+H_SUPPORT = 0.06
 
 _FOOT_WORDS = ("foot", "toe", "ankle", "heel")
 
@@ -208,8 +213,17 @@ def contact_schedule(
     h_off: float = H_OFF,
     v_on: float = V_ON,
     v_off: float = V_OFF,
+    support_on: float | None = SUPPORT_ON,
+    h_support: float = H_SUPPORT,
 ) -> ContactSchedule:
-    """Contact flags of ``reference`` for ``bodies`` (default :func:`default_contact_bodies`)."""
+    """Contact flags of ``reference`` for ``bodies`` (default :func:`default_contact_bodies`).
+
+    ``support_on``: frames where the reference's CoM needs a vertical force above ``support_on`` x
+    its weight (``m (g + a_z)``, ``a_z`` from the CoM's second differences, smoothed over 40 ms)
+    turn on the lowest body (with any within 1 cm of it) if below ``h_support`` (and keep it on), whatever its
+    speed: mocap feet land and push off rolling and sliding faster than ``v_off``, and a running
+    stance missed by the speed test leaves the tracker no way to stop the fall. None disables it.
+    """
     if not (0 <= h_on <= h_off and 0 <= v_on <= v_off):
         raise UsageError(f"need 0 <= h_on <= h_off and 0 <= v_on <= v_off, got {h_on}, {h_off}, {v_on}, {v_off}")
     names = tuple(default_contact_bodies(model) if bodies is None else bodies)
@@ -247,12 +261,28 @@ def contact_schedule(
             pp = kin.xpos[prv, ob] + np.einsum("kij,kj->ki", kin.xmat[prv, ob], local)
             speeds[:, k] = np.linalg.norm(pn - pp, axis=1) / span
 
+    support = np.zeros((T, B), bool)
+    if support_on is not None and T >= 3:
+        g = float(-model.opt.gravity[2]) or 9.81
+        acc = np.zeros(T)
+        acc[1:-1] = (kin.com[2:, 2] - 2 * kin.com[1:-1, 2] + kin.com[:-2, 2]) * reference.fps**2
+        acc[0], acc[-1] = acc[1], acc[-2]
+        sig = 0.02 * reference.fps
+        if sig > 0.3:
+            from scipy.ndimage import gaussian_filter1d
+
+            acc = gaussian_filter1d(acc, sig, mode="nearest")
+        need = (g + acc) / g
+        # only the lowest body (and those within 1 cm of it): a walking swing foot passing low
+        # while the other stands is not the support
+        low = heights <= heights.min(axis=1, keepdims=True) + 0.01
+        support = (need[:, None] > support_on) & (heights < h_support) & low
     flags = np.zeros((T, B), bool)
-    state = (heights[0] < h_on) & (speeds[0] < v_on)
+    state = ((heights[0] < h_on) & (speeds[0] < v_on)) | support[0]
     flags[0] = state
     for t in range(1, T):
-        on = (heights[t] < h_on) & (speeds[t] < v_on)
-        off = (heights[t] > h_off) | (speeds[t] > v_off)
+        on = ((heights[t] < h_on) & (speeds[t] < v_on)) | support[t]
+        off = ((heights[t] > h_off) | (speeds[t] > v_off)) & ~support[t]
         state = np.where(state, ~off, on)
         flags[t] = state
     steps = flags[reference.frame_of_step(np.arange(reference.num_steps))]

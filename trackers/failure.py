@@ -10,7 +10,9 @@ by a third; at 10 steps a failure is caught within 20 ms). A check fires, in thi
 2. **fall**: root height below ``min_height_ratio`` x the reference root height;
 3. **drift**: root position more than ``max_root_drift`` from the reference root;
 4. **pose**: mean root-relative body position error above ``max_pose_error`` (posture, not
-   placement: both poses are expressed relative to their root position);
+   placement: both poses are expressed relative to their root position and heading, so a
+   humanoid that walks a little aside of or turned from an unphysical reference is not failed
+   for it; a fall still tilts the root and moves every body);
 5. **contact**: a body touching the floor that may not: bodies other than the contact schedule's
    (and their descendants) always count; schedule bodies not in ``allowed_contact_bodies`` count
    when their flag is off.
@@ -65,6 +67,15 @@ class FailureCriteria:
             raise UsageError(f"min_height_ratio must be in [0, 1), got {self.min_height_ratio}")
 
 
+def _yaw_frames(R: np.ndarray) -> np.ndarray:
+    """``(K, 3, 3)`` rotations about z by the heading of ``R (K, 3, 3)`` (its x axis on the floor)."""
+    a = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    c, s = np.cos(a), np.sin(a)
+    out = np.zeros(R.shape[:1] + (3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
+    return out
+
+
 _BAD_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
 
 
@@ -96,7 +107,8 @@ class FailureMonitor:
         kin = kinematics(model, reference.qpos[self.check_steps])
         self.ref_xpos = kin.xpos  # (K, nbody, 3)
         self.ref_root = kin.xpos[:, self.root_body]
-        self.ref_rel = kin.xpos[:, 1:] - self.ref_root[:, None]
+        # root-relative body positions in the root's heading frame (yaw removed)
+        self.ref_rel = np.einsum("kji,kbj->kbi", _yaw_frames(kin.xmat[:, self.root_body]), kin.xpos[:, 1:] - self.ref_root[:, None])
         self.worst_deviation = 0.0
         self.checks = 0
         # contact rule tables over bodies
@@ -151,7 +163,8 @@ class FailureMonitor:
         drift = float(np.linalg.norm(root - ref_root))
         if drift > self.c.max_root_drift:
             return f"drift: root {drift:.3f} m from the reference (> {self.c.max_root_drift:g} m) {self._where(step)}"
-        pose = float(np.mean(np.linalg.norm((xpos[1:] - root) - self.ref_rel[k], axis=1)))
+        Rh = _yaw_frames(data.xmat[self.root_body].reshape(1, 3, 3))[0]
+        pose = float(np.mean(np.linalg.norm((xpos[1:] - root) @ Rh - self.ref_rel[k], axis=1)))
         if pose > self.c.max_pose_error:
             return f"pose: mean body error {pose:.3f} m (> {self.c.max_pose_error:g} m) {self._where(step)}"
         if self.c.forbid_floor_contact and data.ncon:

@@ -35,6 +35,12 @@ level, ``a* = a_ref + w^2 e + 2 zeta w e_dot`` with ``w = 2 pi f`` from :class:`
   2 mm into the floor (it lands and becomes stance) and a swing foot's is not below it, and
   sideways by the capture-point error while another body stands (foot placement,
   :class:`QPGains`);
+* support anchoring (:class:`QPGains` ``anchor``, default 1): the CoM, root and swing-foot targets
+  are moved horizontally by the low-passed (``anchor_tau``) offset of the stance feet from their
+  reference positions, so the targets stay consistent with where the humanoid actually stands.
+  Without it a few centimetres of foot-placement error made the world-frame CoM target
+  unreachable within a stance and Bandai walks fell backward after 2-3 s;
+* optional stance-foot orientation task (``QPWeights.stance_rot``, off by default);
 * small regularisation of ``tau / limit``, ``beta`` and ``qacc`` (also makes the Hessian
   positive definite, which DAQP requires).
 
@@ -72,7 +78,7 @@ import qpsolvers
 
 from physproj.errors import SimulationError, UsageError
 
-from .base import ModelLayout, TrackResult, _Run
+from .base import SAFE_QVEL, ModelLayout, TrackResult, _Run
 from .contacts import ContactSchedule, contact_groups, support_geometry, support_points
 from .failure import FailureCriteria
 from .pd import _skew, floor_friction, pyramid
@@ -92,6 +98,7 @@ class QPWeights:
     angmom: float = 0.05
     stance: float = 300.0
     swing: float = 30.0
+    stance_rot: float = 0.0
     torque: float = 1e-4
     force: float = 1e-7
     qacc: float = 1e-6
@@ -106,6 +113,9 @@ class QPGains:
     while another foot stands: foot placement, the only way to undo a lateral drift while walking
     (the ankles act only within the width of the foot). Capped at ``step_adjust_max`` metres; 0
     disables it. Without it the physproj humanoid's 10 s procedural walk fell after 5.5 s.
+    ``step_adjust_forward``: the same along the heading (default 0).
+    ``anchor``: fraction of the stance feet's horizontal offset from the reference added to the
+    CoM, root and swing targets; ``anchor_tau``: its low-pass time constant (s).
     """
 
     pose: float = 4.0
@@ -117,6 +127,9 @@ class QPGains:
     angmom: float = 5.0
     step_adjust: float = 0.5
     step_adjust_max: float = 0.25
+    step_adjust_forward: float = 0.0
+    anchor: float = 1.0
+    anchor_tau: float = 0.1
 
     def kp_kd(self, f: float) -> tuple[float, float]:
         w = 2 * np.pi * f
@@ -222,6 +235,7 @@ class QPController:
         self._jdr = np.zeros((3, nv))
         self._dq = np.zeros(nv)
         self.tau_prev = np.zeros(nu)
+        self._anchor: np.ndarray | None = None
         self.nb = len(schedule.body_ids)
         # tau elimination needs every joint dof driven by exactly one actuator (square, invertible
         # actuation of the joint rows); otherwise the full formulation is used
@@ -294,6 +308,24 @@ class QPController:
         out[col[col < self.nb]] = True
         return out
 
+    def _anchor_offset(self, d: mujoco.MjData, stance: np.ndarray, kc: int) -> np.ndarray:
+        """``(2,)`` horizontal offset added to the CoM, root and swing-foot targets: ``anchor`` x the
+        low-passed offset of the stance feet from their reference positions."""
+        g = self.g
+        if g.anchor <= 0:
+            return np.zeros(2)
+        if stance.any():
+            ids = self.sched.body_ids[stance]
+            meas = (d.xpos[ids, :2] - self.cache.bpos[kc, stance, :2]).mean(axis=0)
+            if self._anchor is None:
+                self._anchor = meas.copy()
+            else:
+                a = min(1.0, self.ctrl_every * self.ref.dt / max(g.anchor_tau, 1e-9))
+                self._anchor += a * (meas - self._anchor)
+        if self._anchor is None:
+            return np.zeros(2)
+        return g.anchor * self._anchor
+
     # ------------------------------------------------------------------ one QP
     def solve(self, data: mujoco.MjData, step: int) -> QPSolution:
         """Solve the QP for the state in ``data`` at simulation ``step``.
@@ -323,6 +355,7 @@ class QPController:
         nb4 = 4 * P
         stance = np.zeros(self.nb, bool)
         stance[np.unique(pgrp)] = True
+        off = self._anchor_offset(d, stance, kc)
 
         # Objective in two parts: Hq/fq over qacc (nv), Hx/fx over x = [tau (nu), beta (4P)].
         Hq = np.zeros((nv, nv))
@@ -334,9 +367,19 @@ class QPController:
         # ---- joint-space targets: pose (joints) and root
         dq = self._dq
         mujoco.mj_differentiatePos(m, dq, 1.0, d.qpos, ref.qpos[i])
-        dv = ref.qvel[i] - d.qvel
+        dq[lay.root_dofs[:2]] += off
+        # reference glitches (a toe flipping in the data at 190 rad/s) are not chased: velocities
+        # beyond SAFE_QVEL are clipped and their accelerations dropped
+        vr = ref.qvel[i]
+        wild = np.abs(vr) > SAFE_QVEL[1]
+        if wild.any():
+            dv = np.clip(vr, -SAFE_QVEL[1], SAFE_QVEL[1]) - d.qvel
+            ar = np.where(wild, 0.0, ref.qacc[i])
+        else:
+            dv = vr - d.qvel
+            ar = ref.qacc[i]
         kpv, kdv, wj = self._kp_joint, self._kd_joint, self._w_joint
-        a_star = ref.qacc[i] + kpv * dq + kdv * dv
+        a_star = ar + kpv * dq + kdv * dv
         di = np.arange(nv)
         Hq[di, di] += wj + w.qacc
         fq -= wj * a_star
@@ -350,7 +393,9 @@ class QPController:
             com = d.subtree_com[lay.root_body]
             comvel = d.subtree_linvel[lay.root_body]
             kcp, kcd = g.kp_kd(g.com)
-            a_com = cache.comacc[kc] + kcp * (cache.com[kc] - com) + kcd * (cache.comvel[kc] - comvel)
+            com_ref = cache.com[kc].copy()
+            com_ref[:2] += off
+            a_com = cache.comacc[kc] + kcp * (com_ref - com) + kcd * (cache.comvel[kc] - comvel)
             # CoM through the contact forces: sum f / m + gravity = a_com
             Acom = np.tile(self.G, P) / self.mass  # (3, 4P)
             bcom = a_com - lay.gravity
@@ -369,14 +414,14 @@ class QPController:
             h = max(float(com[2] - pts[:, 2].mean()), 0.1)
             w0 = np.sqrt(-lay.gravity[2] / h) if lay.gravity[2] < 0 else 1.0
             dv_com = d.subtree_linvel[lay.root_body, :2] - cache.comvel[kc, :2]
-            e_cp = (com[:2] - cache.com[kc, :2]) + dv_com / w0
+            e_cp = (com[:2] - cache.com[kc, :2] - off) + dv_com / w0
             # sideways part only (perpendicular to the root's heading): forward errors are
             # corrected well enough by the stance leg, and shortening or lengthening steps made
             # slow walks fall
             fwd = d.xmat[lay.root_body].reshape(3, 3)[:2, 0]
             fwd = fwd / max(float(np.linalg.norm(fwd)), 1e-9)
             side = np.array([-fwd[1], fwd[0]])
-            step_shift = g.step_adjust * side * float(side @ e_cp)
+            step_shift = g.step_adjust * side * float(side @ e_cp) + g.step_adjust_forward * fwd * float(fwd @ e_cp)
             nrm = float(np.linalg.norm(step_shift))
             if nrm > g.step_adjust_max:
                 step_shift *= g.step_adjust_max / nrm
@@ -388,6 +433,17 @@ class QPController:
         ksp, ksd = g.kp_kd(g.swing)
         for k, b in enumerate(self.sched.body_ids):
             if stance[k]:
+                if w.stance_rot > 0:
+                    # a stance foot keeps the reference's orientation (flat, or rolling on its heel
+                    # or toes as the reference does): a foot tipped onto one edge cannot move its
+                    # centre of pressure, and the humanoid topples over it
+                    b = int(b)
+                    mujoco.mj_jac(m, d, None, jacr, d.xpos[b], b)
+                    mujoco.mj_jacDot(m, d, None, jdr, d.xpos[b], b)
+                    e_rot = _rot_err(cache.bquat[kc, k], d.xquat[b], d.xmat[b].reshape(3, 3))
+                    target = cache.bacc[kc, k, :3] + ksp * e_rot + ksd * (cache.bvel[kc, k, :3] - jacr @ qvel)
+                    Hq += w.stance_rot * jacr.T @ jacr
+                    fq -= w.stance_rot * jacr.T @ (target - jdr @ qvel)
                 continue
             b = int(b)
             x = d.xpos[b]
@@ -397,7 +453,7 @@ class QPController:
             bias = np.r_[jdr @ qvel, jdp @ qvel]
             vel = J @ qvel
             pos_ref = cache.bpos[kc, k].copy()
-            pos_ref[:2] += step_shift
+            pos_ref[:2] += step_shift + off
             low = self.ref_low[i, k]
             # ground the target: scheduled feet go down to (2 mm into) the floor, so that they
             # touch and become stance; swing feet not below it
