@@ -1,1 +1,51 @@
-"""Trajectory optimisation (installed as ``physproj.solvers``)."""
+"""Trajectory optimisation (installed as ``physproj.solvers``): CasADi + Ipopt spacetime solves.
+
+* :mod:`.dynamics`: the MuJoCo model's rigid-body dynamics written symbolically in CasADi
+  (forward kinematics, recursive Newton-Euler inverse dynamics in MuJoCo's generalised
+  coordinates, mass matrix, quaternion-aware position integration), checked against C MuJoCo.
+* :mod:`.spacetime`: one window of frames optimised with Ipopt: floating-base dynamics with an
+  unactuated root, contact forces in the friction cone at the scheduled foot contacts, no slip, no
+  penetration, joint and torque limits; closest to the reference.
+* :mod:`.windows`: long clips by overlapping windows with continuity constraints and warm starts.
+"""
+
+from .dynamics import ExternalForce, Kinematics, RigidBodyModel, rigid_body_model, rne
+from .spacetime import (
+    ContactPlan,
+    ContactPoints,
+    DynamicsResidual,
+    SpacetimeOptions,
+    SpacetimeProblem,
+    TrajOptResult,
+    chart_coordinates,
+    contact_plan,
+    contact_points,
+    default_contact_bodies,
+    dynamics_residual,
+    resample_schedule,
+    spacetime,
+)
+from .windows import optimise_clip, window_starts
+
+__all__ = [
+    "ContactPlan",
+    "ContactPoints",
+    "DynamicsResidual",
+    "ExternalForce",
+    "Kinematics",
+    "RigidBodyModel",
+    "SpacetimeOptions",
+    "SpacetimeProblem",
+    "TrajOptResult",
+    "chart_coordinates",
+    "contact_plan",
+    "contact_points",
+    "default_contact_bodies",
+    "dynamics_residual",
+    "optimise_clip",
+    "resample_schedule",
+    "rigid_body_model",
+    "rne",
+    "spacetime",
+    "window_starts",
+]

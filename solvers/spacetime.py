@@ -1,0 +1,1091 @@
+"""Spacetime trajectory optimisation of a floating-base MuJoCo humanoid with CasADi + Ipopt.
+
+:func:`spacetime` finds the physically consistent motion closest to a kinematic reference over
+one window of ``N`` frames at the solver rate ``options.fps`` (default 30 Hz: the reference is
+resampled with :func:`physproj.qpos.resample_qpos`, slerp for quaternions; the contact schedule
+takes the nearest reference frame). 30 Hz keeps a 1 s window at ~30 frames, which Ipopt solves in
+seconds; 60 Hz halves the integration error of the semi-implicit scheme at twice the size.
+
+Decision variables (per frame ``k``)
+-----------------------------------
+* ``d_k (nv)``: the configuration as an increment on the reference ``qb_k``: root position
+  ``qb_pos + d[0:3]``, every quaternion (root, ball joints) ``qb_quat * gibbs(d_i)`` with
+  ``gibbs(d) = normalize(1, d/2)``, hinges/slides ``qb + d``. Why this chart rather than
+  quaternion variables with unit-norm constraints: it has exactly ``nv`` coordinates (no
+  redundant directions, no norm constraints, no sign ambiguity), the quaternions are unit at every
+  iterate (FK stays rigid while Ipopt is still infeasible), ``d`` is the rotation-vector
+  deviation from the reference to second order (so the pose cost is simply ``|d|^2``), and the
+  chart is smooth for all rotations within 180 degrees of the reference frame.
+* ``v_k (nv)``: MuJoCo qvel (free joint: world linear, body angular).
+* ``tau_k (nu)``: actuator forces, ``k < N - 1``, within the actuator force limits.
+* ``f_k (P, 3)``: world-frame forces at the contact points, ``k < N - 1``: the 4 bottom corners
+  of every box geom of each contact column (a contact body and its non-listed descendants, e.g.
+  foot + toe), see :class:`ContactPoints`.
+
+Constraints
+-----------
+* dynamics, all ``nv`` rows (``k < N - 1``): ``rne(q_k, v_k, a_k) - J_c^T f_k = moment^T tau_k``
+  with ``a_k = (v_{k+1} - v_k) / dt``; the 6 root rows have zero actuation, so the root wrench
+  is carried by the contact forces alone;
+* semi-implicit Euler: ``q_{k+1} = q_k (+) v_{k+1} dt`` (quaternions:
+  ``vec(conj(Q_{k+1}) Q_k exp(omega dt)) = 0``, which holds for both signs of ``Q_{k+1}``);
+* contacts (:class:`ContactPlan`, from the schedule and the reference): in stance a column rests
+  on the corners of one support box that the reference holds on the floor (a flat sole, or a
+  heel/toe edge): they are at ``z = 0``, do not slide between consecutive stance frames, and are
+  the only points that may carry force; every other point keeps ``z >= 0``;
+* friction: ``f_z >= 0`` and the inscribed 4-sided pyramid ``|f_x|, |f_y| <= mu / sqrt(2) f_z``
+  (so every force lies inside the circular cone of coefficient ``mu``); points off the floor
+  carry ``f = 0``;
+* joint limits (hinge/slide ranges as bounds, ball ranges as ``w^2 >= cos^2(range/2)``),
+  actuator force limits as bounds; optionally the first state fixed (window continuity).
+
+Objective (frame averages): ``w_pose |d_joints|^2 + w_root_pos |d_pos|^2 + w_root_rot |d_rot|^2
++ w_feet |p_c - p_c,ref|^2 + w_tau |tau/tau_s|^2 + w_dtau |(tau_{k+1} - tau_k)/tau_s|^2
++ w_force |f/(m g)|^2 + w_vel |v - v_ref|^2`` (``tau_s``: actuator force limit, or
+``torque_scale`` where unlimited; ``p_c,ref``: reference contact points, heights clipped at 0,
+on the floor where active; ``v_ref``: the reference's finite-difference velocities).
+
+Exact first and second derivatives come from CasADi's AD: one stage is differentiated
+symbolically (SX) and the stage Jacobians and Lagrangian Hessians are mapped over the window and
+scattered into Ipopt's sparse matrices (see :meth:`SpacetimeProblem._build_nlp`). Ipopt runs with
+MUMPS, ``print_level 0``, a monotone barrier from ``mu_init = 1e-2``. A built
+:class:`SpacetimeProblem` depends only on the model, the contact points, ``N`` and the options
+(the reference, schedule, contact plan and initial state are parameters and bounds), so
+:mod:`.windows` reuses it across windows.
+
+Cost at 30 Hz on one CPU core: the DeepMimic humanoid (34 DoF) solves its 1.78 s jump in 29
+Ipopt iterations and 7.8 s as one window (4.4 s per clip-second; 8.4 s in 1 s windows); a 96-DoF
+CMU humanoid takes ~55 s per clip-second. MUMPS factorisations of the KKT system and the stage
+Hessians (~1.5 ms per stage for 34 DoF) dominate; iterations barely depend on the window length.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import casadi as ca
+import mujoco
+import numpy as np
+
+from physproj.errors import InputError, UsageError
+from physproj.qpos import resample_qpos
+
+from .dynamics import (
+    _BALL,
+    _FREE,
+    ExternalForce,
+    RigidBodyModel,
+    quat_conj,
+    quat_exp,
+    quat_gibbs,
+    quat_mul,
+    rigid_body_model,
+)
+
+__all__ = [
+    "SpacetimeOptions",
+    "TrajOptResult",
+    "SpacetimeProblem",
+    "ContactPoints",
+    "spacetime",
+    "contact_points",
+    "ContactPlan",
+    "contact_plan",
+    "default_contact_bodies",
+    "resample_schedule",
+    "chart_coordinates",
+    "DynamicsResidual",
+    "dynamics_residual",
+]
+
+
+@dataclass(frozen=True)
+class SpacetimeOptions:
+    """Options of :func:`spacetime` (weights are dimensionless; see the module docstring).
+
+    Attributes:
+        fps: solver frame rate (Hz); the reference is resampled to it.
+        friction: Coulomb coefficient ``mu`` of the cone the forces must lie in.
+        w_pose, w_root_pos, w_root_rot, w_feet, w_tau, w_dtau, w_force, w_vel: objective weights.
+        torque_scale: N m used to normalise torques of unlimited actuators.
+        joint_limits: enforce joint ranges of limited joints.
+        torque_limits: enforce actuator force ranges.
+        max_iter, tol, constr_viol_tol: Ipopt settings (``constr_viol_tol`` is on the scaled
+            constraints: dynamics rows in body weights, integration rows in rad/s or m/s).
+        max_angular_step: bound on ``|omega_i| dt`` (rad) per component, keeps the exponential
+            map in its accurate range and Ipopt away from wild steps.
+        contact_tol: metres; a stance body rests on the corners of its support box that the
+            reference holds within this of the lowest (see :class:`ContactPlan`).
+        ipopt_options: extra Ipopt options (override the defaults above).
+    """
+
+    fps: float = 30.0
+    friction: float = 1.0
+    w_pose: float = 1.0
+    w_root_pos: float = 10.0
+    w_root_rot: float = 1.0
+    w_feet: float = 10.0
+    w_tau: float = 1e-3
+    w_dtau: float = 1e-2
+    w_force: float = 1e-4
+    torque_scale: float = 100.0
+    joint_limits: bool = True
+    torque_limits: bool = True
+    max_iter: int = 300
+    tol: float = 1e-6
+    constr_viol_tol: float = 1e-7
+    max_angular_step: float = 1.5
+    contact_tol: float = 0.02
+    w_vel: float = 1e-3
+    ipopt_options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class ContactPoints:
+    """Where the contact bodies can touch the floor: the 4 bottom corners of each of their boxes.
+
+    Column ``c`` of a schedule is body ``bodies[c]`` together with its descendants that are not
+    contact bodies themselves (a toe body counts for its foot, as in :mod:`physproj.trackers`).
+
+    Attributes:
+        bodies: ``(C,)`` contact body names (the schedule's columns).
+        body_ids: ``(C,)`` their ids.
+        point_body: ``(P,)`` body id of each point.
+        point_group: ``(P,)`` schedule column of each point.
+        point_box: ``(P,)`` box (index into ``box_geom``) of each point.
+        local: ``(P, 3)`` body-frame positions.
+        box_geom: ``(B,)`` geom id of each box; box ``i``'s points are ``4 i .. 4 i + 3``, in order
+            around the face (0 and 2 are a diagonal).
+        box_group: ``(B,)`` schedule column of each box; the first box of a column is its
+            largest (the sole that carries the body when it is flat).
+    """
+
+    bodies: tuple[str, ...]
+    body_ids: np.ndarray
+    point_body: np.ndarray
+    point_group: np.ndarray
+    point_box: np.ndarray
+    local: np.ndarray
+    box_geom: np.ndarray
+    box_group: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class ContactPlan:
+    """Per-frame contact constraints derived from the schedule and the reference.
+
+    In a stance frame each column rests on ONE box (its *support*: the largest one unless another
+    box of the column reaches lower than it by more than ``tol``), on the support's corners that
+    the reference holds within ``tol`` of its lowest (a flat sole: 4, heel strike or toe-off:
+    2, a single corner: 1). Those points are at ``z = 0`` and may carry force; with 4 of them
+    only 3 get a ``z = 0`` row (the 4th is implied by the rigid box, and a redundant row would
+    make the constraint Jacobian rank-deficient). No slip between frames ``k`` and ``k + 1``:
+    point ``A`` (one active in both) keeps ``x, y`` and the direction ``A -> B`` (another one)
+    keeps its yaw, 3 rows that fix a box whose active points are on the floor.
+
+    Every other point keeps ``z >= 0`` (feet never below the floor) except where it lies within
+    ``gap`` of an active point or of a point of a larger box of its column (a toe box's rear
+    corners sit on the toe joint, next to the foot box's front corners): there the two rows would
+    be (nearly) the same constraint, whose multipliers Ipopt cannot resolve, and the other point
+    already guards the floor.
+
+    Attributes:
+        active: ``(N, P)`` points on the floor that may carry force.
+        zeq: ``(N, P)`` points with a ``z = 0`` row (``active`` less implied corners).
+        guard: ``(N, P)`` points with a ``z >= 0`` row.
+        slip_a, slip_b: ``(N - 1, C)`` point indices of ``A`` and ``B`` (-1: none).
+    """
+
+    active: np.ndarray
+    zeq: np.ndarray
+    guard: np.ndarray
+    slip_a: np.ndarray
+    slip_b: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class TrajOptResult:
+    """Outcome of :func:`spacetime` (or of :func:`~physproj.solvers.windows.optimise_clip`).
+
+    Attributes:
+        qpos: ``(N, nq)`` optimised positions at ``qpos_fps``.
+        qvel: ``(N, nv)`` velocities (``qpos[k] = qpos[k-1] (+) qvel[k] / qpos_fps``).
+        qpos_fps: the solver rate (Hz).
+        tau: ``(N - 1, nu)`` actuator forces, ``tau[k]`` acting over ``[k, k+1]``.
+        contact_forces: ``(N - 1, P, 3)`` world forces (N) at the contact points.
+        contact_positions: ``(N, P, 3)`` world positions of the contact points.
+        contacts: ``(N, C)`` the schedule at the solver rate.
+        contact_active: ``(N, P)`` contact points on the floor (``z = 0``, may carry force; see
+            :class:`ContactPlan`).
+        points: the :class:`ContactPoints`.
+        iterations: Ipopt iterations (summed over windows).
+        status: Ipopt return status (the worst window's, for stitched results).
+        success: Ipopt converged (every window, for stitched results).
+        solve_s: seconds in Ipopt (summed), build_s: seconds building the NLP(s).
+        objective: final objective (summed over windows).
+        info: extra diagnostics (per-window statuses for stitched results).
+    """
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    qpos_fps: float
+    tau: np.ndarray
+    contact_forces: np.ndarray
+    contact_positions: np.ndarray
+    contacts: np.ndarray
+    contact_active: np.ndarray
+    points: ContactPoints
+    iterations: int
+    status: str
+    success: bool
+    solve_s: float
+    build_s: float
+    objective: float
+    info: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# model layout
+# ---------------------------------------------------------------------------------------------
+
+
+def _root_joint(model: mujoco.MjModel) -> int:
+    free = [j for j in range(model.njnt) if model.jnt_type[j] == _FREE]
+    if len(free) != 1 or model.jnt_bodyid[free[0]] == 0:
+        raise UsageError(f"spacetime needs exactly one free joint (the root); the model has {len(free)}")
+    if model.jnt_dofadr[free[0]] != 0:
+        raise UsageError("spacetime needs the root free joint first (dofs 0..5)")
+    return free[0]
+
+
+def _actuation(model: mujoco.MjModel, torque_scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``moment (nu, nv)``, force bounds ``lo, hi (nu,)`` and normalising scales ``(nu,)``."""
+    nu, nv = model.nu, model.nv
+    moment = np.zeros((nu, nv))
+    lo, hi = np.full(nu, -np.inf), np.full(nu, np.inf)
+    for a in range(nu):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"#{a}"
+        if (
+            model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT
+            or model.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED
+            or model.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_NONE
+            or model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE
+        ):
+            raise UsageError(f"actuator {name}: spacetime needs motor actuators on joints; choose: motor")
+        j = int(model.actuator_trnid[a, 0])
+        adr = int(model.jnt_dofadr[j])
+        gear = model.actuator_gear[a]
+        if model.jnt_type[j] == _FREE:
+            raise UsageError(f"actuator {name} drives the root free joint; the root must stay unactuated")
+        if model.jnt_type[j] == _BALL:
+            moment[a, adr : adr + 3] = gear[:3]
+        else:
+            moment[a, adr] = gear[0]
+        gain = float(model.actuator_gainprm[a, 0])
+        if model.actuator_ctrllimited[a]:
+            l, h = sorted(model.actuator_ctrlrange[a] * gain)
+            lo[a], hi[a] = max(lo[a], l), min(hi[a], h)
+        if model.actuator_forcelimited[a]:
+            l, h = model.actuator_forcerange[a]
+            lo[a], hi[a] = max(lo[a], l), min(hi[a], h)
+    lim = np.maximum(np.abs(lo), np.abs(hi))
+    scale = np.where(np.isfinite(lim) & (lim > 0), lim, torque_scale)
+    return moment, lo, hi, scale
+
+
+def _box_geoms(model: mujoco.MjModel, body: int) -> list[int]:
+    box = mujoco.mjtGeom.mjGEOM_BOX
+    return [g for g in range(model.ngeom) if model.geom_bodyid[g] == body and model.geom_type[g] == box]
+
+
+def _groups(model: mujoco.MjModel, ids: Sequence[int]) -> np.ndarray:
+    """``(nbody,)`` column of each body (itself or its nearest listed ancestor), ``-1`` for none."""
+    pos = {int(b): k for k, b in enumerate(ids)}
+    out = np.full(model.nbody, -1, dtype=np.int64)
+    for b in range(1, model.nbody):
+        p = b
+        while p > 0 and p not in pos:
+            p = int(model.body_parentid[p])
+        if p > 0:
+            out[b] = pos[p]
+    return out
+
+
+def default_contact_bodies(model: mujoco.MjModel) -> tuple[str, ...]:
+    """The outermost bodies that carry box geoms (the feet of physproj humanoids; a toe box below
+    a foot box is grouped with its foot), in body order."""
+    box = mujoco.mjtGeom.mjGEOM_BOX
+    boxed = sorted({int(model.geom_bodyid[g]) for g in range(model.ngeom) if model.geom_type[g] == box} - {0})
+    out = []
+    for b in boxed:
+        p = int(model.body_parentid[b])
+        while p > 0 and p not in boxed:
+            p = int(model.body_parentid[p])
+        if p <= 0:
+            out.append(b)
+    if not out:
+        raise UsageError("no contact bodies: the model has no box geoms; pass contact_bodies=")
+    return tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}" for b in out)
+
+
+def _corner_heights(
+    model: mujoco.MjModel, data: mujoco.MjData, qpos: np.ndarray, body: int, corners: np.ndarray
+) -> np.ndarray:
+    """``(T, K)`` world heights of body-frame points ``corners (K, 3)`` of ``body`` over ``qpos (T, nq)``."""
+    out = np.zeros((len(qpos), len(corners)))
+    for k in range(len(qpos)):
+        data.qpos[:] = qpos[k]
+        mujoco.mj_kinematics(model, data)
+        out[k] = data.xpos[body][2] + corners @ data.xmat[body].reshape(3, 3)[2]
+    return out
+
+
+def contact_points(
+    model: mujoco.MjModel, bodies: Sequence[str], ref_qpos: np.ndarray | None = None, contacts: np.ndarray | None = None
+) -> ContactPoints:
+    """The bottom corners of the box geoms of each contact column (see :class:`ContactPoints`).
+
+    "Bottom" is the face lowest on average over the reference frames where the column is in
+    stance (all frames if never; the geom's -z face without a reference).
+    """
+    ids = []
+    for n in bodies:
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n)
+        if b <= 0:
+            valid = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(1, model.nbody)]
+            raise UsageError(f"unknown contact body {n!r}; choose from: {', '.join(map(str, valid))}")
+        ids.append(b)
+    group = _groups(model, ids)
+    data = mujoco.MjData(model)
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    pb, pg, pbox, loc, bgeom, bgroup = [], [], [], [], [], []
+    for c, b in enumerate(ids):
+        boxes = [g for bb in range(1, model.nbody) if group[bb] == c for g in _box_geoms(model, bb)]
+        if not boxes:
+            raise UsageError(f"contact body {bodies[c]!r} has no box geom; spacetime contacts need box feet")
+        boxes.sort(key=lambda g: -float(np.prod(model.geom_size[g])))  # largest first: the main sole
+        frames = None
+        if ref_qpos is not None:
+            frames = np.arange(len(ref_qpos))
+            if contacts is not None and np.any(contacts[:, c]):
+                frames = np.nonzero(contacts[:, c])[0]
+        for g in boxes:
+            body = int(model.geom_bodyid[g])
+            R = np.zeros(9)
+            mujoco.mju_quat2Mat(R, model.geom_quat[g])
+            corners = model.geom_pos[g] + (signs * model.geom_size[g]) @ R.reshape(3, 3).T  # body frame (8, 3)
+            if frames is None:
+                z = corners[:, 2]
+            else:
+                z = _corner_heights(model, data, ref_qpos[frames], body, corners).mean(axis=0)
+            low = corners[np.argsort(z, kind="stable")[:4]]
+            opp = int(np.argmax(np.linalg.norm(low - low[0], axis=1)))  # the diagonal partner of corner 0
+            rest = [i for i in range(1, 4) if i != opp]
+            low = low[[0, rest[0], opp, rest[1]]]
+            for corner in low:
+                pb.append(body)
+                pg.append(c)
+                pbox.append(len(bgeom))
+                loc.append(corner)
+            bgeom.append(g)
+            bgroup.append(c)
+    return ContactPoints(
+        bodies=tuple(bodies),
+        body_ids=np.asarray(ids, np.int64),
+        point_body=np.asarray(pb, np.int64),
+        point_group=np.asarray(pg, np.int64),
+        point_box=np.asarray(pbox, np.int64),
+        local=np.asarray(loc, float),
+        box_geom=np.asarray(bgeom, np.int64),
+        box_group=np.asarray(bgroup, np.int64),
+    )
+
+
+def contact_plan(
+    model: mujoco.MjModel,
+    points: ContactPoints,
+    ref_qpos: np.ndarray,
+    schedule: np.ndarray,
+    tol: float = 0.02,
+    gap: float = 0.02,
+) -> ContactPlan:
+    """The per-frame constraints of :class:`ContactPlan` for ``ref_qpos (N, nq)`` and ``schedule (N, C)``."""
+    N, P, C = len(ref_qpos), len(points.local), len(points.bodies)
+    data = mujoco.MjData(model)
+    X = np.zeros((N, P, 3))  # reference world positions of the points
+    for k in range(N):
+        data.qpos[:] = ref_qpos[k]
+        mujoco.mj_kinematics(model, data)
+        for p in range(P):
+            b = points.point_body[p]
+            X[k, p] = data.xpos[b] + data.xmat[b].reshape(3, 3) @ points.local[p]
+    h = X[..., 2]
+    active = np.zeros((N, P), bool)
+    zeq = np.zeros((N, P), bool)
+    support = np.full((N, C), -1, dtype=np.int64)
+    for k in range(N):
+        for c in range(C):
+            if not schedule[k, c]:
+                continue
+            boxes = np.nonzero(points.box_group == c)[0]
+            lows = np.array([h[k, 4 * i : 4 * i + 4].min() for i in boxes])
+            sup = boxes[0] if lows[0] <= lows.min() + tol else boxes[int(np.argmin(lows))]
+            idx = np.arange(4 * sup, 4 * sup + 4)
+            on = h[k, idx] <= h[k, idx].min() + tol
+            active[k, idx] = on
+            zeq[k, idx] = on
+            if on.all():
+                zeq[k, idx[3]] = False  # implied by corners 0, 1, 2
+            support[k, c] = sup
+    # z >= 0 guards: not on an active point, not next to an active point or to a larger box's point
+    guard = ~active
+    dist = np.linalg.norm(X[:, :, None, :] - X[:, None, :, :], axis=-1)  # (N, P, P)
+    same = points.point_group[:, None] == points.point_group[None, :]
+    earlier = points.point_box[None, :] < points.point_box[:, None]  # [p, q]: q on a larger box than p
+    near = (dist < gap) & same[None]
+    guard &= ~np.any(near & active[:, None, :], axis=2)
+    guard &= ~np.any(near & earlier[None], axis=2)
+    slip_a = np.full((N - 1, C), -1, dtype=np.int64)
+    slip_b = np.full((N - 1, C), -1, dtype=np.int64)
+    for k in range(N - 1):
+        for c in range(C):
+            if support[k, c] < 0 or support[k, c] != support[k + 1, c]:
+                continue
+            common = np.nonzero(active[k] & active[k + 1] & (points.point_box == support[k, c]))[0]
+            if len(common) == 0:
+                continue
+            a = common[0]
+            slip_a[k, c] = a
+            if len(common) > 1:
+                slip_b[k, c] = common[int(np.argmax(np.linalg.norm(points.local[common] - points.local[a], axis=1)))]
+    return ContactPlan(active=active, zeq=zeq, guard=guard, slip_a=slip_a, slip_b=slip_b)
+
+
+def resample_schedule(contacts: np.ndarray, fps_in: float, fps_out: float, n_out: int) -> np.ndarray:
+    """``contacts (T, C)`` bool at ``fps_in`` -> ``(n_out, C)`` at ``fps_out`` (nearest frame)."""
+    idx = np.clip(np.rint(np.arange(n_out) / fps_out * fps_in).astype(int), 0, len(contacts) - 1)
+    return np.asarray(contacts, bool)[idx]
+
+
+def _quat_slots(model: mujoco.MjModel) -> list[tuple[int, int]]:
+    """``(qpos address, dof address)`` of every quaternion (root rotation, ball joints)."""
+    out = []
+    for j in range(model.njnt):
+        if model.jnt_type[j] == _FREE:
+            out.append((int(model.jnt_qposadr[j]) + 3, int(model.jnt_dofadr[j]) + 3))
+        elif model.jnt_type[j] == _BALL:
+            out.append((int(model.jnt_qposadr[j]), int(model.jnt_dofadr[j])))
+    return out
+
+
+def _scalar_slots(model: mujoco.MjModel) -> list[tuple[int, int]]:
+    """``(qpos address, dof address)`` of every scalar coordinate (root position, hinges, slides)."""
+    out = []
+    for j in range(model.njnt):
+        qa, da = int(model.jnt_qposadr[j]), int(model.jnt_dofadr[j])
+        if model.jnt_type[j] == _FREE:
+            out += [(qa + i, da + i) for i in range(3)]
+        elif model.jnt_type[j] != _BALL:
+            out.append((qa, da))
+    return out
+
+
+def chart_coordinates(model: mujoco.MjModel, q_base: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Increments ``d (..., nv)`` with ``q = q_base [+] d`` (the chart of the module docstring)."""
+    q_base = np.atleast_2d(np.asarray(q_base, float))
+    q = np.atleast_2d(np.asarray(q, float))
+    d = np.zeros((q.shape[0], model.nv))
+    for qa, da in _scalar_slots(model):
+        d[:, da] = q[:, qa] - q_base[:, qa]
+    for qa, da in _quat_slots(model):
+        for k in range(q.shape[0]):
+            r = np.zeros(4)
+            mujoco.mju_mulQuat(r, _conj(q_base[k, qa : qa + 4]), q[k, qa : qa + 4] / np.linalg.norm(q[k, qa : qa + 4]))
+            if r[0] < 0:
+                r = -r
+            d[k, da : da + 3] = 2.0 * r[1:] / max(r[0], 1e-9)
+    return d
+
+
+def _conj(q: np.ndarray) -> np.ndarray:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+# ---------------------------------------------------------------------------------------------
+# the NLP
+# ---------------------------------------------------------------------------------------------
+
+
+class SpacetimeProblem:
+    """The NLP for ``N`` frames of one model, built once and solved for many windows."""
+
+    def __init__(self, model: mujoco.MjModel, points: ContactPoints, N: int, options: SpacetimeOptions):
+        t0 = time.perf_counter()
+        if N < 3:
+            raise InputError(None, f"spacetime window has {N} frames at {options.fps} Hz; need at least 3")
+        _root_joint(model)
+        self.model, self.points, self.N, self.options = model, points, N, options
+        self.rbm: RigidBodyModel = rigid_body_model(model)
+        nq, nv, nu, P = model.nq, model.nv, model.nu, len(points.local)
+        self.nq, self.nv, self.nu, self.P = nq, nv, nu, P
+        self.dt = dt = 1.0 / options.fps
+        self.weight = float(self.rbm.total_mass * np.linalg.norm(model.opt.gravity))
+        self.moment, self.tau_lo, self.tau_hi, self.tau_scale = _actuation(model, options.torque_scale)
+        self.quat_slots = _quat_slots(model)
+        self.scalar_slots = _scalar_slots(model)
+        self.ball_limits = [
+            (int(model.jnt_qposadr[j]), float(model.jnt_range[j, 1]))
+            for j in range(model.njnt)
+            if model.jnt_type[j] == _BALL and model.jnt_limited[j] and options.joint_limits
+        ]
+
+        # ---- per-frame SX functions; x = (d, v) (2 nv), u = (tau / tau_scale, f / weight) (nu + 3P)
+        nx, nuu = 2 * nv, nu + 3 * P
+        self.nx, self.nuu = nx, nuu
+        d, qb = ca.SX.sym("d", nv), ca.SX.sym("qb", nq)
+        q = self._compose(qb, d)
+        self.F_q = ca.Function("q", [d, qb], [q])
+        kin = self.rbm.kinematics(q, normalize=False)
+        pts = [self.rbm.point(kin, int(b), loc) for b, loc in zip(points.point_body, points.local)]
+        pts_v = ca.vertcat(*pts) if P else ca.SX(0, 1)
+        lim = ca.vertcat(*[q[qa] ** 2 for qa, _ in self.ball_limits]) if self.ball_limits else ca.SX(0, 1)
+        self.F_pts = ca.Function("pts", [d, qb], [pts_v, lim])
+
+        wpose = np.full(nv, options.w_pose)
+        wpose[0:3] = options.w_root_pos
+        wpose[3:6] = options.w_root_rot
+
+        def state_cost(x, pts_x, tgt, vref):
+            dd, vv = x[:nv], x[nv:]
+            pose = ca.dot(ca.DM(wpose), dd * dd)
+            return pose + options.w_feet * ca.sumsqr(pts_x - tgt) + options.w_vel * ca.sumsqr(vv - vref)
+
+        # stage k: z = (x_k, u_k, x_{k+1}), parameters (qb_k, qb_{k+1}, tgt_k, vref_k)
+        x, u, xn = ca.SX.sym("x", nx), ca.SX.sym("u", nuu), ca.SX.sym("xn", nx)
+        qbn, tgt, vref = ca.SX.sym("qbn", nq), ca.SX.sym("tgt", 3 * P), ca.SX.sym("vref", nv)
+        d, v = x[:nv], x[nv:]
+        dn, vn = xn[:nv], xn[nv:]
+        q = self._compose(qb, d)
+        kin = self.rbm.kinematics(q, normalize=False)
+        pts = [self.rbm.point(kin, int(b), loc) for b, loc in zip(points.point_body, points.local)]
+        th, fh = u[:nu], u[nu:]
+        ext = [ExternalForce(int(points.point_body[p]), pts[p], self.weight * fh[3 * p : 3 * p + 3]) for p in range(P)]
+        res = self.rbm.rne(q, v, (vn - v) / dt, ext, kin=kin)
+        res = (res - ca.mtimes(ca.DM(self.moment.T), ca.DM(self.tau_scale) * th)) / self.weight
+        qn = self._compose(qbn, dn)
+        integ = self._integration_residual(q, qn, vn, dt)
+        pts_n, _ = self.F_pts(dn, qbn)
+        # no slip of column c (ContactPlan): A keeps x, y and A -> B keeps its yaw. Which points are
+        # A and B changes from frame to frame, so they are parameters: one-hot weights ``a`` and
+        # ``b`` (+1 at B, -1 at A) over the column's points, and ``1 / |B - A|^2``.
+        Pk = ca.horzcat(*pts) if P else ca.SX(3, 0)
+        Pn = ca.reshape(pts_n, 3, P)
+        self.slip_layout = []
+        slip, slip_par, o = [], [], 0
+        for c in range(len(points.bodies)):
+            idx = np.nonzero(points.point_group == c)[0]
+            n_c = len(idx)
+            a_c, b_c, inv_c = ca.SX.sym(f"a{c}", n_c), ca.SX.sym(f"b{c}", n_c), ca.SX.sym(f"i{c}")
+            slip_par += [a_c, b_c, inv_c]
+            self.slip_layout.append((idx, o))
+            o += 2 * n_c + 1
+            dA = ca.mtimes(Pn[0:2, idx] - Pk[0:2, idx], a_c)
+            e, e_n = ca.mtimes(Pk[0:2, idx], b_c), ca.mtimes(Pn[0:2, idx], b_c)
+            slip += [dA[0], dA[1], (e[0] * e_n[1] - e[1] * e_n[0]) * inv_c]
+        self.n_slip_par = o
+        sl = ca.vertcat(*slip_par) if slip_par else ca.SX(0, 1)
+        mu = options.friction / np.sqrt(2.0)
+        F3 = ca.reshape(fh, 3, P)
+        fz = mu * F3[2, :]
+        cone = ca.reshape(ca.vertcat(fz - F3[0, :], fz + F3[0, :], fz - F3[1, :], fz + F3[1, :]), 4 * P, 1)
+        pts_k = ca.vertcat(*pts) if P else ca.SX(0, 1)
+        lim_k = ca.vertcat(*[q[qa] ** 2 for qa, _ in self.ball_limits]) if self.ball_limits else ca.SX(0, 1)
+        g_s = ca.vertcat(res, integ, pts_k[2::3] if P else ca.SX(0, 1), *slip, cone, lim_k)
+        J_ctrl = options.w_tau * ca.sumsqr(th) + options.w_force * ca.sumsqr(fh)
+        J_s = state_cost(x, pts_k, tgt, vref) / N + J_ctrl / (N - 1)
+        z = ca.vertcat(x, u, xn)
+        ps = ca.vertcat(qb, qbn, tgt, vref, sl)
+        self.F_stage = ca.Function("stage", [z, ps], [g_s, J_s])
+        # terminal: x_{N-1}, parameters (qb, tgt, vref)
+        pt = ca.vertcat(qb, tgt, vref)
+        pts_t, lim_t = self.F_pts(x[:nv], qb)
+        g_t = ca.vertcat(pts_t[2::3] if P else ca.SX(0, 1), lim_t)
+        J_t = state_cost(x, pts_t, tgt, vref) / N
+        self.F_term = ca.Function("term", [x, pt], [g_t, J_t])
+        self.ng_stage, self.ng_term = int(g_s.shape[0]), int(g_t.shape[0])
+        self.nw = N * nx + (N - 1) * nuu
+        self.ng = (N - 1) * self.ng_stage + self.ng_term
+        self._build_nlp(z, ps, g_s, J_s, x, pt, g_t, J_t)
+
+        self.build_s = time.perf_counter() - t0
+
+    # ----------------------------------------------------------------------------- NLP assembly
+    def _build_nlp(self, z, ps, g_s, J_s, x, pt, g_t, J_t) -> None:
+        """Ipopt on hand-assembled sparse derivatives.
+
+        CasADi differentiates ONE stage symbolically (SX Jacobian, gradient and Lagrangian
+        Hessian of ``(x_k, u_k, x_{k+1})``) and maps the results over the ``N - 1`` stages; a
+        constant sparse matrix scatters (and, for the Hessian, sums) the stage blocks into the
+        NLP's matrices. This builds in about a second whatever ``N``, where expanding the whole
+        NLP and differentiating it takes tens of seconds, and evaluates as fast.
+        """
+        N, nx, nuu, nu, nv = self.N, self.nx, self.nuu, self.nu, self.nv
+        opt = self.options
+        nz = int(z.shape[0])
+        ng_s, ng_t = self.ng_stage, self.ng_term
+        # global variable index of each stage entry, and its rank for the upper-triangle choice
+        def gidx(k):
+            return np.concatenate(
+                [k * nx + np.arange(nx), N * nx + k * nuu + np.arange(nuu), (k + 1) * nx + np.arange(nx)]
+            )
+
+        rank = np.concatenate([np.arange(nx), 2 * nx + np.arange(nuu), nx + np.arange(nx)])  # x_k < x_{k+1} < u_k
+
+        Jg = ca.jacobian(g_s, z)
+        gr = ca.gradient(J_s, z)
+        sig, lam = ca.SX.sym("sigma"), ca.SX.sym("lam", ng_s)
+        H = ca.hessian(sig * J_s + ca.dot(lam, g_s), z)[0]
+        Hr, Hc = H.sparsity().get_triplet()
+        keep = [i for i, (r, c) in enumerate(zip(Hr, Hc)) if rank[r] <= rank[c]]
+        Hnz = H.nz[keep] if keep else ca.SX(0, 1)
+        Hr, Hc = np.asarray(Hr)[keep], np.asarray(Hc)[keep]
+        Jr, Jc = (np.asarray(a) for a in Jg.sparsity().get_triplet())
+        stage_j = ca.Function("stage_j", [z, ps], [ca.vec(Jg.nz[:]) if Jg.nnz() else ca.SX(0, 1)])
+        stage_gr = ca.Function("stage_gr", [z, ps], [gr])
+        stage_h = ca.Function("stage_h", [z, ps, sig, lam], [Hnz])
+
+        Jgt = ca.jacobian(g_t, x)
+        grt = ca.gradient(J_t, x)
+        lamt = ca.SX.sym("lamt", ng_t)
+        Ht = ca.hessian(sig * J_t + ca.dot(lamt, g_t), x)[0]
+        tr, tc = Ht.sparsity().get_triplet()
+        keep_t = [i for i, (r, c) in enumerate(zip(tr, tc)) if r <= c]
+        Htnz = Ht.nz[keep_t] if keep_t else ca.SX(0, 1)
+        Htr, Htc = np.asarray(tr)[keep_t], np.asarray(tc)[keep_t]
+        Jtr, Jtc = (np.asarray(a) for a in Jgt.sparsity().get_triplet())
+        term_j = ca.Function("term_j", [x, pt], [Jgt.nz[:] if Jgt.nnz() else ca.SX(0, 1)])
+        term_gr = ca.Function("term_gr", [x, pt], [grt])
+        term_h = ca.Function("term_h", [x, pt, sig, lamt], [Htnz])
+        xT = (N - 1) * nx + np.arange(nx)
+
+        # torque smoothness: J_d = c |D th|^2, constant Hessian 2 c D^T D on the tau entries
+        c_d = opt.w_dtau / (N - 2) if (N > 2 and opt.w_dtau > 0) else 0.0
+        tau_idx = np.array([N * nx + k * nuu + np.arange(nu) for k in range(N - 1)])  # (N - 1, nu)
+        Dr, Dc, Dv = [], [], []
+        if c_d and nu:
+            for k in range(N - 2):
+                for i in range(nu):
+                    a_, b_ = tau_idx[k, i], tau_idx[k + 1, i]
+                    Dr += [a_, b_, a_]
+                    Dc += [a_, b_, b_]
+                    Dv += [2 * c_d, 2 * c_d, -2 * c_d]
+        Dr, Dc, Dv = np.asarray(Dr, int), np.asarray(Dc, int), np.asarray(Dv, float)
+
+        # ---- symbols
+        w = ca.MX.sym("w", self.nw)
+        ns = self.n_slip_par
+        p = ca.MX.sym("p", self.nq * N + 3 * self.P * N + nv * N + ns * (N - 1))
+        X = ca.reshape(w[: N * nx], nx, N)
+        U = ca.reshape(w[N * nx :], nuu, N - 1)
+        QB = ca.reshape(p[: self.nq * N], self.nq, N)
+        o = self.nq * N
+        TG = ca.reshape(p[o : o + 3 * self.P * N], 3 * self.P, N)
+        o += 3 * self.P * N
+        VR = ca.reshape(p[o : o + nv * N], nv, N)
+        o += nv * N
+        SL = ca.reshape(p[o:], ns, N - 1)
+        Z = ca.vertcat(X[:, : N - 1], U, X[:, 1:])
+        PS = ca.vertcat(QB[:, : N - 1], QB[:, 1:], TG[:, : N - 1], VR[:, : N - 1], SL)
+        PT = ca.vertcat(QB[:, N - 1], TG[:, N - 1], VR[:, N - 1])
+        Th = U[:nu, :]
+        J_d = c_d * ca.sumsqr(Th[:, 1:] - Th[:, :-1]) if c_d and nu else 0
+
+        g_all, Js_all = self.F_stage.map(N - 1, "serial")(Z, PS)
+        gT, JT = self.F_term(X[:, N - 1], PT)
+        f = ca.sum2(Js_all) + JT + J_d
+        g = ca.vertcat(ca.vec(g_all), gT)
+        jnz = stage_j.map(N - 1, "serial")(Z, PS)
+        grs = stage_gr.map(N - 1, "serial")(Z, PS)
+        jtnz, grT = term_j(X[:, N - 1], PT), term_gr(X[:, N - 1], PT)
+
+        # gradient: scatter-add stage gradients
+        rows = np.concatenate([gidx(k) for k in range(N - 1)] + [xT])
+        A_g = _scatter(rows, self.nw)
+        grad = ca.mtimes(A_g, ca.vertcat(ca.vec(grs), grT))
+        if c_d and nu:
+            grad = grad + ca.gradient(J_d, w)
+
+        # Jacobian of g: every nonzero has one source
+        jr = np.concatenate([k * ng_s + Jr for k in range(N - 1)] + [(N - 1) * ng_s + Jtr])
+        jc = np.concatenate([gidx(k)[Jc] for k in range(N - 1)] + [xT[Jtc]])
+        sp_J, A_J = _assemble(jr, jc, self.ng, self.nw)
+        Jnz = ca.mtimes(A_J, ca.vertcat(ca.vec(jnz), jtnz))
+        jac_g = ca.Function("jac_g", [w, p], [g, ca.MX(sp_J, Jnz)])
+        grad_f = ca.Function("grad_f", [w, p], [f, grad])
+
+        # Hessian of the Lagrangian (upper triangle): stage blocks overlap on x_{k+1}, so sum
+        lf = ca.MX.sym("lam_f")
+        lg = ca.MX.sym("lam_g", self.ng)
+        LAM = ca.reshape(lg[: (N - 1) * ng_s], ng_s, N - 1)
+        hnz = stage_h.map(N - 1, "serial")(Z, PS, ca.repmat(lf, 1, N - 1), LAM)
+        htnz = term_h(X[:, N - 1], PT, lf, lg[(N - 1) * ng_s :])
+        hr = np.concatenate([gidx(k)[Hr] for k in range(N - 1)] + [xT[Htr], Dr])
+        hc = np.concatenate([gidx(k)[Hc] for k in range(N - 1)] + [xT[Htc], Dc])
+        sp_H, A_H = _assemble(hr, hc, self.nw, self.nw)
+        contrib = ca.vertcat(ca.vec(hnz), htnz, lf * ca.DM(Dv)) if len(Dv) else ca.vertcat(ca.vec(hnz), htnz)
+        hess_lag = ca.Function("hess_lag", [w, p, lf, lg], [ca.MX(sp_H, ca.mtimes(A_H, contrib))])
+
+        nlp = {"x": w, "p": p, "f": f, "g": g}
+        opts = {
+            "print_time": False,
+            "jac_g": jac_g,
+            "grad_f": grad_f,
+            "hess_lag": hess_lag,
+            "ipopt": {
+                "print_level": 0,
+                "sb": "yes",
+                "linear_solver": "mumps",
+                "max_iter": int(opt.max_iter),
+                "tol": float(opt.tol),
+                "constr_viol_tol": float(opt.constr_viol_tol),
+                # the initial guess is the reference, close to a solution: start with a small
+                # barrier and decrease it monotonically (fewer iterations than the adaptive rule)
+                "mu_strategy": "monotone",
+                "mu_init": 1e-2,
+                **dict(opt.ipopt_options),
+            },
+        }
+        self.solver = ca.nlpsol("spacetime", "ipopt", nlp, opts)
+
+    # ----------------------------------------------------------------------------- chart
+    def _compose(self, qb, d):
+        parts: list = [None] * self.nq
+        for qa, da in self.scalar_slots:
+            parts[qa] = qb[qa] + d[da]
+        for qa, da in self.quat_slots:
+            qn = quat_mul(qb[qa : qa + 4], quat_gibbs(d[da : da + 3]))
+            for i in range(4):
+                parts[qa + i] = qn[i]
+        return ca.vertcat(*parts)
+
+    def _integration_residual(self, q0, q1, v1, dt):
+        """``(q1 (-) (q0 (+) v1 dt)) / dt`` in qvel units (nv)."""
+        r: list = [None] * self.nv
+        for qa, da in self.scalar_slots:
+            r[da] = (q1[qa] - q0[qa]) / dt - v1[da]
+        for qa, da in self.quat_slots:
+            e = quat_mul(quat_conj(q1[qa : qa + 4]), quat_mul(q0[qa : qa + 4], quat_exp(v1[da : da + 3] * dt)))
+            for i in range(3):
+                r[da + i] = 2.0 * e[1 + i] / dt
+        return ca.vertcat(*r)
+
+    # ----------------------------------------------------------------------------- solve
+    def solve(
+        self,
+        ref_q: np.ndarray,
+        schedule: np.ndarray,
+        *,
+        init_state: tuple[np.ndarray, np.ndarray] | None = None,
+        warm_qpos: np.ndarray | None = None,
+        warm_qvel: np.ndarray | None = None,
+        warm_tau: np.ndarray | None = None,
+        warm_forces: np.ndarray | None = None,
+    ) -> TrajOptResult:
+        """Solve for the reference ``ref_q (N, nq)`` at the solver rate and ``schedule (N, C)``.
+
+        ``init_state = (qpos0, qvel0)`` fixes the first state. ``warm_*`` give initial guesses
+        for the first rows (any number up to ``N``); the rest start at the reference.
+        """
+        N, nq, nv, nu, P, dt = self.N, self.nq, self.nv, self.nu, self.P, self.dt
+        model, opt = self.model, self.options
+        ref_q = np.array(ref_q, float)
+        for qa, _ in self.quat_slots:
+            qq = ref_q[:, qa : qa + 4]
+            qq /= np.linalg.norm(qq, axis=1, keepdims=True)
+            ref_q[:, qa : qa + 4] = np.where(qq[:, :1] < 0, -qq, qq)
+        qb = ref_q.copy()
+        if init_state is not None:
+            qb[0] = init_state[0]
+        sched = np.asarray(schedule, bool)
+        if sched.shape != (N, len(self.points.bodies)):
+            raise InputError(None, f"schedule has shape {sched.shape}; expected ({N}, {len(self.points.bodies)})")
+        pts = self.points
+        plan = contact_plan(model, pts, ref_q, sched, self.options.contact_tol)
+        carrying = plan.active  # (N, P) points on the floor that may carry force
+        # slip parameters per stage (see the stage function)
+        slip_par = np.zeros((N - 1, self.n_slip_par))
+        slip_on = np.zeros((N - 1, len(pts.bodies), 3), bool)
+        for k in range(N - 1):
+            for c, (idx, o) in enumerate(self.slip_layout):
+                ia, ib = plan.slip_a[k, c], plan.slip_b[k, c]
+                n_c = len(idx)
+                if ia >= 0:
+                    slip_par[k, o + int(np.nonzero(idx == ia)[0][0])] = 1.0
+                    slip_on[k, c, :2] = True
+                if ib >= 0:
+                    slip_par[k, o + n_c + int(np.nonzero(idx == ib)[0][0])] = 1.0
+                    slip_par[k, o + n_c + int(np.nonzero(idx == ia)[0][0])] = -1.0
+                    slip_par[k, o + 2 * n_c] = 1.0 / float(np.sum((pts.local[ib] - pts.local[ia]) ** 2))
+                    slip_on[k, c, 2] = True
+
+        # reference contact points (targets) by MuJoCo FK, heights clipped at the floor
+        data = mujoco.MjData(model)
+        tgt = np.zeros((N, P, 3))
+        for k in range(N):
+            data.qpos[:] = ref_q[k]
+            mujoco.mj_kinematics(model, data)
+            for p in range(P):
+                b = pts.point_body[p]
+                tgt[k, p] = data.xpos[b] + data.xmat[b].reshape(3, 3) @ pts.local[p]
+        tgt[..., 2] = np.where(carrying, 0.0, np.maximum(tgt[..., 2], 0.0))
+
+        # ---- initial guess: reference (or warm rows), forces sharing the weight, tau by inverse dynamics
+        q_guess = ref_q.copy()
+        if init_state is not None:
+            q_guess[0] = init_state[0]
+        if warm_qpos is not None:
+            q_guess[: len(warm_qpos)] = warm_qpos[:N]
+        d_guess = chart_coordinates(model, qb, q_guess)
+        v_guess = np.zeros((N, nv))
+        for k in range(1, N):
+            mujoco.mj_differentiatePos(model, v_guess[k], dt, q_guess[k - 1], q_guess[k])
+        v_guess[0] = v_guess[1]
+        if init_state is not None:
+            v_guess[0] = init_state[1]
+        if warm_qvel is not None:
+            v_guess[: len(warm_qvel)] = warm_qvel[:N]
+        f_guess = np.zeros((N - 1, P, 3))
+        n_on = carrying[: N - 1].sum(axis=1)
+        f_guess[..., 2] = np.where(carrying[: N - 1], 1.0 / np.maximum(n_on, 1)[:, None], 0.0)
+        if warm_forces is not None:
+            f_guess[: len(warm_forces)] = warm_forces[: N - 1] / self.weight
+        f_guess[~carrying[: N - 1]] = 0.0
+        tau_guess = np.zeros((N - 1, nu))
+        A = self.moment.T * self.tau_scale[None, :]
+        X0 = np.concatenate([d_guess, v_guess], axis=1)
+        v_ref = np.zeros((N, nv))
+        for k in range(1, N):
+            mujoco.mj_differentiatePos(model, v_ref[k], dt, ref_q[k - 1], ref_q[k])
+        v_ref[0] = v_ref[1]
+        for k in range(N - 1):
+            u0 = np.concatenate([np.zeros(nu), f_guess[k].ravel()])
+            z0 = np.concatenate([X0[k], u0, X0[k + 1]])
+            p0 = np.concatenate([qb[k], qb[k + 1], tgt[k].ravel(), v_ref[k], slip_par[k]])
+            res = np.asarray(self.F_stage(z0, p0)[0]).ravel()[:nv]
+            tau_guess[k] = np.linalg.lstsq(A[6:], res[6:] * self.weight, rcond=None)[0]
+        if warm_tau is not None:
+            tau_guess[: len(warm_tau)] = warm_tau[: N - 1] / self.tau_scale
+        tau_guess = np.clip(tau_guess, self.tau_lo / self.tau_scale, self.tau_hi / self.tau_scale)
+
+        # ---- variable bounds
+        step = opt.max_angular_step / dt
+        xlo, xhi = np.full((N, 2 * nv), -np.inf), np.full((N, 2 * nv), np.inf)
+        for _, da in self.quat_slots:
+            xlo[:, nv + da : nv + da + 3], xhi[:, nv + da : nv + da + 3] = -step, step
+            xlo[:, da : da + 3], xhi[:, da : da + 3] = -4.0, 4.0  # Gibbs |d| < 4: within ~127 degrees of qb
+        if opt.joint_limits:
+            for j in range(model.njnt):
+                if model.jnt_limited[j] and model.jnt_type[j] not in (_FREE, _BALL):
+                    qa, da = int(model.jnt_qposadr[j]), int(model.jnt_dofadr[j])
+                    xlo[:, da] = model.jnt_range[j, 0] - qb[:, qa]
+                    xhi[:, da] = model.jnt_range[j, 1] - qb[:, qa]
+        if init_state is not None:
+            xlo[0, :nv] = xhi[0, :nv] = 0.0
+            xlo[0, nv:] = xhi[0, nv:] = init_state[1]
+        ulo, uhi = np.zeros((N - 1, nu + 3 * P)), np.zeros((N - 1, nu + 3 * P))
+        ulo[:, :nu] = self.tau_lo / self.tau_scale if opt.torque_limits else -np.inf
+        uhi[:, :nu] = self.tau_hi / self.tau_scale if opt.torque_limits else np.inf
+        flo, fhi = np.zeros((N - 1, P, 3)), np.zeros((N - 1, P, 3))
+        cr = carrying[: N - 1]
+        flo[cr, :2], fhi[cr, :2], fhi[cr, 2] = -np.inf, np.inf, np.inf
+        ulo[:, nu:], uhi[:, nu:] = flo.reshape(N - 1, -1), fhi.reshape(N - 1, -1)
+        x0 = np.clip(X0, xlo, xhi)
+        u0 = np.clip(np.concatenate([tau_guess, f_guess.reshape(N - 1, -1)], axis=1), ulo, uhi)
+        lbw = np.concatenate([xlo.ravel(), ulo.ravel()])
+        ubw = np.concatenate([xhi.ravel(), uhi.ravel()])
+        w0 = np.concatenate([x0.ravel(), u0.ravel()])
+
+        # ---- constraint bounds: stage [dyn nv, int nv, z P, slip 3C, cone 4P, ball nb], terminal [z P, ball nb]
+        nb = len(self.ball_limits)
+        cos2 = np.array([np.cos(min(r, np.pi) / 2.0) ** 2 for _, r in self.ball_limits])
+        zlo = np.where(plan.zeq | plan.guard, 0.0, -np.inf)  # implied corners and near-duplicates: no row
+        zhi = np.where(plan.zeq, 0.0, np.inf)
+        slo = np.where(slip_on.reshape(N - 1, -1), 0.0, -np.inf)
+        shi = np.where(slip_on.reshape(N - 1, -1), 0.0, np.inf)
+        # cone rows of points without force are constant (0 >= 0): leave them out (infinite bounds)
+        clo = np.where(np.repeat(cr, 4, axis=1), 0.0, -np.inf)
+        llo = np.tile(cos2, (N - 1, 1))
+        if init_state is not None:  # frame 0 is fixed: its own rows would have no free variable
+            zlo[0], zhi[0], llo[0] = -np.inf, np.inf, -np.inf
+        zeros = np.zeros((N - 1, 2 * nv))
+        lbs = np.concatenate([zeros, zlo[:-1], slo, clo, llo], axis=1)
+        ubs = np.concatenate([zeros, zhi[:-1], shi, np.full((N - 1, 4 * P), np.inf), np.ones((N - 1, nb))], axis=1)
+        lbg = np.concatenate([lbs.ravel(), zlo[-1], cos2])
+        ubg = np.concatenate([ubs.ravel(), zhi[-1], np.ones(nb)])
+        assert lbs.shape[1] == self.ng_stage and len(lbg) == self.ng, (lbs.shape, self.ng_stage, len(lbg), self.ng)
+        par = np.concatenate([qb.ravel(), tgt.reshape(N, 3 * P).ravel(), v_ref.ravel(), slip_par.ravel()])
+
+        t0 = time.perf_counter()
+        sol = self.solver(x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg, p=par)
+        solve_s = time.perf_counter() - t0
+        st = self.solver.stats()
+        wopt = np.asarray(sol["x"]).ravel()
+        gopt = np.asarray(sol["g"]).ravel()
+
+        X = wopt[: N * self.nx].reshape(N, self.nx)
+        U = wopt[N * self.nx :].reshape(N - 1, self.nuu)
+        d_opt, v_opt = X[:, :nv], X[:, nv:]
+        t_opt = U[:, :nu] * self.tau_scale
+        f_opt = U[:, nu:].reshape(N - 1, P, 3) * self.weight
+        q_opt = np.stack([np.asarray(self.F_q(d_opt[k], qb[k])).ravel() for k in range(N)])
+        pos = np.stack([np.asarray(self.F_pts(d_opt[k], qb[k])[0]).reshape(P, 3) for k in range(N)])
+        return TrajOptResult(
+            qpos=q_opt,
+            qvel=v_opt,
+            qpos_fps=float(opt.fps),
+            tau=t_opt,
+            contact_forces=f_opt,
+            contact_positions=pos,
+            contacts=sched,
+            contact_active=plan.active.copy(),
+            points=pts,
+            iterations=int(st.get("iter_count", -1)),
+            status=str(st.get("return_status", "unknown")),
+            success=bool(st.get("success", False)),
+            solve_s=float(solve_s),
+            build_s=float(self.build_s),
+            objective=float(sol["f"]),
+            info={"constr_viol": float(np.max(np.abs(np.clip(gopt, lbg, ubg) - gopt), initial=0.0))},
+        )
+
+
+def _scatter(rows: np.ndarray, n: int) -> ca.DM:
+    """``(n, len(rows))`` 0/1 matrix adding entry ``t`` of a vector into row ``rows[t]``."""
+    from scipy.sparse import csc_matrix
+
+    m = csc_matrix((np.ones(len(rows)), (rows, np.arange(len(rows)))), shape=(n, len(rows)))
+    return ca.DM(ca.Sparsity(n, len(rows), m.indptr.tolist(), m.indices.tolist()), m.data.tolist())
+
+
+def _assemble(rows: np.ndarray, cols: np.ndarray, nrow: int, ncol: int) -> tuple[ca.Sparsity, ca.DM]:
+    """Sparsity of the matrix with entries at ``(rows, cols)`` (duplicates summed) and the 0/1
+    matrix mapping the entry values (in the given order) to its column-major nonzeros."""
+    from scipy.sparse import csc_matrix
+
+    key = np.asarray(cols, np.int64) * nrow + np.asarray(rows, np.int64)
+    uniq, where = np.unique(key, return_inverse=True)  # sorted by (col, row): column-major order
+    ur, uc = uniq % nrow, uniq // nrow
+    m = csc_matrix((np.ones(len(uniq)), (ur, uc)), shape=(nrow, ncol))
+    m.sort_indices()
+    sp = ca.Sparsity(nrow, ncol, m.indptr.tolist(), m.indices.tolist())
+    return sp, _scatter(where, len(uniq))
+
+
+def _check_inputs(
+    model: mujoco.MjModel, ref_qpos: np.ndarray, ref_fps: float, contacts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    q = np.asarray(ref_qpos, dtype=float)
+    if q.ndim != 2 or q.shape[1] != model.nq or q.shape[0] < 2:
+        raise InputError(None, f"ref_qpos has shape {q.shape}; expected (T >= 2, nq = {model.nq})")
+    if not np.all(np.isfinite(q)):
+        raise InputError(None, "ref_qpos has non-finite values")
+    c = np.asarray(contacts)
+    if c.ndim != 2 or c.shape[0] != q.shape[0]:
+        raise InputError(None, f"contacts has shape {c.shape}; expected (T = {q.shape[0]}, C)")
+    if not np.isfinite(ref_fps) or ref_fps <= 0:
+        raise UsageError(f"ref_fps must be positive; got {ref_fps}")
+    return q, c.astype(bool)
+
+
+def spacetime(
+    model: mujoco.MjModel,
+    ref_qpos: np.ndarray,
+    ref_fps: float,
+    contacts: np.ndarray,
+    *,
+    options: SpacetimeOptions | None = None,
+    contact_bodies: Sequence[str] | None = None,
+    init_state: tuple[np.ndarray, np.ndarray] | None = None,
+) -> TrajOptResult:
+    """Optimise one window: the physically consistent motion closest to ``ref_qpos``.
+
+    Args:
+        model: floating-base MjModel (free root first, motor actuators on the other joints,
+            box feet, floor at ``z = 0``).
+        ref_qpos: ``(T, nq)`` reference at ``ref_fps``.
+        contacts: ``(T, C)`` bool, column ``c`` = body ``contact_bodies[c]`` on the floor
+            (default bodies: those with box geoms, see :func:`default_contact_bodies`).
+        options: :class:`SpacetimeOptions` (solver rate, weights, Ipopt settings).
+        init_state: ``(qpos (nq,), qvel (nv,))`` to fix the first state.
+
+    Returns:
+        :class:`TrajOptResult` at ``options.fps``.
+    """
+    options = options or SpacetimeOptions()
+    q, c = _check_inputs(model, ref_qpos, ref_fps, contacts)
+    bodies = tuple(contact_bodies) if contact_bodies is not None else default_contact_bodies(model)
+    if c.shape[1] != len(bodies):
+        raise InputError(None, f"contacts has {c.shape[1]} columns; contact bodies are {', '.join(bodies)}")
+    qr = resample_qpos(model, q, ref_fps, options.fps)
+    sched = resample_schedule(c, ref_fps, options.fps, len(qr))
+    pts = contact_points(model, bodies, qr, sched)
+    prob = SpacetimeProblem(model, pts, len(qr), options)
+    return prob.solve(qr, sched, init_state=init_state)
+
+
+class DynamicsResidual(NamedTuple):
+    """Independent check of a :class:`TrajOptResult` with C MuJoCo (contacts and constraints off).
+
+    Attributes:
+        root: ``(N - 1, 6)`` root rows of ``qfrc_inverse - J_c^T f`` (N for the linear rows, N m
+            for the angular rows, body frame as MuJoCo's free joint): the wrench neither the
+            contact forces nor any actuator explains (zero for a physical motion).
+        joints: ``(N - 1, nv - 6)`` joint rows of ``qfrc_inverse - J_c^T f - moment^T tau``.
+        root_wrench: ``(N - 1, 6)`` the root rows of ``qfrc_inverse`` alone (what contacts must carry).
+        weight: body weight ``m |g|`` (N).
+    """
+
+    root: np.ndarray
+    joints: np.ndarray
+    root_wrench: np.ndarray
+    weight: float
+
+
+def dynamics_residual(model: mujoco.MjModel, result: TrajOptResult) -> DynamicsResidual:
+    """Recompute the dynamics of ``result`` with ``mj_inverse`` on its qpos.
+
+    Velocities come from ``mj_differentiatePos`` of consecutive qpos (the first from
+    ``result.qvel[0]``), accelerations from their differences at ``result.qpos_fps``; contact
+    Jacobians from ``mj_jac`` at the contact points.
+    """
+    m = copy.copy(model)  # the caller's model (maybe shared by a cache) keeps its flags
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT
+    d = mujoco.MjData(m)
+    N = result.qpos.shape[0]
+    dt = 1.0 / result.qpos_fps
+    v = np.zeros((N, m.nv))
+    v[0] = result.qvel[0]
+    for k in range(1, N):
+        mujoco.mj_differentiatePos(m, v[k], dt, result.qpos[k - 1], result.qpos[k])
+    moment, _, _, _ = _actuation(m, 1.0)
+    pts = result.points
+    root, joints, wrench = np.zeros((N - 1, 6)), np.zeros((N - 1, m.nv - 6)), np.zeros((N - 1, 6))
+    jacp = np.zeros((3, m.nv))
+    for k in range(N - 1):
+        d.qpos[:], d.qvel[:], d.qacc[:] = result.qpos[k], v[k], (v[k + 1] - v[k]) / dt
+        mujoco.mj_inverse(m, d)
+        gen = d.qfrc_inverse.copy()
+        wrench[k] = gen[:6]
+        for p in range(len(pts.local)):
+            b = int(pts.point_body[p])
+            x = d.xpos[b] + d.xmat[b].reshape(3, 3) @ pts.local[p]
+            mujoco.mj_jac(m, d, jacp, None, x, b)
+            gen -= jacp.T @ result.contact_forces[k, p]
+        root[k] = gen[:6]
+        joints[k] = (gen - moment.T @ result.tau[k])[6:]
+    weight = float(np.sum(m.body_mass) * np.linalg.norm(m.opt.gravity))
+    return DynamicsResidual(root=root, joints=joints, root_wrench=wrench, weight=weight)

@@ -1,0 +1,437 @@
+"""physproj.solvers: symbolic dynamics against C MuJoCo, spacetime solves checked by mj_inverse.
+
+The small test model (built here with MjSpec) has what the humanoid has (free pelvis, ball joints,
+hinges, capsules, box feet, floor) plus what the symbolic dynamics must also get right: a body
+with two hinges, off-centre joint anchors, a hinge ``ref`` (qpos0 != 0), armature, damping, a
+hinge spring and a tilted body frame.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import casadi as ca
+import mujoco
+import numpy as np
+import pytest
+
+from physproj.errors import InputError, UsageError
+from physproj.solvers import (
+    SpacetimeOptions,
+    default_contact_bodies,
+    dynamics_residual,
+    optimise_clip,
+    rigid_body_model,
+    rne,
+    spacetime,
+    window_starts,
+)
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+G = 9.81
+
+
+# ------------------------------------------------------------------------------------ model
+def small_model() -> mujoco.MjModel:
+    """Free pelvis; ball waist; arms (ball shoulder, hinge elbow); legs: ball hip, hinge knee,
+    two hinges in the foot body (ankle pitch, ankle roll with ref), box feet."""
+    Gm, J = mujoco.mjtGeom, mujoco.mjtJoint
+    s = mujoco.MjSpec()
+    s.compiler.degree = False
+    s.option.timestep = 0.002
+    s.worldbody.add_geom(type=Gm.mjGEOM_PLANE, size=[5, 5, 0.1])
+    pelvis = s.worldbody.add_body(name="pelvis", pos=[0, 0, 0.95])
+    pelvis.add_freejoint(name="root")
+    pelvis.add_geom(type=Gm.mjGEOM_CAPSULE, fromto=[0, -0.09, 0, 0, 0.09, 0], size=[0.07, 0, 0])
+    torso = pelvis.add_body(name="torso", pos=[0, 0, 0.1], quat=[0.995, 0.0, 0.0998, 0.0])
+    torso.add_joint(name="waist", type=J.mjJNT_BALL, pos=[0, 0, -0.02], range=[0, 1.0], armature=0.01, damping=0.5)
+    torso.add_geom(type=Gm.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0.02, 0, 0.35], size=[0.08, 0, 0])
+    torso.add_geom(type=Gm.mjGEOM_SPHERE, pos=[0, 0, 0.5], size=[0.1, 0, 0])
+    for side, y in (("l", 0.2), ("r", -0.2)):
+        arm = torso.add_body(name=f"{side}_arm", pos=[0, y, 0.35])
+        arm.add_joint(name=f"{side}_shoulder", type=J.mjJNT_BALL)
+        arm.add_geom(type=Gm.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, -0.28], size=[0.04, 0, 0])
+        fore = arm.add_body(name=f"{side}_forearm", pos=[0, 0, -0.3])
+        fore.add_joint(name=f"{side}_elbow", type=J.mjJNT_HINGE, axis=[0, 1, 0], range=[-2.5, 0])
+        fore.add_geom(type=Gm.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0.05, 0, -0.25], size=[0.035, 0, 0])
+    for side, y in (("l", 0.1), ("r", -0.1)):
+        thigh = pelvis.add_body(name=f"{side}_thigh", pos=[0, y, -0.05])
+        thigh.add_joint(name=f"{side}_hip", type=J.mjJNT_BALL, range=[0, 2.0])
+        thigh.add_geom(type=Gm.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0.01, -0.4], size=[0.06, 0, 0])
+        shin = thigh.add_body(name=f"{side}_shin", pos=[0, 0, -0.42])
+        shin.add_joint(
+            name=f"{side}_knee",
+            type=J.mjJNT_HINGE,
+            axis=[0, 1, 0],
+            range=[0, 2.6],
+            pos=[0, 0, 0.01],
+            damping=1.0,
+            armature=0.02,
+            stiffness=2.0,
+        )
+        shin.add_geom(type=Gm.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, -0.38], size=[0.05, 0, 0])
+        foot = shin.add_body(name=f"{side}_foot", pos=[0, 0, -0.43])
+        foot.add_joint(name=f"{side}_ankle_y", type=J.mjJNT_HINGE, axis=[0, 1, 0], range=[-0.8, 0.8])
+        foot.add_joint(
+            name=f"{side}_ankle_x", type=J.mjJNT_HINGE, axis=[1, 0, 0], range=[-0.5, 0.5], pos=[0, 0, 0.01], ref=0.1
+        )
+        foot.add_geom(type=Gm.mjGEOM_BOX, pos=[0.05, 0, -0.025], size=[0.1, 0.05, 0.025])
+    m0 = s.compile()
+    for j in range(m0.njnt):
+        t = m0.jnt_type[j]
+        if t == J.mjJNT_FREE:
+            continue
+        name = mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_JOINT, j)
+        gears = np.eye(6)[:3] if t == J.mjJNT_BALL else np.eye(6)[:1]
+        for i, g in enumerate(gears):
+            s.add_actuator(
+                name=f"{name}_{i}",
+                target=name,
+                trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                gear=g,
+                ctrlrange=[-300, 300],
+                ctrllimited=True,
+            )
+    return s.compile()
+
+
+@pytest.fixture(scope="module")
+def model() -> mujoco.MjModel:
+    return small_model()
+
+
+def random_state(m: mujoco.MjModel, rng: np.random.Generator):
+    q = m.qpos0.copy()
+    mujoco.mj_integratePos(m, q, rng.normal(size=m.nv), 1.0)
+    q[:3] = rng.normal(size=3)
+    return q, 2.0 * rng.normal(size=m.nv), 5.0 * rng.normal(size=m.nv)
+
+
+def no_constraints(m: mujoco.MjModel) -> mujoco.MjModel:
+    m = copy.copy(m)
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT
+    return m
+
+
+# ------------------------------------------------------------------------------------ dynamics
+def test_rne_and_mass_matrix_match_mujoco(model):
+    m = no_constraints(model)
+    assert np.any(m.dof_armature) and np.any(m.dof_damping) and np.any(m.jnt_stiffness) and np.any(m.qpos0 != 0)
+    rbm = rigid_body_model(m)
+    f = rbm.rne_function()
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        q, v, a = random_state(m, rng)
+        d.qpos[:], d.qvel[:], d.qacc[:] = q, v, a
+        mujoco.mj_inverse(m, d)
+        tau = np.asarray(f(q, v, a)).ravel()
+        assert np.max(np.abs(tau - d.qfrc_inverse)) < 1e-6 * max(1.0, np.max(np.abs(d.qfrc_inverse)))
+        assert np.allclose(rne(rbm, q, v, a), tau, atol=1e-9)
+        # mj_rne (no passive forces) against the symbolic RNE without them
+        out = np.zeros(m.nv)
+        mujoco.mj_rne(m, d, 1, out)
+        assert np.max(np.abs(np.asarray(rbm.rne(q, v, a, passive=False)).ravel() - out)) < 1e-6
+        mujoco.mj_forward(m, d)
+        Mf = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, Mf)
+        assert np.max(np.abs(np.asarray(rbm.mass_matrix(ca.DM(q))) - Mf)) < 1e-9
+
+
+def test_kinematics_points_and_jacobian_transpose_match_mujoco(model):
+    m = no_constraints(model)
+    rbm = rigid_body_model(m)
+    fk = rbm.kinematics_function()
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(1)
+    jacp = np.zeros((3, m.nv))
+    for _ in range(4):
+        q, v, a = random_state(m, rng)
+        d.qpos[:], d.qvel[:] = q, v
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        xp, xq = (np.asarray(o).T for o in fk(q))
+        assert np.max(np.abs(xp - d.xpos)) < 1e-9
+        sign = np.sign(np.sum(xq * d.xquat, axis=1))[:, None]
+        assert np.max(np.abs(xq * sign - d.xquat)) < 1e-9
+        kin = rbm.kinematics(ca.DM(q))
+        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "l_foot")
+        local = np.array([0.15, -0.05, -0.05])
+        x = np.asarray(rbm.point(kin, b, local)).ravel()
+        assert np.allclose(x, d.xpos[b] + d.xmat[b].reshape(3, 3) @ local, atol=1e-12)
+        mujoco.mj_jac(m, d, jacp, None, x, b)
+        assert np.allclose(np.asarray(rbm.point_velocity(kin, v, b, ca.DM(x))).ravel(), jacp @ v, atol=1e-9)
+        # an external force at the point subtracts J^T F from the inverse dynamics
+        from physproj.solvers.dynamics import ExternalForce
+
+        F = np.array([30.0, -20.0, 400.0])
+        with_f = np.asarray(rbm.rne(q, v, a, [ExternalForce(b, ca.DM(x), ca.DM(F))])).ravel()
+        assert np.allclose(with_f, rne(rbm, q, v, a) - jacp.T @ F, atol=1e-8)
+
+
+def test_integrate_matches_mj_integratePos_and_free_joint_convention(model):
+    m = model
+    rbm = rigid_body_model(m)
+    rng = np.random.default_rng(2)
+    for scale in (1e-3, 0.3, 3.0):  # per-step rotation angles up to ~5 rad
+        q, _, _ = random_state(m, rng)
+        v = scale * rng.normal(size=m.nv)
+        for dt in (1.0 / 30, 1.0):
+            ref = q.copy()
+            mujoco.mj_integratePos(m, ref, v, dt)
+            ours = np.asarray(rbm.integrate(q, v, dt)).ravel()
+            assert np.max(np.abs(ours - ref)) < 1e-10
+    # MuJoCo's free joint: linear velocity in the world frame, angular velocity in the body frame
+    q = m.qpos0.copy()
+    q[3:7] = [np.cos(0.4), 0.0, 0.0, np.sin(0.4)]  # yawed 0.8 rad
+    v = np.zeros(m.nv)
+    v[0], v[3] = 1.0, 0.5  # world x; roll about the BODY x axis
+    q1 = q.copy()
+    mujoco.mj_integratePos(m, q1, v, 0.1)
+    assert np.allclose(q1[:3] - q[:3], [0.1, 0.0, 0.0])
+    body_x = np.array([np.cos(0.8), np.sin(0.8), 0.0])
+    dq = np.zeros(4)
+    mujoco.mju_mulQuat(dq, np.array([q[3], -q[4], -q[5], -q[6]]), q1[3:7])  # q^-1 q1: local increment
+    assert np.allclose(dq[1:] / np.linalg.norm(dq[1:]), [1.0, 0.0, 0.0], atol=1e-9)
+    world = np.zeros(4)
+    mujoco.mju_mulQuat(world, q1[3:7], np.array([q[3], -q[4], -q[5], -q[6]]))  # q1 q^-1: world increment
+    assert np.allclose(world[1:] / np.linalg.norm(world[1:]), body_x, atol=1e-9)
+    assert np.max(np.abs(np.asarray(rbm.integrate(q, v, 0.1)).ravel() - q1)) < 1e-12
+
+
+def test_rne_matches_mujoco_on_built_humanoid():
+    humanoid = pytest.importorskip("physproj.humanoid")
+    path = DATA / "deepmimic" / "humanoid3d_jump.txt"
+    if not path.exists():
+        pytest.skip(f"{path} not found: shared data absent")
+    from physproj.io import load
+
+    clip = load(path, format="deepmimic")[0]
+    h = humanoid.build_humanoid(clip.skeleton, reference=clip)
+    m = no_constraints(h.model)
+    rbm = rigid_body_model(m)
+    f = rbm.rne_function()
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(3)
+    qs = h.qpos_from_motion(clip)
+    for k in (0, 40, 80):
+        v, a = rng.normal(size=m.nv), 5 * rng.normal(size=m.nv)
+        d.qpos[:], d.qvel[:], d.qacc[:] = qs[k], v, a
+        mujoco.mj_inverse(m, d)
+        assert np.max(np.abs(np.asarray(f(qs[k], v, a)).ravel() - d.qfrc_inverse)) < 1e-6
+
+
+# ------------------------------------------------------------------------------------ references
+def _leg_angles(D: float, L1: float = 0.42, L2: float = 0.43) -> tuple[float, float]:
+    """Thigh (forward) and shin (backward) angles from vertical with hip-ankle distance ``D``."""
+    lo, hi = 0.0, np.pi / 2
+    for _ in range(60):
+        p1 = 0.5 * (lo + hi)
+        p2 = np.arcsin(np.clip(L1 * np.sin(p1) / L2, -1, 1))
+        lo, hi = (p1, hi) if L1 * np.cos(p1) + L2 * np.cos(p2) > D else (lo, p1)
+    return p1, p2
+
+
+def _pose(m: mujoco.MjModel, pelvis_z: float, D: float, y: float = 0.0) -> np.ndarray:
+    q = m.qpos0.copy()
+    q[1], q[2] = y, pelvis_z
+    p1, p2 = _leg_angles(D)
+
+    def adr(n):
+        return m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)]
+
+    for side in "lr":
+        q[adr(f"{side}_hip") : adr(f"{side}_hip") + 4] = [np.cos(-p1 / 2), 0, np.sin(-p1 / 2), 0]
+        q[adr(f"{side}_knee")] = p1 + p2
+        q[adr(f"{side}_ankle_y")] = -p2
+    return q
+
+
+def standing_reference(m: mujoco.MjModel, seconds: float = 0.5, fps: float = 60.0):
+    """Feet flat, knees slightly bent, the pelvis swaying 2 cm sideways."""
+    t = np.arange(int(round(seconds * fps)) + 1) / fps
+    q = np.stack([_pose(m, 0.1 + 0.83, 0.83, y=0.02 * np.sin(2 * np.pi * ti)) for ti in t])
+    return q, np.ones((len(t), 2), bool), fps
+
+
+def hop_reference(m: mujoco.MjModel, fps: float = 30.0):
+    """Crouch, push off, 0.2 s flight (legs straight, ballistic pelvis), land and absorb: 0.75 s."""
+    t = np.arange(0, 0.75 + 1e-9, 1 / fps)
+
+    def s(a, b, x):
+        return 0.5 - 0.5 * np.cos(np.pi * np.clip((x - a) / (b - a), 0, 1))
+
+    D = 0.85 - (0.1 * s(0.0, 0.2, t) - 0.1 * s(0.2, 0.3, t)) - (0.07 * s(0.5, 0.6, t) - 0.07 * s(0.6, 0.75, t))
+    flight = (t > 0.3) & (t < 0.5)
+    v0 = G * 0.2 / 2
+    z = 0.1 + D + np.where(flight, v0 * (t - 0.3) - 0.5 * G * (t - 0.3) ** 2, 0.0)
+    q = np.stack([_pose(m, z[i], D[i]) for i in range(len(t))])
+    return q, np.repeat(~flight[:, None], 2, axis=1), fps
+
+
+# ------------------------------------------------------------------------------------ checks
+def check_physical(m: mujoco.MjModel, r, *, mu: float = 1.0) -> dict:
+    """Every property a spacetime result promises, checked with C MuJoCo; returns the numbers."""
+    res = dynamics_residual(m, r)
+    W = res.weight
+    out = {
+        "root_force_resid": float(np.abs(res.root[:, :3]).max() / W),
+        "root_torque_resid": float(np.abs(res.root[:, 3:]).max() / W),  # N m per N of weight
+        "joint_resid": float(np.abs(res.joints).max()),
+    }
+    assert out["root_force_resid"] < 0.01 and out["root_torque_resid"] < 0.01, out
+    assert out["joint_resid"] < 1e-2, out
+    f = r.contact_forces
+    fz, ft = f[..., 2], np.linalg.norm(f[..., :2], axis=-1)
+    assert np.all(fz >= -1e-6 * W)
+    assert np.all(ft <= mu * fz + 1e-6 * W), "force outside the friction cone"
+    act = r.contact_active
+    assert not np.any(act[~r.contacts[:, r.points.point_group]]), "active point of a swing body"
+    assert np.all(f[~act[:-1]] == 0.0), "force at a point off the floor"
+    z = r.contact_positions[..., 2]
+    assert z.min() > -1e-6, "contact point below the floor"
+    assert np.abs(z[act]).max(initial=0.0) < 1e-6, "stance point off the floor"
+    both = act[1:] & act[:-1]
+    slip = np.linalg.norm(r.contact_positions[1:, :, :2] - r.contact_positions[:-1, :, :2], axis=-1)
+    assert slip[both].max(initial=0.0) < 1e-6, "stance point slides"
+    # torques within the actuator limits
+    lim = m.actuator_ctrlrange[:, 1]
+    assert np.all(np.abs(r.tau) <= lim + 1e-6)
+    # the stance wrench is explained by SOME cone-feasible forces (least squares on the pyramid)
+    out["fit_resid"] = _pyramid_fit(m, r, res, mu)
+    assert out["fit_resid"] < 0.01, out
+    return out
+
+
+def _pyramid_fit(m: mujoco.MjModel, r, res, mu: float) -> float:
+    """max over frames of |root wrench - J^T f| / weight for the best f >= 0 on the pyramid
+    edges at the stance points (scipy NNLS) -- independent of the solver's forces."""
+    from scipy.optimize import nnls
+
+    d = mujoco.MjData(m)
+    jacp = np.zeros((3, m.nv))
+    c = mu / np.sqrt(2)
+    edges = np.array([[-c, 0, 1], [c, 0, 1], [0, -c, 1], [0, c, 1]])
+    worst = 0.0
+    for k in range(len(r.tau)):
+        cols = []
+        d.qpos[:] = r.qpos[k]
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        for p in np.nonzero(r.contact_active[k])[0]:
+            b = int(r.points.point_body[p])
+            x = d.xpos[b] + d.xmat[b].reshape(3, 3) @ r.points.local[p]
+            mujoco.mj_jac(m, d, jacp, None, x, b)
+            cols += [jacp[:, :6].T @ e for e in edges]
+        w = res.root_wrench[k]
+        if cols:
+            A = np.array(cols).T
+            _, rn = nnls(A, w)
+        else:
+            rn = np.linalg.norm(w)
+        worst = max(worst, rn / res.weight)
+    return worst
+
+
+# ------------------------------------------------------------------------------------ spacetime
+@pytest.fixture(scope="module")
+def standing(model):
+    q, c, fps = standing_reference(model)
+    return q, c, fps, spacetime(model, q, fps, c)
+
+
+def test_standing_reference_solves_to_optimality(model, standing):
+    q, c, fps, r = standing
+    assert r.status == "Solve_Succeeded" and r.success
+    assert r.qpos.shape == (16, model.nq) and r.qpos_fps == 30.0  # 0.5 s at 30 Hz
+    assert r.tau.shape == (15, model.nu) and r.contact_forces.shape == (15, 8, 3)
+    nums = check_physical(model, r)
+    print(f"standing 0.5 s: {r.iterations} iterations, {r.solve_s:.2f} s, {nums}")
+    # the feet carry the weight (the pelvis sways slowly: small vertical accelerations)
+    W = float(np.sum(model.body_mass) * G)
+    assert np.allclose(r.contact_forces[1:, :, 2].sum(axis=1), W, rtol=0.05)
+    # and the motion stays close to the reference (it is already nearly feasible)
+    ref = q[::2]
+    assert np.abs(r.qpos[:, :3] - ref[:, :3]).max() < 0.02
+
+
+def test_hop_solves_with_ballistic_flight(model):
+    q, c, fps = hop_reference(model)
+    r = spacetime(model, q, fps, c)
+    assert r.success, r.status
+    nums = check_physical(model, r)
+    res = dynamics_residual(model, r)
+    flight = ~r.contacts[:-1].any(axis=1)
+    assert flight.sum() >= 4
+    assert np.all(r.contact_forces[flight] == 0.0)
+    # with no contact force the root wrench MuJoCo needs is zero: the flight is ballistic
+    assert np.abs(res.root_wrench[flight]).max() / res.weight < 0.01
+    # the body really leaves the floor: all contact points above it mid-flight
+    mid = np.nonzero(flight)[0][len(np.nonzero(flight)[0]) // 2]
+    assert r.contact_positions[mid, :, 2].min() > 0.02
+    assert r.qpos[:, 2].max() > 0.98
+    per_s = r.solve_s / 0.75
+    print(f"hop 0.75 s: {r.iterations} iterations, {r.solve_s:.2f} s ({per_s:.2f} s per clip-second), {nums}")
+
+
+def test_windows_stitch_continuously(model):
+    q, c, fps = hop_reference(model)
+    r = optimise_clip(model, q, fps, c, window_s=0.4, overlap_s=0.1)
+    wins = r.info["windows"]
+    assert [(w["start"], w["frames"]) for w in wins] == [(0, 13), (10, 13)] and r.success
+    assert r.qpos.shape == (23, model.nq) and r.tau.shape == (22, model.nu)
+    # consistent integration everywhere, junctions included
+    v = np.zeros(model.nv)
+    for k in range(1, len(r.qpos)):
+        mujoco.mj_differentiatePos(model, v, 1 / r.qpos_fps, r.qpos[k - 1], r.qpos[k])
+        assert np.max(np.abs(v - r.qvel[k])) < 1e-6
+    nums = check_physical(model, r)
+    print(f"windows: {r.iterations} iterations in {len(wins)} windows, {r.solve_s:.2f} s, {nums}")
+
+
+def test_window_starts():
+    assert window_starts(28, 16, 6) == [(0, 16), (10, 16), (20, 8)]
+    assert window_starts(22, 16, 6) == [(0, 16), (10, 12)]
+    assert window_starts(27, 16, 6) == [(0, 16), (10, 16), (20, 7)]
+    assert window_starts(17, 16, 1) == [(0, 17)]  # a 2-frame tail joins the previous window
+    assert window_starts(16, 16, 6) == [(0, 16)]
+    with pytest.raises(UsageError):
+        window_starts(28, 16, 15)
+
+
+def test_spacetime_on_built_humanoid():
+    humanoid = pytest.importorskip("physproj.humanoid")
+    path = DATA / "deepmimic" / "humanoid3d_jump.txt"
+    if not path.exists():
+        pytest.skip(f"{path} not found: shared data absent")
+    from physproj.io import load
+
+    clip = load(path, format="deepmimic")[0]
+    h = humanoid.build_humanoid(clip.skeleton, reference=clip)
+    m = h.model
+    qs = h.qpos_from_motion(clip)[:25]  # 0.4 s of standing before the jump's crouch
+    bodies = default_contact_bodies(m)
+    c = np.ones((len(qs), len(bodies)), bool)
+    r = spacetime(m, qs, clip.fps, c)
+    assert r.success, r.status
+    nums = check_physical(m, r)
+    print(f"humanoid {m.nv} dofs, 0.4 s: {r.iterations} iterations, {r.solve_s:.2f} s, {nums}")
+
+
+def test_bad_inputs(model):
+    q, c, fps = standing_reference(model, seconds=0.1)
+    with pytest.raises(InputError):
+        spacetime(model, q[:, :-1], fps, c)
+    with pytest.raises(InputError):
+        spacetime(model, q, fps, c[:, :1])
+    bad = q.copy()
+    bad[2, 4] = np.nan
+    with pytest.raises(InputError):
+        spacetime(model, bad, fps, c)
+    with pytest.raises(UsageError):
+        spacetime(model, q, fps, c, contact_bodies=["l_foot", "nope"])
+    with pytest.raises(UsageError):
+        spacetime(model, q, fps, c, contact_bodies=["l_foot", "l_shin"])  # no box geom
+    with pytest.raises(InputError):
+        spacetime(model, q[:2], fps, c[:2], options=SpacetimeOptions(fps=30.0))  # 2 frames at 30 Hz
