@@ -26,9 +26,30 @@ from .motion import Motion
 from .qpos import resample_qpos
 from .result import Attempt, ProjectionResult
 
-__all__ = ["project", "METHODS", "AUTO_CHAIN"]
+__all__ = ["project", "METHODS", "AUTO_CHAIN", "retarget_to_humanoid", "sizing_reference", "track_with_replanning"]
 
-METHODS = ("auto", "qp", "pd", "pd+residual")
+
+class _TrajAsTrack:
+    """A trajectory-optimisation result seen through the fields ``project`` reads of a TrackResult."""
+
+    def __init__(self, traj: Any, frames: int):
+        self.qpos = traj.qpos
+        self.qvel = traj.qvel
+        self.rate = float(traj.qpos_fps)
+        tau = np.asarray(traj.tau)
+        self.torques = np.concatenate([tau, tau[-1:]], axis=0) if len(tau) else np.zeros((len(traj.qpos), 0))
+        cf = np.asarray(traj.contact_forces)
+        self.contact_forces = np.concatenate([cf, cf[-1:]], axis=0)[:, :, None, :].sum(axis=1) if cf.size else np.zeros((len(traj.qpos), 1, 3))
+        self.success = bool(traj.success)
+        self.frames_tracked = frames if traj.success else 0
+        self.fail_reason = None if traj.success else f"ipopt: {traj.status}"
+        self.residual_force_max = 0.0
+        self.residual_torque_max = 0.0
+        self.num_steps = len(traj.qpos)
+
+METHODS = ("auto", "qp", "pd", "mpc", "trajopt", "trajopt+track", "pd+residual")
+#: Rate at which trajectory optimisation works (Hz).
+TRAJOPT_FPS = 30.0
 #: What ``auto`` tries, in order (residual-free methods only).
 AUTO_CHAIN = ("qp", "pd")
 BACKENDS = ("mujoco",)
@@ -190,6 +211,41 @@ def retarget_to_humanoid(motion: Motion) -> tuple[Any, Motion, np.ndarray]:
     return hum, motion, qpos
 
 
+def _foot_schedule(model: Any, qpos: np.ndarray, bodies: tuple[str, ...], height: float = 0.02) -> np.ndarray:
+    """``(T, C)`` bool: a contact body (with its descendants' geoms) is within ``height`` of the floor."""
+    import mujoco
+
+    from .metrics.geometry import geom_lowest_local, kinematics
+
+    kin = kinematics(model, qpos)
+    out = np.zeros((qpos.shape[0], len(bodies)), dtype=bool)
+    for c, name in enumerate(bodies):
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+        sub = {b}
+        for k in range(model.nbody):
+            p = k
+            while p > 0 and p not in sub:
+                p = int(model.body_parentid[p])
+            if p in sub:
+                sub.add(k)
+        geoms = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in sub]
+        low = np.stack(
+            [(kin.geom_xpos[:, g] + np.einsum("tij,tj->ti", kin.geom_xmat[:, g], geom_lowest_local(model, g, kin.geom_xmat[:, g])))[:, 2] for g in geoms], axis=1
+        ).min(axis=1)
+        out[:, c] = low < height
+    return out
+
+
+def _trajopt(model: Any, ref_qpos: np.ndarray, fps: float) -> Any:
+    """The spacetime optimum (:mod:`physproj.solvers`) near ``ref_qpos`` at :data:`TRAJOPT_FPS`."""
+    from .solvers import default_contact_bodies, optimise_clip
+
+    q = resample_qpos(model, ref_qpos, fps, TRAJOPT_FPS)
+    bodies = default_contact_bodies(model)
+    sched = _foot_schedule(model, q, bodies)
+    return optimise_clip(model, q, TRAJOPT_FPS, sched, contact_bodies=bodies)
+
+
 def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True, ground: bool = True, **options: Any) -> ProjectionResult:
     """Project ``motion`` onto what the simulated humanoid can do.
 
@@ -223,15 +279,27 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     attempts: list[Attempt] = []
     best = None
     best_method = chain[0]
-    for m in chain:
-        tr, replans = track_with_replanning(m, model, ref, seed, dict(options))
-        attempts.append(Attempt(m, bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s), replans))
-        if best is None or (tr.success and not best.success) or (not best.success and tr.frames_tracked > best.frames_tracked):
-            best, best_method = tr, m
-        if tr.success:
-            break
+    traj = None
+    if method in ("trajopt", "trajopt+track"):
+        t1 = time.perf_counter()
+        traj = _trajopt(model, grounded.qpos, motion.fps)
+        attempts.append(Attempt("trajopt", bool(traj.success), motion.num_frames if traj.success else 0, None if traj.success else f"ipopt: {traj.status}", time.perf_counter() - t1))
+        if method == "trajopt+track":
+            ref = Reference.from_qpos(model, traj.qpos, traj.qpos_fps, duration=motion.num_frames / motion.fps)
+            chain = ("qp",)
+    if method != "trajopt":
+        for m in chain:
+            tr, replans = track_with_replanning(m, model, ref, seed, dict(options))
+            attempts.append(Attempt(m if method != "trajopt+track" else "trajopt+track", bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s), replans))
+            if best is None or (tr.success and not best.success) or (not best.success and tr.frames_tracked > best.frames_tracked):
+                best, best_method = tr, (m if method != "trajopt+track" else method)
+            if tr.success:
+                break
+    else:
+        best = _TrajAsTrack(traj, motion.num_frames)
+        best_method = "trajopt"
     assert best is not None
-    sim_fps = 1.0 / float(model.opt.timestep)
+    sim_fps = best.rate if isinstance(best, _TrajAsTrack) else 1.0 / float(model.opt.timestep)
     n_out = motion.num_frames if best.success else max(1, min(motion.num_frames, int(best.frames_tracked)))
     qpos_frames = resample_qpos(model, best.qpos, sim_fps, motion.fps, n_out=n_out)
     out = hum.motion_from_qpos(qpos_frames, motion.fps, motion.slice(0, n_out) if n_out < motion.num_frames else motion)
