@@ -11,12 +11,24 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
+
 from ..errors import FormatError, InputError, UsageError
 from ..motion import Motion
 from .atomic import write_atomic
-from .common import ReadOptions, WriteOptions, read_bytes
+from .common import MAX_COORDINATE, MAX_FPS, MAX_JOINTS, ReadOptions, WriteOptions, one_line, read_bytes
 
-__all__ = ["FORMATS", "load", "save", "dump", "detect_format", "ReadOptions", "WriteOptions", "format_module"]
+__all__ = [
+    "FORMATS",
+    "load",
+    "save",
+    "dump",
+    "detect_format",
+    "check_motion",
+    "ReadOptions",
+    "WriteOptions",
+    "format_module",
+]
 
 #: format name -> module (under physproj.io) implementing it.
 _MODULES = {
@@ -56,15 +68,83 @@ def detect_format(path: str | Path) -> str:
 
 
 def load(path: str | Path, format: str | None = None, options: ReadOptions | None = None) -> list[Motion]:
-    """Read every clip in ``path`` (an MDM file holds several). Raises :class:`InputError`."""
+    """Read every clip in ``path`` (an MDM file holds several). Raises :class:`InputError`.
+
+    Whatever the format, every clip that comes back is finite, within :data:`MAX_COORDINATE`
+    metres of the origin and at most :data:`MAX_FPS` frames per second: hostile or corrupt
+    values are refused here rather than overflowing somewhere downstream. Floating-point
+    warnings while decoding are silenced (the result is checked instead), so a bad file gives
+    one error line, not a warning and then an error.
+    """
     p = Path(path)
     options = options or ReadOptions()
-    name = format or detect_format(p)
-    mod = format_module(name)
-    motions = mod.read(p, options)
-    if not motions:
-        raise InputError(p, "file holds no clips")
+    try:
+        name = format or detect_format(p)
+        mod = format_module(name)
+        with np.errstate(all="ignore"):
+            motions = mod.read(p, options)
+        if not motions:
+            raise InputError(p, "file holds no clips")
+        for i, m in enumerate(motions):
+            check_motion(p, m, f"clip {i}: " if len(motions) > 1 else "")
+    except InputError as e:
+        raise _one_line_error(e) from None
     return motions
+
+
+#: How far from 1 a stored rotation quaternion's norm may be (float32 storage is ~1e-7 off).
+ROTATION_NORM_TOL = 1e-3
+
+#: Longest problem text an InputError from :func:`load` carries.
+MAX_PROBLEM_CHARS = 500
+
+
+def _one_line_error(e: InputError) -> InputError:
+    """``e`` with its problem on one line and at most :data:`MAX_PROBLEM_CHARS` long (the CLI prints
+    exactly one line per error, whatever text a parser or library exception put in it)."""
+    problem = one_line(e.problem, MAX_PROBLEM_CHARS)
+    if problem == e.problem:
+        return e
+    return type(e)(e.path, problem)
+
+
+def check_motion(path: str | Path | None, m: Motion, where: str = "") -> None:
+    """Raise :class:`InputError` unless ``m``'s arrays are finite and of human scale (see :func:`load`)."""
+    if not (np.isfinite(m.fps) and 0 < m.fps <= MAX_FPS):
+        raise InputError(path, f"{where}frame rate {m.fps:.6g} fps is outside (0, {MAX_FPS:.0f}]")
+    if m.skeleton.num_joints > MAX_JOINTS:
+        raise InputError(path, f"{where}{m.skeleton.num_joints} joints; at most {MAX_JOINTS} are supported")
+    if m.qpos_fps is not None and not (np.isfinite(m.qpos_fps) and 0 < m.qpos_fps <= MAX_FPS):
+        raise InputError(path, f"{where}qpos rate {m.qpos_fps:.6g} fps is outside (0, {MAX_FPS:.0f}]")
+    arrays = (
+        ("skeleton offsets", m.skeleton.offsets, True),
+        ("joint positions", m.positions, True),
+        ("root positions", m.root_pos, True),
+        ("joint translations", m.translations, True),
+        ("rotations", m.rotations, False),
+        ("qpos", m.qpos, True),
+    )
+    for what, a, bounded in arrays:
+        if a is None or a.size == 0:
+            continue
+        with np.errstate(all="ignore"):
+            finite = bool(np.all(np.isfinite(a)))
+            big = float(np.max(np.abs(a))) if finite and bounded else 0.0
+        if not finite:
+            raise InputError(path, f"{where}{what} hold non-finite values (NaN or infinity)")
+        if what == "rotations":
+            with np.errstate(all="ignore"):
+                norm = np.linalg.norm(a, axis=-1)
+                off = ~(np.abs(norm - 1.0) <= ROTATION_NORM_TOL)
+            if np.any(off):
+                t, j = (int(i) for i in np.argwhere(off)[0])
+                raise InputError(path, f"{where}rotations are not unit quaternions (frame {t}, joint {j}: norm "
+                                       f"{float(norm[t, j]):.6g})")
+        if big > MAX_COORDINATE:
+            raise InputError(
+                path, f"{where}{what} reach {big:.3g} m from the origin (more than {MAX_COORDINATE:.0e} m): "
+                "corrupt values or wrong units"
+            )
 
 
 def dump(motions: Sequence[Motion], path: str | Path, format: str, options: WriteOptions | None = None) -> dict[Path, bytes]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -49,13 +50,16 @@ def write_atomic(files: Mapping[Path, bytes], inputs: Iterable[Path] = ()) -> li
     try:
         for p, data in files.items():
             p = Path(p)
+            # mkstemp: O_EXCL with a random name, so nothing else's file (or symlink) is written through.
             fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent or ".")
             try:
                 with os.fdopen(fd, "wb") as fh:
                     fh.write(data)
                     fh.flush()
                     os.fsync(fh.fileno())
-                os.chmod(tmp, 0o644)
+                os.chmod(tmp, _mode_for(p))
+                # rename(2) is atomic: readers see the old file or the new one, never a part. A
+                # symlink at p is replaced, not followed.
                 os.replace(tmp, p)
             except BaseException:
                 if os.path.exists(tmp):
@@ -65,3 +69,13 @@ def write_atomic(files: Mapping[Path, bytes], inputs: Iterable[Path] = ()) -> li
     except OSError as e:
         raise OutputError(f"{p}: cannot write: {e.strerror or e}") from None
     return written
+
+
+def _mode_for(p: Path) -> int:
+    """An overwritten file keeps its permissions; a new one is rw-r--r--."""
+    try:
+        st = os.lstat(p)
+    except OSError:
+        return 0o644
+    return stat.S_IMODE(st.st_mode) if stat.S_ISREG(st.st_mode) else 0o644
+

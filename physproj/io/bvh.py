@@ -54,7 +54,7 @@ from ..errors import InputError, UsageError
 from ..motion import Motion, Skeleton, forward_kinematics
 from ..rotations import Y_UP_TO_Z_UP, quat_from_euler, quat_identity, quat_to_euler
 from ..units import UNITS, detect_unit_scale, from_z_up, to_z_up, unit_scale
-from .common import ReadOptions, WriteOptions, read_text
+from .common import MAX_FPS, MAX_JOINTS, ReadOptions, WriteOptions, read_text
 
 __all__ = [
     "NAME",
@@ -237,6 +237,8 @@ def _parse_hierarchy(tk: _Tokens) -> list[BvhJoint]:
             pending["parent"] = stack[-1] if stack else -1
             pending["offset"] = None
             pending["channels"] = None
+            if len(joints) >= MAX_JOINTS:
+                raise tk.error(f"more than {MAX_JOINTS} joints in HIERARCHY", start)
             joints.append(pending)
             stack.append(len(joints) - 1)
             pending = None
@@ -332,11 +334,13 @@ def _unique_names(joints: list[BvhJoint], path: Path) -> list[BvhJoint]:
                 raise InputError(path, f"joint name {b.name!r} appears twice in HIERARCHY")
             seen.add(b.name)
     out = []
+    next_k: dict[str, int] = {}  # per base name: the suffix to try next (linear even for 1e5 End Sites)
     for b in joints:
         if b.end_site:
-            name, k = b.name, 2
+            name, k = b.name, next_k.get(b.name, 2)
             while name in seen:
                 name, k = f"{b.name}{k}", k + 1
+            next_k[b.name] = k
             seen.add(name)
             b = BvhJoint(name, b.parent, b.offset, b.channels, b.end_site)
         out.append(b)
@@ -415,6 +419,10 @@ def parse(path: Path, text: str) -> BvhData:
         raise InputError(path, f"'Frame Time:' is not a number: {_short(ft_text)}") from None
     if not (np.isfinite(frame_time) and frame_time > 0):
         raise InputError(path, f"'Frame Time:' must be a positive number of seconds, got {_short(ft_text)}")
+    if not frame_time * MAX_FPS >= 1.0:  # 1 / 1e-320 is inf; anything past MAX_FPS is corrupt
+        raise InputError(
+            path, f"'Frame Time:' {_short(ft_text)} s is too short (more than {MAX_FPS:.0f} frames per second)"
+        )
 
     data = text[tm.end():]
     data_line = text.count("\n", 0, tm.end()) + 1
@@ -698,24 +706,65 @@ def _bvh_meta_fits(m: Motion) -> bool:
     meta = m.meta
     if meta.get("format") != NAME:
         return False
+    # meta may come from an npz file, i.e. from anyone: check every piece the layout uses, and fall
+    # back to the default layout rather than fail (or write a file the reader would refuse).
     try:
         return (
             list(meta["joint_names"]) == list(m.skeleton.names)
             and len(meta["channels"]) == m.skeleton.num_joints
+            and all(_valid_channels(c) for c in meta["channels"])
             and meta["up"] in ("y", "z")
+            and bool(np.isfinite(float(meta["unit_scale"])))
             and float(meta["unit_scale"]) > 0
         )
     except (KeyError, TypeError, ValueError):
         return False
 
 
+def _file_names(skel: Skeleton, keep_spaces: bool) -> dict[int, str]:
+    """Joint names as the writer spells them: one line each, no ``{``/``}`` token, unique.
+
+    ``keep_spaces``: keep inner spaces (the reader joins a multi-token name with spaces, so a name
+    read from BVH comes back unchanged); else join tokens with ``_`` (most tools expect one token).
+    """
+    out: dict[int, str] = {}
+    used: set[str] = set()
+    for j, raw in enumerate(skel.names):
+        toks = ["_" if t in ("{", "}") else t for t in raw.split()]
+        name = (" " if keep_spaces else "_").join(toks) or f"joint{j}"
+        base, k = name, 2
+        while name in used:
+            name, k = f"{base}_{k}", k + 1
+        used.add(name)
+        out[j] = name
+    return out
+
+
+def _valid_channels(chans: object) -> bool:
+    """What the reader accepts: known names, none twice, 0 or 3 position and 0 or 3 rotation channels."""
+    if not isinstance(chans, (list, tuple)) or not all(isinstance(c, str) for c in chans):
+        return False
+    low = [c.lower() for c in chans]
+    npos, nrot = sum(c in _POS for c in low), sum(c in _ROT for c in low)
+    return npos + nrot == len(low) == len(set(low)) and npos in (0, 3) and nrot in (0, 3)
+
+
+def _vector3(v: object) -> np.ndarray | None:
+    """``v`` as a finite ``(3,)`` float array, or None if it is not one."""
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    return a if a.shape == (3,) and bool(np.all(np.isfinite(a))) else None
+
+
 def _frame_time_text(m: Motion, meta_text: str | None) -> str:
-    if meta_text:
+    if isinstance(meta_text, str) and meta_text and len(meta_text.split()) == 1:
         try:
             ft = float(meta_text)
             if ft > 0 and abs(1.0 / ft - m.fps) <= 1e-4 * m.fps:
                 return meta_text
-        except ValueError:
+        except (ValueError, ZeroDivisionError, OverflowError):
             pass
     return f"{1.0 / m.fps:.9g}"
 
@@ -735,13 +784,17 @@ def _layout(m: Motion) -> _Layout:
         up, scale = str(meta["up"]), float(meta["unit_scale"])
         chans = {j: tuple(str(c) for c in meta["channels"][j]) for j in range(J)}
         end = {j for j in range(J) if skel.end_site[j] and not chans[j]}
-        root_offset = np.asarray(meta.get("root_offset", from_z_up(skel.offsets[0], up) / scale), float)
+        root_offset = _vector3(meta.get("root_offset"))
+        if root_offset is None:
+            root_offset = from_z_up(skel.offsets[0], up) / scale
         ft = meta.get("frame_time_text")
-        refs = meta.get("euler_ref") or [None] * J
-        euler_ref = {j: np.asarray(r, float) for j, r in enumerate(refs) if r is not None and len(r) == 3}
-        modes = meta.get("euler_mode") or [None] * J
-        euler_mode = {j: str(md) for j, md in enumerate(modes) if md in ("principal", "continuous")}
-        names = {j: skel.names[j] for j in range(J)}
+        refs = meta.get("euler_ref")
+        refs = list(refs)[:J] if isinstance(refs, (list, tuple)) else []
+        euler_ref = {j: v for j, v in enumerate(map(_vector3, refs)) if v is not None}
+        modes = meta.get("euler_mode")
+        modes = list(modes)[:J] if isinstance(modes, (list, tuple)) else []
+        euler_mode = {j: md for j, md in enumerate(modes) if isinstance(md, str) and md in ("principal", "continuous")}
+        names = _file_names(skel, keep_spaces=True)
     else:
         up, scale = "y", UNITS[DEFAULT_UNIT]
         end = {j for j in range(1, J) if skel.end_site[j]}
@@ -750,8 +803,7 @@ def _layout(m: Motion) -> _Layout:
         ft = None
         euler_ref = {}
         euler_mode = {}
-        # BVH names are single tokens in most tools.
-        names = {j: "_".join(skel.names[j].split()) or f"joint{j}" for j in range(J)}
+        names = _file_names(skel, keep_spaces=False)
     # A BVH End Site is a childless leaf with a fixed offset (its rotation moves nothing);
     # anything else must be a JOINT.
     for j in sorted(end):

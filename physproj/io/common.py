@@ -14,15 +14,28 @@ leaves nothing behind and :func:`physproj.io.save` can write them all atomically
 
 from __future__ import annotations
 
+import json
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
 
-__all__ = ["ReadOptions", "WriteOptions", "read_bytes", "read_text", "MAX_INPUT_BYTES"]
+__all__ = ["ReadOptions", "WriteOptions", "read_bytes", "read_text", "MAX_INPUT_BYTES", "MAX_FPS", "MAX_COORDINATE",
+           "MAX_JOINTS", "MAX_JSON_DEPTH",
+           "one_line", "parse_json", "nested_deeper_than"]
 
 #: Refuse inputs larger than this (a 10-minute 120 fps BVH is ~30 MB).
 MAX_INPUT_BYTES = 2 * 1024**3
+#: Highest frame rate a reader accepts (mocap runs at up to ~1 kHz; more is a corrupt frame time).
+MAX_FPS = 100_000.0
+#: Largest coordinate (metres, after unit conversion) a loaded clip may reach. Larger values are
+#: corrupt data or wrong units, and would overflow to inf in squared distances downstream.
+MAX_COORDINATE = 1e6
+#: Most joints a skeleton may have (a full-body rig with fingers and face has a few hundred);
+#: caps the work and the output size a small hostile file can ask for.
+MAX_JOINTS = 4096
 
 
 @dataclass(frozen=True)
@@ -53,22 +66,87 @@ class WriteOptions:
 
 
 def read_bytes(path: Path) -> bytes:
-    """Whole file, with the failure modes named: missing, directory, unreadable, empty."""
+    """Whole file, with the failure modes named: missing, directory, not a regular file,
+    unreadable, too large, empty.
+
+    The file is opened non-blocking and checked with ``fstat`` on the open descriptor, so a FIFO
+    (which would block forever) or a device such as ``/dev/zero`` (which never ends) is refused
+    without reading from it, and the read is bounded by :data:`MAX_INPUT_BYTES` even if the file
+    grows meanwhile.
+    """
     p = Path(path)
-    if not p.exists():
-        raise InputError(p, "no such file")
-    if p.is_dir():
-        raise InputError(p, "is a directory, not a motion file")
     try:
-        size = p.stat().st_size
-        if size > MAX_INPUT_BYTES:
-            raise InputError(p, f"file is too large ({size} bytes)")
-        data = p.read_bytes()
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+    except FileNotFoundError:
+        raise InputError(p, "no such file") from None
+    except NotADirectoryError:
+        raise InputError(p, "no such file (a folder on its path is a file)") from None
+    except IsADirectoryError:
+        raise InputError(p, "is a directory, not a motion file") from None
     except OSError as e:
         raise InputError(p, f"cannot read: {e.strerror or e}") from None
+    except ValueError:  # a NUL byte in the name
+        raise InputError(p, "invalid file name") from None
+    try:
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise InputError(p, "is a directory, not a motion file")
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError(p, "not a regular file (a FIFO, device or socket); give a motion file")
+        if st.st_size > MAX_INPUT_BYTES:
+            raise InputError(p, f"file is too large ({st.st_size} bytes; at most {MAX_INPUT_BYTES})")
+        with os.fdopen(fd, "rb", closefd=False) as fh:
+            data = fh.read(MAX_INPUT_BYTES + 1)
+    except OSError as e:
+        raise InputError(p, f"cannot read: {e.strerror or e}") from None
+    finally:
+        os.close(fd)
+    if len(data) > MAX_INPUT_BYTES:
+        raise InputError(p, f"file is too large (more than {MAX_INPUT_BYTES} bytes)")
     if not data:
         raise InputError(p, "file is empty")
     return data
+
+
+def one_line(text: object, limit: int = 200) -> str:
+    """``text`` on one line (every whitespace run, newlines included, becomes one space), cut to
+    ``limit`` characters: for library exception texts embedded in an :class:`InputError`."""
+    t = " ".join(str(text).split())
+    return t if len(t) <= limit else t[: limit - 3] + "..."
+
+
+#: Deepest JSON nesting a reader accepts (DeepMimic files nest 3 levels, physproj's meta a few).
+#: Deeper values would make later recursive code (JSON encoding, ``str``) hit Python's limit.
+MAX_JSON_DEPTH = 32
+
+
+def parse_json(path: Path | str | None, text: str, what: str = "JSON") -> object:
+    """``json.loads(text)`` with every failure as :class:`InputError` naming ``path``: syntax errors
+    (with line and column), integers beyond Python's digit limit, nesting deeper than
+    :data:`MAX_JSON_DEPTH`."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(path, f"malformed {what}: {e.msg} at line {e.lineno} column {e.colno}") from None
+    except RecursionError:
+        raise InputError(path, f"malformed {what}: nested too deeply") from None
+    except ValueError as e:  # e.g. an integer literal of more than 4300 digits
+        raise InputError(path, f"malformed {what}: {one_line(e, 120)}") from None
+    if nested_deeper_than(data, MAX_JSON_DEPTH):
+        raise InputError(path, f"malformed {what}: nested too deeply (more than {MAX_JSON_DEPTH} levels)")
+    return data
+
+
+def nested_deeper_than(value: object, limit: int) -> bool:
+    """Whether lists/dicts in ``value`` (decoded JSON) nest more than ``limit`` levels (iterative)."""
+    stack = [(value, 0)]
+    while stack:
+        v, depth = stack.pop()
+        if isinstance(v, (list, dict)):
+            if depth >= limit:
+                return True
+            stack.extend((x, depth + 1) for x in (v.values() if isinstance(v, dict) else v))
+    return False
 
 
 def read_text(path: Path) -> str:

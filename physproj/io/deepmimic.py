@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import json
 import math
+import reprlib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -50,7 +51,7 @@ from ..errors import InputError, UsageError
 from ..motion import Motion, Skeleton
 from ..rotations import Y_UP_TO_Z_UP, matrix_to_quat, quat_canonical, quat_conj, quat_mul, quat_normalize, quat_rotate
 from ..units import from_z_up, to_z_up, unit_scale
-from .common import ReadOptions, WriteOptions, read_bytes
+from .common import MAX_FPS, ReadOptions, WriteOptions, one_line, parse_json, read_bytes
 from .humanoid3d import Character, humanoid3d, load_character
 
 __all__ = ["NAME", "EXTENSIONS", "sniff", "read", "dump", "parse", "encode", "character_for", "slerp"]
@@ -64,12 +65,21 @@ UNIFORM_RTOL = 1e-6
 SNIFF_MAX_BYTES = 64 * 1024**2
 #: Rate used for a one-frame clip whose only duration is 0.
 SINGLE_FRAME_FPS = 30.0
+#: Resampling a non-uniform clip may give at most this many times its rows (plus 1000): real clips
+#: give ~1x; a few huge durations among tiny ones would otherwise ask for terabytes.
+MAX_RESAMPLE_GROWTH = 100
 
 # Y-up -> Z-up as a quaternion: 90 degrees about +x.
 _QC = matrix_to_quat(Y_UP_TO_Z_UP)
 
 
 # ---------------------------------------------------------------------------------------------- helpers
+def _short(v: Any) -> str:
+    """``repr(v)`` cut to one short line: ``v`` may be a huge nested list from a hostile file."""
+    return reprlib.repr(v)
+
+
+
 def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Spherical interpolation of unit quaternions ``(..., 4)`` at fractions ``u (...)`` (shortest arc)."""
     q0 = quat_normalize(q0)
@@ -109,7 +119,8 @@ def _character_from_meta(meta: Mapping[str, Any]) -> Character:
     try:
         return load_character(src)
     except InputError as e:
-        raise UsageError(f"deepmimic output needs the motion's character file, which cannot be read: {e}") from None
+        raise UsageError(f"deepmimic output needs the motion's character file, which cannot be read: {one_line(e)}") \
+            from None
 
 
 # ---------------------------------------------------------------------------------------------- read
@@ -151,7 +162,9 @@ def _frames_array(path: Any, frames: Any, char: Character) -> np.ndarray:
             )
         for k, v in enumerate(row):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise InputError(path, f"Frames row {r} value {k} is not a number ({v!r})")
+                raise InputError(path, f"Frames row {r} value {k} is not a number ({_short(v)})")
+            if isinstance(v, int) and not -1e300 < v < 1e300:  # float(10**400) overflows
+                raise InputError(path, f"Frames row {r} value {k} is not finite (an integer of {len(str(v))} digits)")
         out[r] = row
     if not np.all(np.isfinite(out)):
         r, k = np.argwhere(~np.isfinite(out))[0]
@@ -180,13 +193,28 @@ def parse(
         raise InputError(path, f"Frames row {r} has a non-positive duration {dur[r]!r}")
     if dur[-1] < 0:
         raise InputError(path, f"Frames row {N - 1} (the last) has a negative duration {dur[-1]!r}")
-    if N > 1:
-        med = float(np.median(dur[:-1]))
-        uniform = bool(np.all(np.abs(dur[:-1] - med) <= UNIFORM_RTOL * med))
-        fps = 1.0 / med
-    else:
-        uniform = True
-        fps = 1.0 / dur[0] if dur[0] > 0 else SINGLE_FRAME_FPS
+    with np.errstate(all="ignore"):  # 1 / 5e-324 is inf: refused just below
+        if N > 1:
+            med = float(np.median(dur[:-1]))
+            uniform = bool(np.all(np.abs(dur[:-1] - med) <= UNIFORM_RTOL * med))
+            fps = 1.0 / med
+        else:
+            uniform = True
+            fps = 1.0 / dur[0] if dur[0] > 0 else SINGLE_FRAME_FPS
+    if not (np.isfinite(fps) and fps <= MAX_FPS):
+        typical = float(np.median(dur[:-1])) if N > 1 else float(dur[0])
+        raise InputError(
+            path, f"frame durations are too short ({typical!r} s: more than {MAX_FPS:.0f} frames per second)"
+        )
+    if not uniform:
+        span = float(np.sum(dur[:-1]))
+        frames = span * fps
+        if not (np.isfinite(frames) and frames <= MAX_RESAMPLE_GROWTH * N + 1000):
+            raise InputError(
+                path,
+                f"frame durations are too irregular: resampling {N} rows spanning {span:.6g} s at the median "
+                f"rate {fps:.6g} fps would give {frames:.3g} frames",
+            )
 
     # ---- per-joint parameter columns
     J = len(char.joints)
@@ -204,11 +232,14 @@ def parse(
         elif t == "revolute":
             angle_cols[j] = F[:, c]
     for j, q in quat_cols.items():
-        bad = np.linalg.norm(q, axis=-1) < 1e-8
+        # Norms without overflow: a component of 1e155 squares to inf, and q / inf is a zero quaternion.
+        big = np.max(np.abs(q), axis=-1, keepdims=True)
+        unit = q / np.where(big > 0, big, 1.0)
+        bad = (big[:, 0] * np.linalg.norm(unit, axis=-1)) < 1e-8
         if np.any(bad):
             r = int(np.nonzero(bad)[0][0])
             raise InputError(path, f"Frames row {r}: joint {char.joints[j].name} has a zero quaternion")
-    quat_cols = {j: quat_normalize(q) for j, q in quat_cols.items()}
+        quat_cols[j] = quat_normalize(unit)
 
     # ---- resample non-uniform clips (DeepMimic's LerpPoses between bracketing frames)
     if not uniform:
@@ -275,12 +306,7 @@ def read(path: Path, options: ReadOptions) -> list[Motion]:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError:
         raise InputError(p, "not a UTF-8 text file (a DeepMimic motion is JSON)") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise InputError(p, f"malformed JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
-    except RecursionError:
-        raise InputError(p, "malformed JSON: nested too deeply") from None
+    data = parse_json(p, text)
     char = character_for(options)
     return [parse(data, p, char, options)]
 
@@ -293,7 +319,7 @@ def _check_motion(m: Motion, i: int) -> Character:
     if meta.get("format") != NAME or not isinstance(types, (list, tuple)) or len(types) != J:
         raise UsageError(
             f"deepmimic output needs a DeepMimic-character motion (read from a DeepMimic file or an npz of one); "
-            f"motion {i} has a {J}-joint skeleton from format {meta.get('format', 'unknown')!r}; "
+            f"motion {i} has a {J}-joint skeleton from format {_short(meta.get('format', 'unknown'))}; "
             f"choose another output format (npz, bvh)"
         )
     if m.rotations is None:

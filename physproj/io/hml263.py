@@ -66,7 +66,7 @@ from ..skeletons import (
     hml22_skeleton,
 )
 from ..units import to_z_up
-from .common import ReadOptions, WriteOptions, read_bytes
+from .common import MAX_COORDINATE, ReadOptions, WriteOptions, read_bytes
 from .hml_joints import check_joint_array, clip_paths, hml_positions_y_up
 from .safe_pickle import load_npy, npy_bytes, peek_npy_header
 
@@ -356,8 +356,17 @@ def read(path: Path, options: ReadOptions) -> list[Motion]:
     feats = _check_features(path, arr)
     norm = load_normalisation(options.mean, options.std)
     if norm is not None:
-        feats = feats * norm[1] + norm[0]
-    pos_y = decode_263(feats)
+        with np.errstate(all="ignore"):
+            feats = feats * norm[1] + norm[0]
+    with np.errstate(all="ignore"):
+        big = np.abs(feats) > MAX_COORDINATE  # inf too (an overflowing de-normalisation)
+    if np.any(big):
+        t, k = np.argwhere(big)[0]
+        raise InputError(
+            path, f"HumanML3D features reach {float(feats[t, k]):.3g} (frame {t}, channel {k}): corrupt values"
+        )
+    with np.errstate(all="ignore"):
+        pos_y = decode_263(feats)
     if not np.all(np.isfinite(pos_y)):
         raise InputError(path, "HumanML3D features decode to non-finite positions")
     check_joint_array(path, pos_y)

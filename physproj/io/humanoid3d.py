@@ -24,8 +24,8 @@ The ``humanoid3d`` numbers below are those of DeepMimic's published ``character_
 
 from __future__ import annotations
 
-import json
 import math
+import reprlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import lru_cache
@@ -38,7 +38,7 @@ from ..errors import InputError
 from ..motion import Skeleton
 from ..rotations import Y_UP_TO_Z_UP, quat_from_euler
 from ..units import to_z_up
-from .common import read_text
+from .common import MAX_JOINTS, parse_json, read_text
 
 __all__ = [
     "JOINT_TYPES",
@@ -262,10 +262,13 @@ def _number(path: Any, where: str, key: str, value: Any, default: float | None) 
             raise InputError(path, f"{where} has no {key}")
         return default
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(path, f"{where} {key} is not a number ({value!r})")
-    v = float(value)
+        raise InputError(path, f"{where} {key} is not a number ({reprlib.repr(value)})")
+    try:
+        v = float(value)
+    except OverflowError:  # an integer beyond 1e308
+        v = math.inf
     if math.isnan(v) or (math.isinf(v) and key != "TorqueLim"):
-        raise InputError(path, f"{where} {key} is not finite ({value!r})")
+        raise InputError(path, f"{where} {key} is not finite ({reprlib.repr(value)})")
     return v
 
 
@@ -283,11 +286,7 @@ def parse_character(text_or_dict: str | Mapping[str, Any], path: str | Path | No
     """
     src = "humanoid3d" if path is None else str(path)
     if isinstance(text_or_dict, str):
-        try:
-            data = json.loads(text_or_dict)
-        except json.JSONDecodeError as e:
-            raise InputError(path, f"malformed JSON in character file: {e.msg} at line {e.lineno} column {e.colno}") \
-                from None
+        data = parse_json(path, text_or_dict, "JSON in character file")
     else:
         data = text_or_dict
     if not isinstance(data, Mapping):
@@ -298,6 +297,8 @@ def parse_character(text_or_dict: str | Mapping[str, Any], path: str | Path | No
     jlist = skel["Joints"]
     if not isinstance(jlist, list) or not jlist:
         raise InputError(path, "character file's Skeleton/Joints is empty or not a list")
+    if len(jlist) > MAX_JOINTS:
+        raise InputError(path, f"character file has {len(jlist)} joints; at most {MAX_JOINTS} are supported")
 
     joints: list[CharacterJoint] = []
     names: set[str] = set()
@@ -307,15 +308,20 @@ def parse_character(text_or_dict: str | Mapping[str, Any], path: str | Path | No
             raise InputError(path, f"{where} is not a JSON object")
         name = jd.get("Name", f"joint_{i}")
         if not isinstance(name, str) or not name:
-            raise InputError(path, f"{where} Name is not a string ({name!r})")
+            raise InputError(path, f"{where} Name is not a string ({reprlib.repr(name)})")
         where = f"joint {i} ({name})"
         if name in names:
             raise InputError(path, f"{where}: duplicate joint name")
         names.add(name)
         jtype = jd.get("Type")
         parent = jd.get("Parent")
-        if isinstance(parent, bool) or not isinstance(parent, (int, float)) or float(parent) != int(parent):
-            raise InputError(path, f"{where} Parent is not an integer ({parent!r})")
+        if (
+            isinstance(parent, bool)
+            or not isinstance(parent, (int, float))
+            or not -1e9 < parent < 1e9  # also keeps float(parent) and int(parent) from overflowing
+            or float(parent) != int(parent)
+        ):
+            raise InputError(path, f"{where} Parent is not an integer ({reprlib.repr(parent)})")
         parent = int(parent)
         if i == 0:
             if parent != -1:
@@ -325,7 +331,7 @@ def parse_character(text_or_dict: str | Mapping[str, Any], path: str | Path | No
             raise InputError(path, f"{where}: Parent {parent} must be an earlier joint (0..{i - 1})")
         if jtype not in JOINT_TYPES or (i > 0 and jtype == "none"):
             ok = ", ".join(t for t in JOINT_TYPES if t != "none")
-            raise InputError(path, f"{where}: unsupported joint Type {jtype!r}; physproj reads {ok}")
+            raise InputError(path, f"{where}: unsupported joint Type {reprlib.repr(jtype)}; physproj reads {ok}")
         attach = _triple(path, where, jd, ("AttachX", "AttachY", "AttachZ"), 0.0)
         theta = _triple(path, where, jd, ("AttachThetaX", "AttachThetaY", "AttachThetaZ"), 0.0)
         lo = _triple(path, where, jd, ("LimLow0", "LimLow1", "LimLow2"), 1.0)

@@ -46,7 +46,17 @@ import numpy as np
 
 from ..errors import InputError, UsageError
 from ..motion import Motion, Skeleton
-from .common import ReadOptions, WriteOptions, read_bytes
+from .common import (
+    MAX_INPUT_BYTES,
+    MAX_JOINTS,
+    MAX_JSON_DEPTH,
+    ReadOptions,
+    WriteOptions,
+    nested_deeper_than,
+    one_line,
+    read_bytes,
+)
+from .safe_pickle import load_npy
 
 __all__ = [
     "NAME", "EXTENSIONS", "VERSION", "sniff", "read", "dump", "encode", "decode", "meta_to_json", "meta_from_json",
@@ -100,17 +110,32 @@ def _to_jsonable(v: Any) -> Any:
     return str(v)
 
 
+#: Largest array a tagged meta_json value may decode to. A string array takes its longest
+#: string's width for every element: one long string among many empty ones is a memory bomb.
+_MAX_META_ARRAY_BYTES = 256 * 1024**2
+
+
+def _array_from_jsonable(v: Mapping[str, Any]) -> np.ndarray:
+    shape = tuple(int(s) for s in v["shape"])
+    if v["dtype"] == "str":
+        obj = np.array(v["__ndarray__"], dtype=object)
+        longest = max((len(x) if isinstance(x, str) else len(str(x)) for x in obj.ravel().tolist()), default=0)
+        if 4 * longest * obj.size > _MAX_META_ARRAY_BYTES:
+            raise ValueError(f"a string array of {obj.size} x {longest} characters is too large")
+        return obj.astype(str).reshape(shape)
+    dt = np.dtype(v["dtype"])
+    if dt.kind not in "biufc" or dt.itemsize > 32:  # what _to_jsonable writes; no wide or object types
+        raise ValueError(f"unsupported array dtype {dt.str!r}")
+    if dt.kind == "c":
+        flat = np.array([complex(a, b) for a, b in v["__ndarray__"]], dtype=dt)
+        return flat.reshape(shape)
+    return np.array(v["__ndarray__"], dtype=dt).reshape(shape)
+
+
 def _from_jsonable(v: Any) -> Any:
     if isinstance(v, dict):
         if set(v) == {"__ndarray__", "dtype", "shape"}:
-            shape = tuple(int(s) for s in v["shape"])
-            if v["dtype"] == "str":
-                return np.array(v["__ndarray__"], dtype=str).reshape(shape)
-            dt = np.dtype(v["dtype"])
-            if dt.kind == "c":
-                flat = np.array([complex(a, b) for a, b in v["__ndarray__"]], dtype=dt)
-                return flat.reshape(shape)
-            return np.array(v["__ndarray__"], dtype=dt).reshape(shape)
+            return _array_from_jsonable(v)
         return {k: _from_jsonable(x) for k, x in v.items()}
     if isinstance(v, list):
         return [_from_jsonable(x) for x in v]
@@ -129,6 +154,8 @@ def meta_to_json(meta: Mapping[str, Any]) -> str:
 def meta_from_json(text: str) -> dict[str, Any]:
     """Inverse of :func:`meta_to_json`."""
     data = json.loads(text)
+    if nested_deeper_than(data, 2 * MAX_JSON_DEPTH):  # a DeepMimic file's extra keys sit 2 levels down
+        raise ValueError("nested too deeply")
     if not isinstance(data, dict):
         raise ValueError("meta_json is not a JSON object")
     return _from_jsonable(data)
@@ -240,14 +267,18 @@ def decode(arrays: Mapping[str, np.ndarray], path: Any = None) -> Motion:
         raise InputError(path, f"not a physproj npz: missing {', '.join(missing)} (has {has})")
     if "npz_version" in arrays:
         v = arrays["npz_version"]
-        if v.shape != () or v.dtype.kind not in "iu" or int(v) > VERSION:
-            raise InputError(path, f"npz_version {v!r} is newer than this physproj reads ({VERSION})")
+        if v.shape != () or v.dtype.kind not in "iu":
+            raise InputError(path, f"npz_version must be an integer scalar, got dtype {v.dtype} shape {v.shape}")
+        if int(v) > VERSION:
+            raise InputError(path, f"npz_version {int(v)} is newer than this physproj reads ({VERSION})")
     names = arrays["joint_names"]
     if names.dtype.kind != "U" or names.ndim != 1 or names.size == 0:
         raise InputError(
             path, f"joint_names must be a non-empty 1-D unicode array (dtype {names.dtype}, shape {names.shape})"
         )
     J = names.shape[0]
+    if J > MAX_JOINTS:
+        raise InputError(path, f"{J} joints; at most {MAX_JOINTS} are supported")
     parents = arrays["parents"]
     if parents.dtype.kind not in "iu" or parents.shape != (J,):
         raise InputError(path, f"parents must be ({J},) integers, got dtype {parents.dtype} shape {parents.shape}")
@@ -261,7 +292,7 @@ def decode(arrays: Mapping[str, np.ndarray], path: Any = None) -> Motion:
     try:
         skel = Skeleton(tuple(str(n) for n in names), parents.astype(np.int64), offsets, end_site)
     except ValueError as e:
-        raise InputError(path, f"bad skeleton: {e}") from None
+        raise InputError(path, f"bad skeleton: {one_line(e)}") from None
 
     positions = _float(path, "positions", arrays["positions"], (None, J, 3))
     T = positions.shape[0]
@@ -293,12 +324,52 @@ def decode(arrays: Mapping[str, np.ndarray], path: Any = None) -> Motion:
     if "meta_json" in arrays:
         try:
             meta = meta_from_json(_text(path, "meta_json", arrays["meta_json"]))
-        except (ValueError, TypeError) as e:
-            raise InputError(path, f"meta_json is not valid: {e}") from None
+        except (ValueError, TypeError, KeyError, OverflowError) as e:
+            raise InputError(path, f"meta_json is not valid: {one_line(e)}") from None
+        except RecursionError:
+            raise InputError(path, "meta_json is not valid: nested too deeply") from None
     try:
         return Motion(skel, float(fps), positions, root_pos, rotations, translations, meta, qpos, qpos_fps, mjcf)
     except ValueError as e:
-        raise InputError(path, f"inconsistent arrays: {e}") from None
+        raise InputError(path, f"inconsistent arrays: {one_line(e)}") from None
+
+
+def _read_entries(p: Path, data: bytes) -> dict[str, np.ndarray]:
+    """The ``.npy`` entries of the zip ``data`` (``key -> array``), none trusted.
+
+    Not ``np.load``: that allocates what an entry's header declares before reading it (a 100-byte
+    entry can ask for terabytes). Here the zip's declared sizes are summed and capped first, each
+    entry is decompressed (never past its declared size, CRC checked) and decoded by
+    :func:`~physproj.io.safe_pickle.load_npy`, which checks the header against the bytes present
+    and refuses object arrays. Other members (not ``.npy``) are ignored, as ``np.savez`` writes none.
+    """
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+    except Exception as e:  # BadZipFile, LargeZipFile, struct/EOF/value errors of a mangled directory
+        raise InputError(p, f"corrupt or truncated npz archive: {one_line(e)}") from None
+    arrays: dict[str, np.ndarray] = {}
+    total = 0
+    with zf:
+        for info in zf.infolist():
+            if info.is_dir() or not info.filename.endswith(".npy"):
+                continue
+            key = info.filename[: -len(".npy")]
+            total += max(info.file_size, 0)
+            if total > MAX_INPUT_BYTES:
+                raise InputError(p, f"npz entries expand to more than {MAX_INPUT_BYTES} bytes")
+            try:
+                raw = zf.read(info)
+            except Exception as e:  # bad CRC, corrupt deflate stream, encryption, unknown compression
+                raise InputError(
+                    p, f"corrupt or truncated npz archive: entry {key!r}: {type(e).__name__}: {one_line(e)}"
+                ) from None
+            try:
+                arrays[key] = load_npy(None, raw, allow_objects=False)
+            except InputError as e:
+                if "pickled Python objects" in e.problem:
+                    raise InputError(p, f"entry {key!r} is an object array (pickled data is refused)") from None
+                raise InputError(p, f"entry {key!r} is not a valid .npy array: {e.problem}") from None
+    return arrays
 
 
 def read(path: Path, options: ReadOptions | None = None) -> list[Motion]:
@@ -308,20 +379,4 @@ def read(path: Path, options: ReadOptions | None = None) -> list[Motion]:
     if not data.startswith(b"PK"):
         kind = "a single .npy array" if data.startswith(b"\x93NUMPY") else "not a zip archive"
         raise InputError(p, f"not an npz file ({kind})")
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            if not isinstance(z, np.lib.npyio.NpzFile):  # pragma: no cover - guarded by the PK check
-                raise InputError(p, "not an npz file")
-            arrays = {}
-            for k in z.files:
-                try:
-                    arrays[k] = z[k]
-                except ValueError as e:
-                    if "allow_pickle" in str(e) or "Object arrays" in str(e):
-                        raise InputError(p, f"entry {k!r} is an object array (pickled data is refused)") from None
-                    raise InputError(p, f"entry {k!r} is not a valid .npy array: {e}") from None
-    except InputError:
-        raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError, KeyError) as e:
-        raise InputError(p, f"corrupt or truncated npz archive: {e}") from None
-    return [decode(arrays, p)]
+    return [decode(_read_entries(p, data), p)]
