@@ -60,7 +60,7 @@ def main() -> int:
         print(f"{DATA} not found: shared data absent; nothing to benchmark")
         return 0
     from physproj.io import load
-    from physproj.project import project
+    from physproj.projection import project
 
     rows = []
     detail = []

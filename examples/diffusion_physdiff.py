@@ -203,10 +203,10 @@ def resolve_project():
     if callable(fn):
         return fn, "physproj.project"
     try:
-        fn = getattr(importlib.import_module("physproj.project"), "project", None)
+        fn = getattr(importlib.import_module("physproj.projection"), "project", None)
     except ImportError:
         return None, None
-    return (fn, "physproj.project.project") if callable(fn) else (None, None)
+    return (fn, "physproj.projection.project") if callable(fn) else (None, None)
 
 
 class PhysicsProjector:

@@ -2,10 +2,15 @@
 
 from .errors import FormatError, InputError, OutputError, PhysProjError, SimulationError, UsageError
 from .motion import Motion, Skeleton, forward_kinematics
+from .projection import project
+from .result import Attempt, ProjectionResult
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "project",
+    "ProjectionResult",
+    "Attempt",
     "Motion",
     "Skeleton",
     "forward_kinematics",

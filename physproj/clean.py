@@ -113,7 +113,7 @@ def plan_jobs(inputs: Sequence[str | Path], output: str | Path, options: CleanOp
 
 
 def _project_clip(motion: Any, options: CleanOptions) -> Any:
-    from .project import project
+    from .projection import project
 
     return project(motion, method=options.method, seed=options.seed, backend=options.backend)
 

@@ -15,7 +15,7 @@ __all__ = ["add_clean_parser"]
 
 def add_clean_parser(sub: argparse._SubParsersAction) -> None:
     from .cli import _add_read_options
-    from .project import METHODS
+    from .projection import METHODS
 
     c = sub.add_parser(
         "clean",

@@ -21,6 +21,11 @@ from .paths import collect_inputs, resolve_output
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE, EXIT_PARTIAL = 0, 1, 2, 3
 
 
+def _printable(text: str) -> str:
+    """One line: control characters (a newline in a file name) are escaped."""
+    return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text)
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse that reports usage errors in one line with exit code 2."""
 
@@ -88,7 +93,7 @@ def cmd_humanoid(a: argparse.Namespace) -> int:
     else:
         out = resolve_output(a.output).path / (inp.stem + ".xml")
     from .io.atomic import write_atomic
-    from .project import retarget_to_humanoid
+    from .projection import retarget_to_humanoid
 
     hum = retarget_to_humanoid(m)[0]
 
@@ -178,7 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except PhysProjError as e:
-        print(f"physproj: error: {e}", file=sys.stderr)
+        print(f"physproj: error: {_printable(str(e))}", file=sys.stderr)
         return e.exit_code
     except BrokenPipeError:  # output piped into head & co.
         return EXIT_OK
@@ -188,7 +193,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as e:  # an internal failure: one line, details on request
         if os.environ.get("PHYSPROJ_DEBUG"):
             raise
-        print(f"physproj: internal error: {type(e).__name__}: {e} (set PHYSPROJ_DEBUG=1 for a traceback)", file=sys.stderr)
+        print(f"physproj: internal error: {type(e).__name__}: {_printable(str(e))} (set PHYSPROJ_DEBUG=1 for a traceback)", file=sys.stderr)
         return EXIT_INTERNAL
 
 

@@ -22,7 +22,7 @@ def run_demo(folder: Path, *, seed: int = 0, kind: str = "walk", duration: float
     from .metrics import compute_metrics
     from .paths import resolve_output
     from .procedural import Artifacts, generate
-    from .project import project
+    from .projection import project
 
     target = resolve_output(folder)
     if target.is_file:

@@ -34,7 +34,7 @@ def resolve_output(out: str | Path, *, allow_file: bool = True, create: bool = T
             raise UsageError(f"{p}: several outputs need a folder, not a file name")
         parent = p.parent if str(p.parent) else Path(".")
         if not parent.is_dir():
-            raise OutputError(f"{p}: output folder {parent} does not exist")
+            raise OutputError(f"{p}: output folder {parent} {'is not a folder' if parent.exists() else 'does not exist'}")
         return OutputTarget(p, True)
     if p.exists() and not p.is_dir():
         raise OutputError(f"{p}: exists and is not a folder")

@@ -29,7 +29,7 @@ def physics_trajectory(motion: Motion) -> tuple[Any, np.ndarray, float]:
     if motion.qpos is not None and motion.mjcf:
         model = mujoco.MjModel.from_xml_string(motion.mjcf)
         return model, motion.qpos, float(motion.qpos_fps or motion.fps)
-    from .project import retarget_to_humanoid
+    from .projection import retarget_to_humanoid
 
     hum, _, qpos = retarget_to_humanoid(motion)
     return hum, qpos, motion.fps

@@ -60,8 +60,15 @@ def _yaw(v: np.ndarray, angle: float) -> np.ndarray:
 
 
 def _rest_y_up() -> np.ndarray:
-    """(22, 3) rest pose of the default skeleton, Y-up."""
-    return from_z_up(hml22_skeleton().rest_positions(), "y")
+    """(22, 3) rest pose with every bone along HumanML3D's raw direction, Y-up."""
+    from physproj.skeletons import HML_DEFAULT_BONE_LENGTHS, HML_PARENTS
+
+    off = HML_RAW_OFFSETS_Y_UP * np.asarray(HML_DEFAULT_BONE_LENGTHS)[:, None]
+    p = np.zeros((22, 3))
+    for j in range(1, 22):
+        p[j] = p[HML_PARENTS[j]] + off[j]
+    p[:, 1] += -p[:, 1].min()
+    return p
 
 
 # ------------------------------------------------------------------------------------ skeleton
@@ -77,7 +84,9 @@ def test_skeleton_tree_and_offsets():
     lengths = np.linalg.norm(sk.offsets[1:], axis=1)
     bones = np.linalg.norm(clip[:, 1:] - clip[:, sk.parents[1:]], axis=-1)
     np.testing.assert_allclose(lengths, np.median(bones, axis=0), atol=1e-12)
-    np.testing.assert_allclose(sk.offsets[1:] / lengths[:, None], HML_RAW_OFFSETS_Y_UP[1:] @ Y_UP_TO_Z_UP.T, atol=1e-12)
+    dirs = HML_RAW_OFFSETS_Y_UP.astype(float).copy()
+    dirs[16], dirs[17] = (1.0, 0.0, 0.0), (-1.0, 0.0, 0.0)  # collar -> shoulder bones point outwards
+    np.testing.assert_allclose(sk.offsets[1:] / lengths[:, None], dirs[1:] @ Y_UP_TO_Z_UP.T, atol=1e-12)
     # Bone lengths do not depend on the up axis of the positions given.
     assert hml22_skeleton(clip @ Y_UP_TO_Z_UP.T) == sk
     np.testing.assert_allclose(hml_bone_lengths(clip)[1:], lengths, atol=1e-12)

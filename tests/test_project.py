@@ -6,7 +6,7 @@ import pytest
 
 from physproj.errors import UsageError
 from physproj.procedural import Artifacts, generate
-from physproj.project import project
+from physproj.projection import project
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ from physproj.humanoid import build_humanoid
 from physproj.io import load
 from physproj.motion import Motion
 from physproj.procedural import generate
-from physproj.project import retarget_to_humanoid, sizing_reference
+from physproj.projection import retarget_to_humanoid, sizing_reference
 from physproj.retarget import fit_branch_offsets, rotations_from_positions, solve_ik, with_rotations
 
 

@@ -6,8 +6,10 @@
 * :class:`ProjectingDenoisedFn` -- a guided-diffusion / MDM ``denoised_fn``.
 """
 
+from .codecs import HumanML3DCodec, JointPositionCodec, MotionTensorProjector, project_each, resolve_lengths
 from .ddim import ddim_sample, ddim_step, eps_from_x0, model_output_from_x0, predict_x0
 from .guided import ProjectingDenoisedFn
+from .mdm import mdm_denoised_fn
 from .schedule import ProjectionSchedule
 from .scheduler import PhysicsGuidedScheduler
 
@@ -20,4 +22,10 @@ __all__ = [
     "model_output_from_x0",
     "PhysicsGuidedScheduler",
     "ProjectingDenoisedFn",
+    "HumanML3DCodec",
+    "JointPositionCodec",
+    "MotionTensorProjector",
+    "project_each",
+    "resolve_lengths",
+    "mdm_denoised_fn",
 ]

@@ -1,0 +1,623 @@
+"""Batched PD tracking on MuJoCo Warp: N clips, one world each, stepped together on the device.
+
+The control law is :func:`physproj.trackers.track_pd`'s, evaluated for all worlds at once by
+the kernels of :mod:`._kernels` (no Python loop over worlds, none over actuators)::
+
+    tau  = tau_ff[i] + Kp * dq + Kd * (qvel_ref[i] - qvel)     dq = mj_differentiatePos(qpos -> qpos_ref[i])
+    ctrl = clip(pinv(moment^T) tau / gain, ctrl limits)        root: no actuator (``pd``) or a
+                                                                 generalized force (``pd+residual``)
+
+What is computed on the host (C MuJoCo, float64, once per distinct clip) and uploaded:
+
+* gains: :func:`~physproj.trackers.pd_gains` at the clip's first frame (same rule and options);
+* feed-forward: :func:`~physproj.trackers.feedforward` (``mj_inverse`` of the reference with the
+  contact forces fitted by NNLS, every ``ff_every`` steps, interpolated), i.e. exactly the CPU
+  tracker's ``tau_ff`` (root rows zeroed for ``pd``);
+* the monitor's tables: reference body positions at the check steps and the contact schedule
+  (:class:`~physproj.trackers.FailureMonitor`).
+
+On the device, per step and for all worlds: the reference row of the world's step is read from the
+``(nrow, Tmax, nq)`` / ``(nrow, Tmax, nv)`` tables (clips shorter than ``Tmax`` hold their last
+frame; a world stops counting when its clip ends), PD torques are clipped and written to
+``Data.ctrl``, then ``mujoco_warp.step1/step2`` advance the batch (``step1 + step2`` = ``step``; the
+split lets the monitor read the fresh kinematics of the state it checks). The failure criteria
+are FailureMonitor's, on the device: divergence (non-finite state, ``|qvel| > max_qvel``) every
+step, fall (root height below ``min_height_ratio`` x the reference's), drift, pose error and
+forbidden floor contacts every ``check_every`` steps; each world gets a flag and the step. A
+world that is done (clip ended, or failed with ``stop_on_failure``) is parked above the floor.
+
+Differences from the CPU tracker (deliberate; see docs/warp.md for the measured agreement):
+float32 physics (MuJoCo Warp), divergence checked every step rather than every ``check_every``,
+the contact rule reads the contacts of the checked state itself (the CPU monitor reads those of
+the previous ``mj_step``) and reports the lowest offending body id, MuJoCo's bad-qacc reset does
+not exist. ``init_qpos`` / ``init_qvel`` are not supported (every world starts on its reference).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from physproj.errors import UsageError
+from physproj.motion import Motion
+from physproj.trackers.base import ModelLayout, TrackResult, model_layout
+from physproj.trackers.contacts import ContactSchedule, contact_groups, contact_schedule
+from physproj.trackers.failure import FailureCriteria, FailureMonitor
+from physproj.trackers.pd import feedforward, pd_gains
+from physproj.trackers.reference import Reference
+
+from . import _kernels as K
+
+__all__ = ["METHODS", "project_batch_warp", "track_batch_warp"]
+
+#: methods of the Warp backend (the QP and MPC trackers are CPU only)
+METHODS = ("pd", "pd+residual")
+
+
+@dataclass(frozen=True, eq=False)
+class _Clip:
+    """Host-side setup of one distinct clip (one row of the device tables)."""
+
+    model: mujoco.MjModel
+    reference: Reference
+    layout: ModelLayout
+    schedule: ContactSchedule
+    monitor: FailureMonitor
+    kp: np.ndarray  # (nv,)
+    kd: np.ndarray  # (nv,)
+    ff: np.ndarray  # (N, nv)
+    act_coef: np.ndarray  # (nu, 3)
+    ctrl_lo: np.ndarray  # (nu,)
+    ctrl_hi: np.ndarray  # (nu,)
+    force_per_ctrl: np.ndarray  # (nu,)
+    body_col: np.ndarray  # (nbody,) schedule column or -1
+    body_ok: np.ndarray  # (nbody,) 1: may always touch the floor
+    agg_col: np.ndarray  # (nbody,) contact-force column, -1 for static bodies
+    park_qpos: np.ndarray  # (nq,)
+    sched_bits: np.ndarray  # (N,) bit k: schedule body k on the floor
+    ff_residual_max: float
+    setup_s: float
+
+
+def _pd_default(name: str) -> Any:
+    """track_pd's default for option ``name`` (the CPU tracker is the reference implementation)."""
+    import inspect
+
+    from physproj.trackers.pd import track_pd
+
+    return inspect.signature(track_pd).parameters[name].default
+
+
+def _actuator_coefficients(model: mujoco.MjModel, lay: ModelLayout) -> np.ndarray:
+    """``(nu, 3)``: each actuator's row of ``pinv(moment^T) / gain`` on its own joint's dofs."""
+    P = lay.force_to_dof * lay.ctrl_per_force[:, None]
+    coef = np.zeros((model.nu, 3))
+    for a in range(model.nu):
+        j = int(model.actuator_trnid[a, 0])
+        da = int(model.jnt_dofadr[j])
+        n = 3 if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL else 1
+        coef[a, :n] = P[a, da : da + n]
+        rest = P[a].copy()
+        rest[da : da + n] = 0.0
+        if np.max(np.abs(rest)) > 1e-9 * max(1.0, float(np.max(np.abs(P[a])))):
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"#{a}"
+            raise UsageError(
+                f"actuator {name}: its force maps onto other joints' dofs (coupled gears); "
+                "the Warp backend needs each actuator's force to act on its own joint only"
+            )
+    return coef
+
+
+def _prepare(
+    model: mujoco.MjModel,
+    ref: Reference,
+    *,
+    residual: bool,
+    freq: float,
+    zeta: float,
+    support_freq: float,
+    root_freq: float,
+    ff_every: int | None,
+    contact_bodies: Sequence[str] | None,
+    criteria: FailureCriteria,
+) -> _Clip:
+    """Everything :func:`~physproj.trackers.track_pd` sets up before its loop, for one clip."""
+    t0 = time.perf_counter()
+    if abs(ref.dt - model.opt.timestep) > 1e-12:
+        raise UsageError(
+            f"reference resampled at dt = {ref.dt:g} s but the model steps at {model.opt.timestep:g} s; "
+            "rebuild the Reference with this model"
+        )
+    if ref.qpos.shape[1] != model.nq:
+        raise UsageError(f"reference has nq = {ref.qpos.shape[1]}, the model {model.nq}")
+    lay = model_layout(model)
+    sched = contact_schedule(model, ref, contact_bodies)
+    if len(sched.body_ids) > 30:
+        raise UsageError(f"the Warp backend takes at most 30 contact bodies, got {len(sched.body_ids)}")
+    mon = FailureMonitor(model, ref, sched, criteria, root_body=lay.root_body)
+    kp, kd = pd_gains(
+        model, lay, ref.qpos[0], freq=freq, zeta=zeta, support_bodies=sched.body_ids, support_freq=support_freq
+    )
+    rd = lay.root_dofs
+    if residual:
+        kpr, kdr = pd_gains(model, lay, ref.qpos[0], freq=root_freq, zeta=zeta)
+        kp[rd], kd[rd] = kpr[rd], kdr[rd]
+    else:
+        kp[rd], kd[rd] = 0.0, 0.0
+    ffr = feedforward(model, lay, ref, sched, every=ff_every)
+    ff = ffr.tau.copy()
+    if not residual:
+        ff[:, rd] = 0.0
+    cpf = lay.ctrl_per_force
+    lo = np.minimum(lay.force_lo * cpf, lay.force_hi * cpf)
+    hi = np.maximum(lay.force_lo * cpf, lay.force_hi * cpf)
+    grp = contact_groups(model, sched.body_ids)
+    agg = np.where(model.body_weldid != 0, grp, -1)
+    park = model.qpos0.copy()
+    park[lay.root_qpos[2]] = ref.qpos[0, lay.root_qpos[2]] + _PARK_HEIGHT
+    steps = np.asarray(sched.steps, bool)
+    bits = (steps.astype(np.int64) << np.arange(steps.shape[1])).sum(axis=1) if steps.shape[1] else np.zeros(len(steps), int)
+    return _Clip(
+        model=model,
+        reference=ref,
+        layout=lay,
+        schedule=sched,
+        monitor=mon,
+        kp=kp,
+        kd=kd,
+        ff=ff,
+        act_coef=_actuator_coefficients(model, lay),
+        ctrl_lo=lo,
+        ctrl_hi=hi,
+        force_per_ctrl=1.0 / cpf,
+        body_col=np.asarray(mon.sched_col),
+        body_ok=np.asarray(mon.always_ok, np.int64),
+        agg_col=np.asarray(agg),
+        park_qpos=park,
+        sched_bits=bits,
+        ff_residual_max=float(np.max(np.linalg.norm(ffr.tau[:, rd[:3]], axis=1))),
+        setup_s=time.perf_counter() - t0,
+    )
+
+
+_PARK_HEIGHT = K.PARK_HEIGHT
+#: capacity overflows that invalidate a world (the solver's iteration limits do not: C MuJoCo
+#: also accepts an unconverged solve)
+_CAPACITY_OVERFLOWS = ("NEFC", "NJMAX_NNZ", "BROADPHASE", "NARROWPHASE", "CCD", "HFIELD", "NVMAX", "EPA_HORIZON")
+
+
+def _pad(rows: Sequence[np.ndarray], T: int, hold: bool) -> np.ndarray:
+    """``(len(rows), T, ...)``: each row padded to ``T`` by repeating its last entry or zeros."""
+    out = np.zeros((len(rows), T) + rows[0].shape[1:], dtype=np.float64 if rows[0].dtype.kind == "f" else np.int64)
+    for r, a in enumerate(rows):
+        out[r, : len(a)] = a
+        if hold and len(a) < T:
+            out[r, len(a) :] = a[-1]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _GroupOut:
+    qpos: np.ndarray  # (nworld, Tmax, nq) float32
+    qvel: np.ndarray
+    force: np.ndarray
+    cforce: np.ndarray  # (nworld, Tmax, ncol, 3)
+    nrows: np.ndarray
+    fail_code: np.ndarray
+    fail_step: np.ndarray
+    fail_val: np.ndarray
+    worst: np.ndarray
+    resmax: np.ndarray
+    overflow: np.ndarray
+    stop_code: np.ndarray
+    stop_step: np.ndarray
+    stop_val: np.ndarray
+    batched_fields: tuple[str, ...]
+    timings: dict[str, float]
+    steps_launched: int
+
+
+def _run_group(
+    clips: Sequence[_Clip],
+    world_rows: np.ndarray,
+    device: Any,
+    *,
+    residual: bool,
+    criteria: FailureCriteria,
+    stop_on_failure: bool,
+    record_contacts: bool,
+    nconmax: int | None,
+    njmax: int | None,
+    graph: bool | None,
+    chunk: int,
+) -> _GroupOut:
+    """Track the clips of one structure group: world ``w`` follows ``clips[world_rows[w]]``."""
+    import mujoco_warp as mjw
+    import warp as wp
+
+    from .backend import StepLoop, make_batch_data, put_batched_model
+
+    tim: dict[str, float] = {}
+    t0 = time.perf_counter()
+    nworld = len(world_rows)
+    c0 = clips[0]
+    mjm = c0.model
+    nq, nv, nu, nbody = mjm.nq, mjm.nv, mjm.nu, mjm.nbody
+    T = max(c.reference.num_steps for c in clips)
+    ncol = max(len(c.schedule.body_ids) + 1 for c in clips)
+    every = int(criteria.check_every)
+    f32 = np.float32
+    with wp.ScopedDevice(device):
+        dm, batched = put_batched_model([clips[r].model for r in world_rows])
+        dm.opt.warn_overflow = 0  # overflow is reported per world by the monitor instead
+        dm.opt.run_rne_postconstraint = bool(record_contacts) or bool(dm.opt.run_rne_postconstraint)
+        dd = make_batch_data(mjm, nworld, nconmax=nconmax, njmax=njmax)
+        # ---- per-clip tables (rows)
+        ref_qpos = wp.array(_pad([c.reference.qpos for c in clips], T, True).astype(f32), dtype=float)
+        ref_qvel = wp.array(_pad([c.reference.qvel for c in clips], T, False).astype(f32), dtype=float)
+        ref_ff = wp.array(_pad([c.ff for c in clips], T, False).astype(f32), dtype=float)
+        K_ = -(-T // every)
+        ref_xpos = wp.array(_pad([c.monitor.ref_xpos for c in clips], K_, True).astype(f32), dtype=wp.vec3)
+        # FailureMonitor.ref_rel covers bodies 1..nbody-1; row 0 (world) is unused
+        rel = [np.concatenate([np.zeros_like(c.monitor.ref_rel[:, :1]), c.monitor.ref_rel], axis=1) for c in clips]
+        ref_rel = wp.array(_pad(rel, K_, True).astype(f32), dtype=wp.vec3)
+        sched_bits = wp.array(_pad([c.sched_bits for c in clips], T, True).astype(np.int32), dtype=int)
+        kp = wp.array(np.stack([c.kp for c in clips]).astype(f32), dtype=float)
+        kd = wp.array(np.stack([c.kd for c in clips]).astype(f32), dtype=float)
+        act_coef = wp.array(np.stack([c.act_coef for c in clips]).astype(f32), dtype=wp.vec3)
+        ctrl_lo = wp.array(np.stack([c.ctrl_lo for c in clips]).astype(f32), dtype=float)
+        ctrl_hi = wp.array(np.stack([c.ctrl_hi for c in clips]).astype(f32), dtype=float)
+        fpc = wp.array(np.stack([c.force_per_ctrl for c in clips]).astype(f32), dtype=float)
+        body_col = wp.array(np.stack([c.body_col for c in clips]).astype(np.int32), dtype=int)
+        body_ok = wp.array(np.stack([c.body_ok for c in clips]).astype(np.int32), dtype=int)
+        agg_col = wp.array(np.stack([c.agg_col for c in clips]).astype(np.int32), dtype=int)
+        park_qpos = wp.array(np.stack([c.park_qpos for c in clips]).astype(f32), dtype=float)
+        # ---- per-world state and recordings
+        ref_row = wp.array(world_rows.astype(np.int32), dtype=int)
+        nstep = wp.array(np.array([clips[r].reference.num_steps for r in world_rows], np.int32), dtype=int)
+        step = wp.zeros(nworld, dtype=int)
+        done = wp.zeros(nworld, dtype=int)
+        fail_code = wp.zeros(nworld, dtype=int)
+        fail_step = wp.zeros(nworld, dtype=int)
+        fail_val = wp.zeros(nworld, dtype=wp.vec2)
+        worst = wp.zeros(nworld, dtype=float)
+        bad_body = wp.zeros(nworld, dtype=int)
+        resmax = wp.zeros(nworld, dtype=wp.vec2)
+        nrows = wp.zeros(nworld, dtype=int)
+        stop_code = wp.zeros(nworld, dtype=int)
+        stop_step = wp.zeros(nworld, dtype=int)
+        stop_val = wp.zeros(nworld, dtype=wp.vec2)
+        rec_qpos = wp.zeros((nworld, T, nq), dtype=float)
+        rec_qvel = wp.zeros((nworld, T, nv), dtype=float)
+        rec_force = wp.zeros((nworld, T, nu), dtype=float)
+        rec_cforce = wp.zeros((nworld, T if record_contacts else 1, ncol), dtype=wp.vec3)
+        q_init = np.stack([clips[r].reference.qpos[0] for r in world_rows]).astype(f32)
+        v_init = np.stack([clips[r].reference.qvel[0] for r in world_rows]).astype(f32)
+        lay = c0.layout
+        root_body, root_q, root_d = int(lay.root_body), int(lay.root_qpos[0]), int(lay.root_dofs[0])
+        ovf_mask = 0
+        for n in _CAPACITY_OVERFLOWS:
+            ovf_mask |= int(getattr(mjw.OverflowType, n, 0))
+        forbid = bool(criteria.forbid_floor_contact)
+        nrec = max(nq, nv)
+
+        def reset() -> None:
+            dd.qpos.assign(q_init)
+            dd.qvel.assign(v_init)
+            for a in (dd.qacc_warmstart, dd.ctrl, dd.qfrc_applied, dd.time, dd.overflow, dd.act):
+                a.zero_()
+            for a in (step, done, fail_code, fail_step, fail_val, worst, resmax, nrows, stop_code, stop_step, stop_val):
+                a.zero_()
+            for a in (rec_qpos, rec_qvel, rec_force, rec_cforce):
+                a.zero_()
+            bad_body.fill_(K.NO_BODY)
+
+        def body() -> None:
+            mjw.step1(dm, dd)
+            wp.launch(
+                K._record_state, dim=(nworld, nrec), inputs=[dd.qpos, dd.qvel, step, nstep, done],
+                outputs=[rec_qpos, rec_qvel, nrows],
+            )
+            if forbid:
+                wp.launch(
+                    K._contact_check,
+                    dim=dd.naconmax,
+                    inputs=[
+                        dm.geom_bodyid, dm.body_weldid, dd.naconmax, dd.nacon, dd.contact.dist, dd.contact.geom,
+                        dd.contact.worldid, step, nstep, done, ref_row, sched_bits, body_col, body_ok, every,
+                    ],
+                    outputs=[bad_body],
+                )
+            wp.launch(
+                K._monitor,
+                dim=nworld,
+                inputs=[
+                    root_body, root_q, root_d, dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.overflow, step, nstep, ref_row,
+                    ref_qpos, ref_qvel, ref_ff, ref_xpos, ref_rel, kp, kd, every, float(criteria.min_height_ratio),
+                    float(criteria.max_root_drift), float(criteria.max_pose_error), float(criteria.max_qvel),
+                    ovf_mask, int(stop_on_failure), int(residual),
+                ],
+                outputs=[
+                    dd.qfrc_applied, done, fail_code, fail_step, fail_val, worst, bad_body, resmax, stop_code,
+                    stop_step, stop_val,
+                ],
+            )
+            wp.launch(
+                K._pd_control,
+                dim=(nworld, nu),
+                inputs=[
+                    dm.jnt_type, dm.jnt_qposadr, dm.jnt_dofadr, dm.actuator_trnid, dd.qpos, dd.qvel, step, nstep, done,
+                    ref_row, ref_qpos, ref_qvel, ref_ff, kp, kd, act_coef, ctrl_lo, ctrl_hi, fpc,
+                ],
+                outputs=[dd.ctrl, rec_force],
+            )
+            mjw.step2(dm, dd)
+            wp.launch(
+                K._post,
+                dim=nworld,
+                inputs=[dd.cfrc_ext, ref_row, nstep, done, agg_col, park_qpos, int(record_contacts)],
+                outputs=[dd.qpos, dd.qvel, dd.qacc_warmstart, dd.qfrc_applied, step, rec_cforce],
+            )
+
+        loop = StepLoop(body, device, graph=graph, chunk=chunk)
+        tim["upload_s"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        if loop.use_graph:
+            # warm-up step: compiles/loads the modules outside the capture; then back to the start
+            reset()
+            body()
+            wp.synchronize_device()
+        reset()
+        loop.capture()
+        wp.synchronize_device()
+        tim["compile_s"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        launched = loop.run(T, stop=lambda: bool(done.numpy().all()))
+        tim["loop_s"] = time.perf_counter() - t2
+        t3 = time.perf_counter()
+        out = _GroupOut(
+            qpos=rec_qpos.numpy(),
+            qvel=rec_qvel.numpy(),
+            force=rec_force.numpy(),
+            cforce=rec_cforce.numpy(),
+            nrows=nrows.numpy(),
+            fail_code=fail_code.numpy(),
+            fail_step=fail_step.numpy(),
+            fail_val=fail_val.numpy(),
+            worst=worst.numpy(),
+            resmax=resmax.numpy(),
+            overflow=dd.overflow.numpy(),
+            stop_code=stop_code.numpy(),
+            stop_step=stop_step.numpy(),
+            stop_val=stop_val.numpy(),
+            batched_fields=batched,
+            timings=tim,
+            steps_launched=launched,
+        )
+        tim["download_s"] = time.perf_counter() - t3
+    return out
+
+
+def _overflow_names(bits: int) -> str:
+    import mujoco_warp as mjw
+
+    names = [f.name for f in mjw.OverflowType if f.value and not (f.value & (f.value - 1)) and bits & f.value]
+    return ", ".join(n for n in names if n) or f"bits {bits}"
+
+
+def _reason(code: int, step: int, val: np.ndarray, clip: _Clip, criteria: FailureCriteria) -> str | None:
+    """The CPU monitor's message for a device failure code."""
+    where = f"at t = {step * clip.reference.dt:.3f} s (step {step})"
+    c = criteria
+    if code == K.FAIL_NONE:
+        return None
+    if code == K.FAIL_NONFINITE:
+        return f"diverged: non-finite state {where}"
+    if code == K.FAIL_QVEL:
+        return f"diverged: |qvel| = {val[0]:.3g} > {c.max_qvel:g} {where}"
+    if code == K.FAIL_FALL:
+        return f"fall: root height {val[0]:.3f} m < {c.min_height_ratio:g} x reference {val[1]:.3f} m {where}"
+    if code == K.FAIL_DRIFT:
+        return f"drift: root {val[0]:.3f} m from the reference (> {c.max_root_drift:g} m) {where}"
+    if code == K.FAIL_POSE:
+        return f"pose: mean body error {val[0]:.3f} m (> {c.max_pose_error:g} m) {where}"
+    if code == K.FAIL_CONTACT:
+        b = int(round(float(val[0])))
+        name = mujoco.mj_id2name(clip.model, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}"
+        return f"contact: body {name!r} touches the floor, the schedule does not allow it {where}"
+    if code == K.FAIL_OVERFLOW:
+        what = _overflow_names(int(round(float(val[0]))))
+        return f"overflow: MuJoCo Warp ran out of {what} (raise nconmax / njmax) {where}"
+    return f"failure code {code} {where}"
+
+
+def track_batch_warp(
+    models: Sequence[mujoco.MjModel],
+    references: Sequence[Reference],
+    *,
+    method: str = "pd",
+    seed: int = 0,
+    device: Any = None,
+    freq: float | None = None,
+    zeta: float | None = None,
+    support_freq: float | None = None,
+    root_freq: float | None = None,
+    ff_every: int | None = None,
+    contact_bodies: Sequence[str] | None = None,
+    criteria: FailureCriteria | None = None,
+    stop_on_failure: bool = True,
+    record_contacts: bool = True,
+    nconmax: int | None = None,
+    njmax: int | None = None,
+    graph: bool | None = None,
+    chunk: int = 20,
+) -> list[TrackResult]:
+    """Track ``references[k]`` with ``models[k]`` for every ``k`` at once on a Warp device.
+
+    The batched counterpart of :func:`physproj.trackers.track_pd` (same options, same gains,
+    feed-forward and failure criteria; module docstring for the differences). One world per clip;
+    a (model, reference) pair given several times (the same objects) is set up once and shares
+    its device tables. Models of the same structure share one ``mujoco_warp.Model`` with
+    per-world parameters; other structures run as separate groups
+    (:mod:`physproj.warp.backend`).
+
+    Args:
+        method: ``"pd"`` (no root actuation) or ``"pd+residual"`` (root residual wrench).
+        seed: accepted for the common interface; the method is deterministic up to float32
+            reduction order on the GPU.
+        device: Warp device (``None``: ``cuda:0`` if present, else ``cpu``).
+        freq, zeta, support_freq, root_freq, ff_every, contact_bodies, criteria,
+        stop_on_failure, record_contacts: as :func:`~physproj.trackers.track_pd`; ``None`` takes
+            track_pd's own default (read from its signature, so the two cannot drift apart).
+        nconmax, njmax: MuJoCo Warp capacities (contacts per world, pooled; constraint rows per
+            world); defaults in :mod:`physproj.warp.backend`. A world that overflows them fails
+            with an ``overflow`` reason.
+        graph: replay the step loop as a CUDA graph (default: on CUDA devices).
+        chunk: steps per captured graph.
+
+    Returns:
+        One :class:`~physproj.trackers.TrackResult` per input, in order, with ``info["backend"]
+        == "warp"``; ``wall_s`` is the whole batch call's time (shared by its results).
+    """
+    del seed
+    from .backend import device_name, group_by_structure, resolve_device
+
+    t_start = time.perf_counter()
+    if method not in METHODS:
+        raise UsageError(f"unknown Warp tracking method {method!r}; choose one of: {', '.join(METHODS)}")
+    if len(models) != len(references):
+        raise UsageError(f"got {len(models)} models for {len(references)} references; pass one model per reference")
+    if not len(models):
+        return []
+    residual = method == "pd+residual"
+    crit = criteria or FailureCriteria()
+    given = {"freq": freq, "zeta": zeta, "support_freq": support_freq, "root_freq": root_freq, "ff_every": ff_every}
+    gains = {k: (_pd_default(k) if v is None else v) for k, v in given.items()}
+    dev = resolve_device(device)
+    # distinct (model, reference) pairs -> rows
+    row_of: dict[tuple[int, int], int] = {}
+    clips: list[_Clip] = []
+    world_row = np.empty(len(models), np.int64)
+    for k, (m, r) in enumerate(zip(models, references)):
+        key = (id(m), id(r))
+        if key not in row_of:
+            row_of[key] = len(clips)
+            clips.append(
+                _prepare(
+                    m, r, residual=residual, **gains, contact_bodies=contact_bodies, criteria=crit,
+                )
+            )
+        world_row[k] = row_of[key]
+    t_setup = time.perf_counter() - t_start
+    results: list[TrackResult | None] = [None] * len(models)
+    groups = group_by_structure([clips[r].model for r in world_row])
+    gouts = []
+    for g, worlds in enumerate(groups):
+        worlds = np.asarray(worlds)
+        rows = np.unique(world_row[worlds])
+        local = {int(r): i for i, r in enumerate(rows)}
+        gclips = [clips[int(r)] for r in rows]
+        out = _run_group(
+            gclips, np.array([local[int(world_row[w])] for w in worlds]), dev, residual=residual, criteria=crit,
+            stop_on_failure=stop_on_failure, record_contacts=record_contacts, nconmax=nconmax, njmax=njmax,
+            graph=graph, chunk=chunk,
+        )
+        gouts.append((g, worlds, gclips, [local[int(world_row[w])] for w in worlds], out))
+    wall = time.perf_counter() - t_start
+    dname = device_name(dev)
+    for g, worlds, gclips, lrows, out in gouts:
+        nw = len(worlds)
+        steps_run = int(out.nrows.sum())
+        for i, w in enumerate(worlds):
+            c = gclips[lrows[i]]
+            ref = c.reference
+            n = int(out.nrows[i])
+            code = int(out.fail_code[i])
+            fstep = int(out.fail_step[i]) if code else None
+            if code == K.FAIL_NONE and n < ref.num_steps:
+                code, fstep = -1, n  # never happens unless the loop stopped early
+            reason = _reason(code, fstep or 0, out.fail_val[i], c, crit) if code != -1 else f"stopped early at step {n}"
+            frames = ref.num_frames if reason is None else ref.frames_before_step(int(fstep or 0))
+            B1 = len(c.schedule.body_ids) + 1
+            info = {
+                "backend": "warp",
+                "device": dname,
+                "kp": c.kp,
+                "kd": c.kd,
+                "setup_s": c.setup_s,
+                "batch_setup_s": t_setup,
+                "loop_s": out.timings["loop_s"],
+                "compile_s": out.timings["compile_s"],
+                "upload_s": out.timings["upload_s"],
+                "download_s": out.timings["download_s"],
+                "steps_per_s": steps_run / out.timings["loop_s"] if out.timings["loop_s"] > 0 else float("inf"),
+                "feedforward_residual_max": c.ff_residual_max,
+                "nworld": nw,
+                "world": int(i),
+                "group": int(g),
+                "ngroups": len(gouts),
+                "batched_fields": out.batched_fields,
+                "overflow_bits": int(out.overflow[i]),
+                # the failure that stopped the world (None: ran to the end of its clip); with
+                # stop_on_failure=False it can differ from fail_reason (divergence, overflow)
+                "stop_reason": _reason(int(out.stop_code[i]), int(out.stop_step[i]), out.stop_val[i], c, crit),
+                "steps_simulated": n,
+            }
+            results[int(w)] = TrackResult(
+                method=method,
+                dt=ref.dt,
+                qpos=out.qpos[i, :n].astype(np.float64),
+                qvel=out.qvel[i, :n].astype(np.float64),
+                torques=out.force[i, :n].astype(np.float64),
+                contact_bodies=tuple(c.schedule.bodies),
+                contact_forces=(
+                    out.cforce[i, :n, :B1].astype(np.float64) if record_contacts else np.zeros((n, B1, 3))
+                ),
+                success=reason is None,
+                frames_tracked=int(frames),
+                fail_step=fstep,
+                fail_reason=reason,
+                worst_deviation=float(out.worst[i]),
+                residual_force_max=float(out.resmax[i, 0]),
+                residual_torque_max=float(out.resmax[i, 1]),
+                wall_s=wall,
+                info=info,
+            )
+    return [r for r in results if r is not None]
+
+
+def project_batch_warp(
+    motions: Sequence[Motion], *, method: str = "pd", seed: int = 0, device: Any = None, **options: Any
+) -> list[TrackResult]:
+    """Track N clips at once on a Warp device; one :class:`~physproj.trackers.TrackResult` each.
+
+    Steps 1-3 of :func:`physproj.projection.project` for every clip: the humanoid is built for the
+    clip's skeleton with the clip as reference (feet, joint ranges; cached), the clip is mapped
+    onto qpos (IK for position-only data) and resampled to the simulation step, then all clips are
+    tracked together by :func:`track_batch_warp` (``options`` go there). The same ``Motion``
+    object given several times is prepared once. ``result.qpos`` is at the simulation rate
+    (``1 / result.dt``).
+    """
+    from physproj.humanoid import build_humanoid
+    from physproj.retarget import with_rotations
+
+    if method not in METHODS:
+        raise UsageError(f"unknown Warp tracking method {method!r}; choose one of: {', '.join(METHODS)}")
+    prepared: dict[int, tuple[mujoco.MjModel, Reference]] = {}
+    models: list[mujoco.MjModel] = []
+    refs: list[Reference] = []
+    for mo in motions:
+        if id(mo) not in prepared:
+            hum = build_humanoid(mo.skeleton, reference=mo)
+            q = hum.qpos_from_motion(with_rotations(mo))
+            ref = Reference.from_qpos(hum.model, q, mo.fps, duration=mo.num_frames / mo.fps)
+            prepared[id(mo)] = (hum.model, ref)
+        m, r = prepared[id(mo)]
+        models.append(m)
+        refs.append(r)
+    return track_batch_warp(models, refs, method=method, seed=seed, device=device, **options)
