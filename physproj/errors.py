@@ -43,6 +43,9 @@ class InputError(PhysProjError):
         self.problem = problem
         super().__init__(problem if path is None else f"{self.path}: {problem}")
 
+    def __reduce__(self):  # picklable across worker processes (local pool, Ray)
+        return (type(self), (self.path, self.problem))
+
 
 class FormatError(InputError):
     """The file's format is unknown or does not match its declared format."""
