@@ -6,7 +6,8 @@ Pipeline:
 2. Retarget: rotation data maps directly onto qpos; position-only data goes through IK
    (:mod:`physproj.retarget`).
 3. Track the reference with a residual-free controller in MuJoCo. ``method="auto"`` (the default)
-   tries the whole-body QP controller, then PD with inverse-dynamics feed-forward, and keeps the
+   tries the whole-body QP controller, then sampling MPC, then PD with inverse-dynamics
+   feed-forward, and keeps the
    first that succeeds (else the one that tracked the most frames). The residual baseline
    ``pd+residual`` is never chosen automatically; it reports the root wrench it applied.
 4. Map the simulated trajectory back to the input's skeleton, rate and format, and score the
@@ -51,7 +52,7 @@ METHODS = ("auto", "qp", "pd", "mpc", "trajopt", "trajopt+track", "pd+residual")
 #: Rate at which trajectory optimisation works (Hz).
 TRAJOPT_FPS = 30.0
 #: What ``auto`` tries, in order (residual-free methods only).
-AUTO_CHAIN = ("qp", "pd")
+AUTO_CHAIN = ("qp", "mpc", "pd")
 BACKENDS = ("mujoco",)
 
 
