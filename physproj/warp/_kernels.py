@@ -230,8 +230,9 @@ def _monitor(
     stop_val_out: wp.array(dtype=wp.vec2),
 ):
     """Failure criteria of state ``step`` (after ``step1``, so ``xpos`` is fresh), in
-    FailureMonitor's order. Divergence (non-finite state, ``|qvel| > max_qvel``) and solver
-    overflow are checked every step, the rest every ``check_every`` steps like the CPU monitor.
+    FailureMonitor's order. A non-finite state and MuJoCo Warp capacity overflow are checked every
+    step, the rest (``|qvel| > max_qvel``, fall, drift, pose, contact) every ``check_every`` steps
+    like the CPU monitor.
     A world that diverged, overflowed or (with ``stop_on_failure``) failed is marked done."""
     worldid = wp.tid()
     bad = bad_body_out[worldid]
@@ -259,17 +260,18 @@ def _monitor(
             finite = 0
         else:
             vmax = wp.max(vmax, wp.abs(v))
+    check = step % check_every == 0
     if finite == 0:
-        code = FAIL_NONFINITE
-    elif vmax > max_qvel:
-        code = FAIL_QVEL
+        code = FAIL_NONFINITE  # every step: a non-finite world is parked at once
+    elif check and vmax > max_qvel:
+        code = FAIL_QVEL  # at the check steps, as the CPU monitor (a brief spike between them passes)
         val = wp.vec2(vmax, 0.0)
     ovf = overflow_in[worldid] & overflow_mask
     if code == FAIL_NONE and ovf != 0:
         code = FAIL_OVERFLOW
         val = wp.vec2(float(ovf), 0.0)
     # ---- posture, placement, contacts (check steps)
-    if code == FAIL_NONE and step % check_every == 0:
+    if code == FAIL_NONE and check:
         kc = wp.min(step // check_every, ref_xpos_in.shape[1] - 1)
         nbody = xpos_in.shape[1]
         root = xpos_in[worldid, root_body]

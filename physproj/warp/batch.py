@@ -21,13 +21,13 @@ On the device, per step and for all worlds: the reference row of the world's ste
 frame; a world stops counting when its clip ends), PD torques are clipped and written to
 ``Data.ctrl``, then ``mujoco_warp.step1/step2`` advance the batch (``step1 + step2`` = ``step``; the
 split lets the monitor read the fresh kinematics of the state it checks). The failure criteria
-are FailureMonitor's, on the device: divergence (non-finite state, ``|qvel| > max_qvel``) every
-step, fall (root height below ``min_height_ratio`` x the reference's), drift, pose error and
-forbidden floor contacts every ``check_every`` steps; each world gets a flag and the step. A
+are FailureMonitor's, on the device: a non-finite state every step; divergence (``|qvel| >
+max_qvel``), fall (root height below ``min_height_ratio`` x the reference's), drift, pose error
+and forbidden floor contacts every ``check_every`` steps; each world gets a flag and the step. A
 world that is done (clip ended, or failed with ``stop_on_failure``) is parked above the floor.
 
 Differences from the CPU tracker (deliberate; see docs/warp.md for the measured agreement):
-float32 physics (MuJoCo Warp), divergence checked every step rather than every ``check_every``,
+float32 physics (MuJoCo Warp), a non-finite state caught at once rather than at the next check,
 the contact rule reads the contacts of the checked state itself (the CPU monitor reads those of
 the previous ``mj_step``) and reports the lowest offending body id, MuJoCo's bad-qacc reset does
 not exist. ``init_qpos`` / ``init_qvel`` are not supported (every world starts on its reference).
