@@ -53,7 +53,9 @@ METHODS = ("auto", "qp", "pd", "mpc", "trajopt", "trajopt+track", "pd+residual")
 TRAJOPT_FPS = 30.0
 #: What ``auto`` tries, in order (residual-free methods only).
 AUTO_CHAIN = ("qp", "mpc", "pd")
-BACKENDS = ("mujoco",)
+BACKENDS = ("mujoco", "warp")
+#: Methods the Warp backend runs (``auto`` means ``pd`` there).
+WARP_METHODS = ("pd", "pd+residual")
 
 
 def _track(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any]) -> Any:
@@ -254,7 +256,9 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         motion: any clip (rotation or position-only data, any skeleton).
         method: ``auto`` (default), ``qp``, ``pd`` or the residual baseline ``pd+residual``.
         seed: random seed (the result is deterministic for a given input and seed).
-        backend: ``mujoco`` (CPU).
+        backend: ``mujoco`` (CPU, C MuJoCo) or ``warp`` (MuJoCo Warp, GPU or Warp's CPU device;
+            methods ``pd`` / ``pd+residual``; see docs/warp.md and :func:`physproj.warp.project_batch_warp`
+            for whole batches).
         metrics: compute the before/after metrics (the feasibility check costs a little time).
         ground: pre-correct the reference's floor offset and planted-foot sliding before tracking
             (:mod:`physproj.preprocess`); the deviation is still measured against ``motion``.
@@ -264,6 +268,8 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         raise UsageError(f"unknown method {method!r}; choose one of: {', '.join(METHODS)}")
     if backend not in BACKENDS:
         raise UsageError(f"unknown backend {backend!r}; choose one of: {', '.join(BACKENDS)}")
+    if backend == "warp" and method not in ("auto", *WARP_METHODS):
+        raise UsageError(f"the warp backend runs methods: auto, {', '.join(WARP_METHODS)}; got {method!r}")
     from .humanoid import build_humanoid
     from .preprocess import ground_reference
     from .trackers import Reference
@@ -288,7 +294,14 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         if method == "trajopt+track":
             ref = Reference.from_qpos(model, traj.qpos, traj.qpos_fps, duration=motion.num_frames / motion.fps)
             chain = ("qp",)
-    if method != "trajopt":
+    if backend == "warp":
+        from .warp import track_batch_warp
+
+        m = "pd" if method == "auto" else method
+        tr = track_batch_warp([model], [ref], method=m, seed=seed, **options)[0]
+        attempts.append(Attempt(f"warp:{m}", bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s)))
+        best, best_method = tr, m
+    elif method != "trajopt":
         for m in chain:
             tr, replans = track_with_replanning(m, model, ref, seed, dict(options))
             attempts.append(Attempt(m if method != "trajopt+track" else "trajopt+track", bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s), replans))
