@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from .rotations import quat_canonical, quat_normalize
+from .rotations import quat_canonical, quat_slerp
 
 __all__ = ["resample_qpos", "quat_slerp", "qpos_quat_slices"]
 
@@ -21,22 +21,6 @@ def qpos_quat_slices(model: mujoco.MjModel) -> list[slice]:
         elif t == mujoco.mjtJoint.mjJNT_BALL:
             out.append(slice(adr, adr + 4))
     return out
-
-
-def quat_slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Slerp between ``q0 (N, 4)`` and ``q1 (N, 4)`` at fractions ``u (N,)``, shortest path."""
-    q0 = quat_normalize(q0)
-    q1 = quat_normalize(q1)
-    d = np.sum(q0 * q1, axis=-1)
-    q1 = np.where(d[:, None] < 0, -q1, q1)
-    d = np.abs(d)
-    u = u[:, None]
-    theta = np.arccos(np.clip(d, -1.0, 1.0))[:, None]
-    s = np.sin(theta)
-    small = s[:, 0] < 1e-6
-    w0 = np.where(small[:, None], 1.0 - u, np.sin((1.0 - u) * theta) / np.where(small[:, None], 1.0, s))
-    w1 = np.where(small[:, None], u, np.sin(u * theta) / np.where(small[:, None], 1.0, s))
-    return quat_normalize(w0 * q0 + w1 * q1)
 
 
 def resample_qpos(model: mujoco.MjModel, qpos: np.ndarray, fps_in: float, fps_out: float, n_out: int | None = None) -> np.ndarray:

@@ -20,6 +20,7 @@ __all__ = [
     "quat_to_euler",
     "quat_canonical",
     "quat_angle",
+    "quat_slerp",
     "Y_UP_TO_Z_UP",
 ]
 
@@ -127,3 +128,23 @@ def quat_angle(q: np.ndarray) -> np.ndarray:
     """Rotation angle in radians, in [0, pi]."""
     q = quat_canonical(quat_normalize(q))
     return 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), q[..., 0])
+
+
+def quat_slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Spherical interpolation of unit quaternions ``(..., 4)`` at fractions ``u (...)`` (shortest arc).
+
+    Near-identical quaternions (sin(theta) ~ 0) fall back to linear interpolation, exact to O(theta^2).
+    """
+    q0 = quat_normalize(q0)
+    q1 = quat_normalize(q1)
+    u = np.asarray(u, float)[..., None]
+    d = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(d < 0, -q1, q1)
+    d = np.abs(d)
+    theta = np.arccos(np.clip(d, -1.0, 1.0))
+    s = np.sin(theta)
+    small = s < 1e-9
+    safe = np.where(small, 1.0, s)
+    w0 = np.where(small, 1.0 - u, np.sin((1.0 - u) * theta) / safe)
+    w1 = np.where(small, u, np.sin(u * theta) / safe)
+    return quat_normalize(w0 * q0 + w1 * q1)

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from physproj.rotations import quat_slerp
+
 from physproj.errors import InputError
 
 __all__ = ["Reference", "Kinematics", "kinematics", "quaternion_blocks", "slerp"]
@@ -59,21 +61,7 @@ def slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
     Returns:
         ``(..., 4)`` unit quaternions.
     """
-    q0 = np.asarray(q0, float)
-    q1 = np.asarray(q1, float)
-    a = np.asarray(a, float)[..., None]
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    s = np.sin(theta)
-    small = s < 1e-8
-    safe_s = np.where(small, 1.0, s)
-    # Near-identical quaternions: sin(theta) ~ 0, fall back to linear interpolation (exact to O(theta^2)).
-    w0 = np.where(small, 1.0 - a, np.sin((1.0 - a) * theta) / safe_s)
-    w1 = np.where(small, a, np.sin(a * theta) / safe_s)
-    q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return quat_slerp(q0, q1, a)
 
 
 @dataclass(frozen=True, eq=False)

@@ -49,7 +49,7 @@ import numpy as np
 
 from ..errors import InputError, UsageError
 from ..motion import Motion, Skeleton
-from ..rotations import Y_UP_TO_Z_UP, matrix_to_quat, quat_canonical, quat_conj, quat_mul, quat_normalize, quat_rotate
+from ..rotations import Y_UP_TO_Z_UP, matrix_to_quat, quat_canonical, quat_conj, quat_mul, quat_normalize, quat_rotate, quat_slerp
 from ..units import from_z_up, to_z_up, unit_scale
 from .common import MAX_FPS, ReadOptions, WriteOptions, one_line, parse_json, read_bytes
 from .humanoid3d import Character, humanoid3d, load_character
@@ -80,21 +80,7 @@ def _short(v: Any) -> str:
 
 
 
-def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Spherical interpolation of unit quaternions ``(..., 4)`` at fractions ``u (...)`` (shortest arc)."""
-    q0 = quat_normalize(q0)
-    q1 = quat_normalize(q1)
-    u = np.asarray(u, float)[..., None]
-    d = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(d < 0, -q1, q1)
-    d = np.abs(d)
-    theta = np.arccos(np.clip(d, -1.0, 1.0))
-    s = np.sin(theta)
-    small = s < 1e-9
-    safe = np.where(small, 1.0, s)
-    w0 = np.where(small, 1.0 - u, np.sin((1.0 - u) * theta) / safe)
-    w1 = np.where(small, u, np.sin(u * theta) / safe)
-    return quat_normalize(w0 * q0 + w1 * q1)
+slerp = quat_slerp  # re-exported: the module's resampling uses it
 
 
 def _to_z_up_quat(q: np.ndarray) -> np.ndarray:

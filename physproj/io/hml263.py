@@ -53,6 +53,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from ..rotations import quat_mul
 from scipy.ndimage import gaussian_filter1d
 
 from ..errors import InputError, UsageError
@@ -171,18 +173,7 @@ def _qbetween(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return q / n
 
 
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
+_qmul = quat_mul
 
 
 def _quat_to_cont6d(q: np.ndarray) -> np.ndarray:
