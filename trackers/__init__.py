@@ -4,6 +4,7 @@
 * :mod:`.contacts`: the contact schedule (which bodies the reference puts on the floor).
 * :mod:`.pd`: PD + contact-aware inverse-dynamics feed-forward, optional root residuals.
 * :mod:`.qp`: contact-aware whole-body QP controller (the default).
+* :mod:`.mpc`: sampling-based MPC (predictive sampling over PD-target offsets) for jumps, runs, kicks.
 * :mod:`.failure`: fall / divergence detection.
 
 ``track(model, reference, method="pd" | "qp" | "mpc", ...)`` dispatches by name (``mpc`` is
@@ -13,6 +14,7 @@ another module, imported on demand).
 from .base import METHODS, ModelLayout, TrackResult, Tracker, model_layout, track
 from .contacts import ContactSchedule, contact_schedule, default_contact_bodies
 from .failure import FailureCriteria, FailureMonitor
+from .mpc import MPCWeights, track_mpc
 from .pd import feedforward, pd_gains, track_pd
 from .qp import QPController, QPGains, QPSolution, QPWeights, track_qp
 from .reference import Reference, kinematics
@@ -22,6 +24,7 @@ __all__ = [
     "ContactSchedule",
     "FailureCriteria",
     "FailureMonitor",
+    "MPCWeights",
     "ModelLayout",
     "QPController",
     "QPGains",
@@ -39,4 +42,5 @@ __all__ = [
     "track",
     "track_pd",
     "track_qp",
+    "track_mpc",
 ]
