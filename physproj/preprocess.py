@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 from scipy.ndimage import gaussian_filter1d, minimum_filter1d
 
-from .metrics.geometry import geom_lowest_local, kinematics
+from .metrics.geometry import collision_geoms, kinematics, lowest_points
 
 __all__ = ["GroundedReference", "ground_reference"]
 
@@ -45,12 +45,6 @@ class GroundedReference(NamedTuple):
     floor: np.ndarray
     slide: np.ndarray
     planted: np.ndarray
-
-
-def _lowest_points(model: mujoco.MjModel, qpos: np.ndarray, geoms: np.ndarray) -> np.ndarray:
-    kin = kinematics(model, qpos)
-    local = np.stack([geom_lowest_local(model, g, kin.geom_xmat[:, g]) for g in geoms], axis=1)
-    return kin.geom_xpos[:, geoms] + np.einsum("tgij,tgj->tgi", kin.geom_xmat[:, geoms], local)
 
 
 def ground_reference(
@@ -73,10 +67,13 @@ def ground_reference(
     """
     q = np.array(qpos, dtype=float)
     T = q.shape[0]
-    geoms = np.array([g for i in range(model.ngeom) if (g := i) >= 0 and model.geom_bodyid[i] > 0 and (model.geom_contype[i] or model.geom_conaffinity[i])])
+    # One forward-kinematics pass: the floor shift below only translates the root vertically, so
+    # the geoms' orientations stay and their heights drop by the same amount.
+    kin = kinematics(model, q)
+    geoms = collision_geoms(model)
     floor = np.zeros(T)
     if fix_floor and geoms.size:
-        low = _lowest_points(model, q, geoms)[..., 2].min(axis=1)
+        low = lowest_points(model, kin, geoms)[1][..., 2].min(axis=1)
         w = max(1, int(round(floor_window * fps)))
         env = minimum_filter1d(low, size=w, mode="nearest")
         floor = gaussian_filter1d(env, sigma=max(1.0, w / 6), mode="nearest") if T > 2 else env
@@ -86,19 +83,18 @@ def ground_reference(
     slide = np.zeros((T, 2))
     planted = np.zeros((T, len(foot_groups)), dtype=bool)
     if fix_skate and foot_groups and T > 1:
-        kin = kinematics(model, q)
         vel = []
         low = []
         for grp in foot_groups:
             g = np.array(grp, dtype=int)
-            local = np.stack([geom_lowest_local(model, gi, kin.geom_xmat[:, gi]) for gi in g], axis=1)  # (T, G, 3)
-            world = kin.geom_xpos[:, g] + np.einsum("tgij,tgj->tgi", kin.geom_xmat[:, g], local)
+            local, world = lowest_points(model, kin, g)  # (T, G, 3)
+            world[..., 2] -= floor[:, None]
             # The material points lowest at t, seen at t + 1: their slide is the skate (not the
             # jump of the lowest point from heel to toe as the foot rolls). A foot rolling over a
             # pivot has one point that does not slide, so the foot's slide is that of its
             # least-sliding geom among those touching.
-            nxt = kin.geom_xpos[1:, g] + np.einsum("tgij,tgj->tgi", kin.geom_xmat[1:, g], local[:-1])
-            d = nxt[..., :2] - world[:-1, :, :2]  # (T-1, G, 2)
+            nxt = kin.geom_xpos[1:, g, :2] + np.einsum("tgij,tgj->tgi", kin.geom_xmat[1:, g], local[:-1])[..., :2]
+            d = nxt - world[:-1, :, :2]  # (T-1, G, 2)
             touching = world[:-1, :, 2] < contact_height
             speed = np.where(touching, np.linalg.norm(d, axis=-1), np.inf)
             k = np.argmin(speed, axis=1)

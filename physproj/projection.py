@@ -218,24 +218,17 @@ def _foot_schedule(model: Any, qpos: np.ndarray, bodies: tuple[str, ...], height
     """``(T, C)`` bool: a contact body (with its descendants' geoms) is within ``height`` of the floor."""
     import mujoco
 
-    from .metrics.geometry import geom_lowest_local, kinematics
+    from .metrics.geometry import kinematics, lowest_points
 
     kin = kinematics(model, qpos)
     out = np.zeros((qpos.shape[0], len(bodies)), dtype=bool)
     for c, name in enumerate(bodies):
-        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
-        sub = {b}
-        for k in range(model.nbody):
-            p = k
-            while p > 0 and p not in sub:
-                p = int(model.body_parentid[p])
-            if p in sub:
+        sub = {mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)}
+        for k in range(model.nbody):  # bodies are numbered parents first
+            if int(model.body_parentid[k]) in sub and k > 0:
                 sub.add(k)
         geoms = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in sub]
-        low = np.stack(
-            [(kin.geom_xpos[:, g] + np.einsum("tij,tj->ti", kin.geom_xmat[:, g], geom_lowest_local(model, g, kin.geom_xmat[:, g])))[:, 2] for g in geoms], axis=1
-        ).min(axis=1)
-        out[:, c] = low < height
+        out[:, c] = lowest_points(model, kin, geoms)[1][..., 2].min(axis=1) < height
     return out
 
 

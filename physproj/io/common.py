@@ -22,7 +22,7 @@ from pathlib import Path
 
 from ..errors import InputError
 
-__all__ = ["ReadOptions", "WriteOptions", "read_bytes", "read_text", "MAX_INPUT_BYTES", "MAX_FPS", "MAX_COORDINATE",
+__all__ = ["ReadOptions", "WriteOptions", "read_bytes", "read_text", "numbered_paths", "MAX_INPUT_BYTES", "MAX_FPS", "MAX_COORDINATE",
            "MAX_JOINTS", "MAX_JSON_DEPTH",
            "one_line", "parse_json", "nested_deeper_than"]
 
@@ -161,3 +161,11 @@ def read_text(path: Path) -> str:
         if "\x00" in text:
             raise InputError(path, "binary data where text was expected")
         return text
+
+
+def numbered_paths(path: Path, n: int) -> list[Path]:
+    """``path`` for one clip; ``NAME_000.ext``, ``NAME_001.ext``, ... for several (one-clip formats)."""
+    p = Path(path)
+    if n == 1:
+        return [p]
+    return [p.with_name(f"{p.stem}_{i:03d}{p.suffix}") for i in range(n)]

@@ -51,7 +51,7 @@ from ..errors import InputError, UsageError
 from ..motion import Motion, Skeleton
 from ..rotations import Y_UP_TO_Z_UP, matrix_to_quat, quat_canonical, quat_conj, quat_mul, quat_normalize, quat_rotate, quat_slerp
 from ..units import from_z_up, to_z_up, unit_scale
-from .common import MAX_FPS, ReadOptions, WriteOptions, one_line, parse_json, read_bytes
+from .common import MAX_FPS, ReadOptions, WriteOptions, numbered_paths, one_line, parse_json, read_bytes
 from .humanoid3d import Character, humanoid3d, load_character
 
 __all__ = ["NAME", "EXTENSIONS", "sniff", "read", "dump", "parse", "encode", "character_for", "slerp"]
@@ -375,14 +375,6 @@ def _plain(v: Any) -> Any:
     if isinstance(v, (list, tuple)):
         return [_plain(x) for x in v]
     return v
-
-
-def numbered_paths(path: Path, n: int) -> list[Path]:
-    """``path`` for one clip; ``NAME_000.ext``, ``NAME_001.ext``, ... for several."""
-    p = Path(path)
-    if n == 1:
-        return [p]
-    return [p.with_name(f"{p.stem}_{i:03d}{p.suffix}") for i in range(n)]
 
 
 def dump(motions: Sequence[Motion], path: Path, options: WriteOptions | None = None) -> dict[Path, bytes]:

@@ -53,6 +53,7 @@ from .common import (
     ReadOptions,
     WriteOptions,
     nested_deeper_than,
+    numbered_paths,
     one_line,
     read_bytes,
 )
@@ -209,14 +210,6 @@ def encode(m: Motion) -> bytes:
             info.external_attr = 0o644 << 16
             zf.writestr(info, _npy_bytes(arr))
     return buf.getvalue()
-
-
-def numbered_paths(path: Path, n: int) -> list[Path]:
-    """``path`` for one clip; ``NAME_000.npz``, ``NAME_001.npz``, ... for several."""
-    p = Path(path)
-    if n == 1:
-        return [p]
-    return [p.with_name(f"{p.stem}_{i:03d}{p.suffix}") for i in range(n)]
 
 
 def dump(motions: Sequence[Motion], path: Path, options: WriteOptions | None = None) -> dict[Path, bytes]:

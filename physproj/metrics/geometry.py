@@ -41,6 +41,7 @@ __all__ = [
     "check_qpos",
     "kinematics",
     "geom_lowest_local",
+    "lowest_points",
     "geom_support_local",
     "geometry_frames",
     "geometry_metrics",
@@ -197,6 +198,18 @@ def geom_support_local(model: mujoco.MjModel, geom: int, xmat: np.ndarray) -> np
     raise ValueError(f"geom type {typ} has no support points")
 
 
+def lowest_points(model: mujoco.MjModel, kin: _Kin, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each geom's lowest point per frame: ``(local (T, G, 3)`` in the geom frame, ``world (T, G, 3))``.
+
+    ``kin`` is :func:`kinematics` of the trajectory; ``local`` lets a caller follow the same
+    material point into the next frame.
+    """
+    geoms = np.asarray(geoms, dtype=int)
+    local = np.stack([geom_lowest_local(model, g, kin.geom_xmat[:, g]) for g in geoms], axis=1)
+    world = kin.geom_xpos[:, geoms] + np.einsum("tgij,tgj->tgi", kin.geom_xmat[:, geoms], local)
+    return local, world
+
+
 class GeometryFrames(NamedTuple):
     """Per-frame geometry terms.
 
@@ -246,9 +259,8 @@ def geometry_frames(
     tol = CONTACT_TOLERANCE
 
     if geoms.size:
-        local = np.stack([geom_lowest_local(model, g, kin.geom_xmat[:, g]) for g in geoms], axis=1)  # (T,G,3)
+        local, world = lowest_points(model, kin, geoms)  # (T, G, 3) each
         gpos, gmat = kin.geom_xpos[:, geoms], kin.geom_xmat[:, geoms]
-        world = gpos + np.einsum("tgij,tgj->tgi", gmat, local)
         lowest = world[..., 2].min(axis=1)
         # The material point lowest at t, seen at t + 1.
         nxt = gpos[1:] + np.einsum("tgij,tgj->tgi", gmat[1:], local[:-1])
