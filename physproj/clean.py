@@ -22,7 +22,7 @@ from .io import ReadOptions, detect_format, dump, format_for_extension, load
 from .io.atomic import check_not_input, write_atomic
 from .paths import OutputTarget, collect_inputs, resolve_output
 
-__all__ = ["CleanOptions", "FileJob", "FileOutcome", "plan_jobs", "run_job", "clean", "CleanSummary", "ENGINES"]
+__all__ = ["CleanOptions", "FileJob", "FileOutcome", "output_path", "plan_jobs", "run_job", "clean", "CleanSummary", "ENGINES"]
 
 ENGINES = ("local", "ray")
 _EXT = {"bvh": ".bvh", "npz": ".npz", "hml-joints": ".npy", "hml263": ".npy", "mdm": ".npy"}
@@ -74,7 +74,8 @@ class CleanSummary:
     exit_code: int
 
 
-def _out_path(inp: Path, rel: Path, folder: Path, fmt: str) -> Path:
+def output_path(inp: Path, rel: Path, folder: Path, fmt: str) -> Path:
+    """An output in a folder keeps its input's relative name; the extension follows the format."""
     ext = _EXT.get(fmt) or (inp.suffix if inp.suffix.lower() in (".txt", ".json") else ".txt")
     return folder / rel.with_suffix(ext)
 
@@ -104,7 +105,7 @@ def plan_jobs(inputs: Sequence[str | Path], output: str | Path, options: CleanOp
             jobs.append(FileJob(f, rel, in_fmt, target.path, fmt))
         else:
             fmt = options.to or in_fmt
-            jobs.append(FileJob(f, rel, in_fmt, _out_path(f, rel, target.path, fmt), fmt))
+            jobs.append(FileJob(f, rel, in_fmt, output_path(f, rel, target.path, fmt), fmt))
     outs = [j.output for j in jobs]
     if len(set(outs)) != len(outs):
         raise UsageError("two inputs would write the same output file; rename one or use separate output folders")

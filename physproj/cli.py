@@ -53,16 +53,11 @@ def _write_options(a: argparse.Namespace) -> WriteOptions:
     return WriteOptions(mean=getattr(a, "mean", None), std=getattr(a, "std", None))
 
 
-def _output_name(inp: Path, rel: Path, out_dir: Path, fmt: str, in_fmt: str) -> Path:
-    """An output in a folder keeps its input's relative name; the extension follows the format."""
-    ext = {"bvh": ".bvh", "npz": ".npz", "deepmimic": inp.suffix if inp.suffix in (".txt", ".json") else ".txt"}.get(fmt, ".npy")
-    return out_dir / rel.with_suffix(ext)
-
-
 # ----------------------------------------------------------------------------------- commands
 def cmd_convert(a: argparse.Namespace) -> int:
     inp = Path(a.input)
     opts = _read_options(a)
+    from .clean import output_path
     from .io import detect_format
 
     in_fmt = a.from_format or detect_format(inp)
@@ -74,7 +69,7 @@ def cmd_convert(a: argparse.Namespace) -> int:
     else:
         fmt = a.to or in_fmt
         target = resolve_output(a.output)
-        out = _output_name(inp, Path(inp.name), target.path, fmt, in_fmt)
+        out = output_path(inp, Path(inp.name), target.path, fmt)
     written = save(motions, out, fmt, _write_options(a), inputs=[inp])
     for w in written:
         print(w)
