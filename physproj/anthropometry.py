@@ -431,33 +431,25 @@ def body_plan(skeleton: Skeleton, ankle_height: float | None = None) -> BodyPlan
         seg[head] = "head"
         for k in t.subtree(head)[1:]:
             seg[k] = "head_extra"
-    for s_name, limb in legs.items():
-        for k in t.subtree(limb.path[0]):
-            side[k] = s_name
-        for k in limb.path:
-            if k == limb.proximal:
-                break
-            seg[k] = "hip_helper"
-        seg[limb.proximal] = "thigh"
-        seg[limb.middle] = "shank"
-        if limb.distal != limb.middle:
-            seg[limb.distal] = "foot"
-            for k in t.subtree(limb.distal)[1:]:
-                seg[k] = "toe"
-        # side branches off the main path before the ankle stay "other"
-    for s_name, limb in arms.items():
-        for k in t.subtree(limb.path[0]):
-            side[k] = s_name
-        for k in limb.path:
-            if k == limb.proximal:
-                break
-            seg[k] = "clavicle"
-        seg[limb.proximal] = "upper_arm"
-        seg[limb.middle] = "forearm"
-        if limb.distal != limb.middle:
-            seg[limb.distal] = "hand"
-            for k in t.subtree(limb.distal)[1:]:
-                seg[k] = "finger"
+    limb_segments = (
+        (legs, ("hip_helper", "thigh", "shank", "foot", "toe")),
+        (arms, ("clavicle", "upper_arm", "forearm", "hand", "finger")),
+    )
+    for limbs, (helper, upper, lower, distal, beyond) in limb_segments:
+        for s_name, limb in limbs.items():
+            for k in t.subtree(limb.path[0]):
+                side[k] = s_name
+            for k in limb.path:
+                if k == limb.proximal:
+                    break
+                seg[k] = helper
+            seg[limb.proximal] = upper
+            seg[limb.middle] = lower
+            if limb.distal != limb.middle:
+                seg[limb.distal] = distal
+                for k in t.subtree(limb.distal)[1:]:
+                    seg[k] = beyond
+            # side branches off the main path before the ankle / wrist stay "other"
     for k in range(J):
         if sk.end_site[k]:
             seg[k] = "end"
