@@ -70,13 +70,17 @@ CONTACT_SOLREF = (0.005, 1.0)
 FRICTION = (1.0, 0.005, 0.0001)
 
 #: Torque limit (Nm) of the joint starting each segment, for a 70 kg body; scaled with mass.
+#: Lower-limb values are peak human joint moments in running and jumping (hip ~5, knee ~4.3,
+#: ankle ~3.6, toe ~0.9 Nm/kg, from the sprinting / jumping biomechanics literature): with the
+#: earlier 150 Nm ankle and 30 Nm toe limits a Bandai run saturated both at push-off and could
+#: not leave the floor.
 TORQUE_LIMITS_70KG: dict[str, float] = {
     "trunk": 300.0,
-    "hip_helper": 300.0,
-    "thigh": 300.0,  # hip
-    "shank": 250.0,  # knee
-    "foot": 150.0,  # ankle
-    "toe": 30.0,
+    "hip_helper": 350.0,
+    "thigh": 350.0,  # hip
+    "shank": 300.0,  # knee
+    "foot": 250.0,  # ankle
+    "toe": 60.0,
     "neck": 50.0,
     "head": 50.0,
     "head_extra": 30.0,
@@ -1060,8 +1064,12 @@ def _build(sk: Skeleton, ref: Motion | None, mass: float | None, joint_types: Ma
         a.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
         a.ctrlrange = [-tau, tau]
 
-    model = spec.compile()
+    spec.compile()
     xml = spec.to_xml()
+    # Simulate the model *of the MJCF text*: the text rounds masses, inertias and sizes to 6
+    # significant digits, so the compiled spec differs from it by ~1e-6 relative, which a replay
+    # of the output's torques on the output's MJCF amplified to millimetres within 0.4 s.
+    model = mujoco.MjModel.from_xml_string(xml)
     body_of = np.full(J, -1, int)
     qadr = np.full(J, -1, int)
     vadr = np.full(J, -1, int)
@@ -1095,7 +1103,7 @@ def _build(sk: Skeleton, ref: Motion | None, mass: float | None, joint_types: Ma
         segment=plan.segment,
         total_mass=float(np.sum(model.body_mass)),
         height=float(H),
-        torque_limit=np.array([a[3] for a in actuators], float),
+        torque_limit=model.actuator_ctrlrange[:, 1] * model.actuator_gainprm[:, 0],
         actuator_joint=np.array([a[1] for a in actuators], int),
         foot_geoms=foot_geoms,
         sole_height=sole,

@@ -201,8 +201,9 @@ def pd_hold(h, q0: np.ndarray, seconds: float = 2.0, kp_per_nm: float = 100.0):
 # ------------------------------------------------------------------ tests: building
 def _check_model(h, mass: float) -> None:
     m = h.model
-    assert abs(m.body_mass.sum() - mass) < 1e-6
-    assert abs(h.total_mass - mass) < 1e-6
+    # the simulated model is compiled from the MJCF text, whose masses have 6 significant digits
+    assert abs(m.body_mass.sum() - mass) < 1e-6 * mass
+    assert abs(h.total_mass - mass) < 1e-6 * mass
     I = m.body_inertia[1:]
     assert np.all(I > 0), "every body's principal inertia must be positive"
     a, b, c = I.T
@@ -229,7 +230,8 @@ def _check_model(h, mass: float) -> None:
             continue
         np.testing.assert_allclose(m.body_quat[b], [1, 0, 0, 0])
         if j != h.root_joint:
-            np.testing.assert_allclose(m.body_pos[b], sk.offsets[j], atol=1e-12)
+            # (positions as printed in the MJCF the model is compiled from: 6 significant digits)
+            np.testing.assert_allclose(m.body_pos[b], sk.offsets[j], atol=1e-6)
     # the MJCF reloads into the same model (to its 6 printed digits)
     m2 = mujoco.MjModel.from_xml_string(export_mjcf(h))
     assert (m2.nq, m2.nv, m2.nu, m2.nbody, m2.ngeom) == (m.nq, m.nv, m.nu, m.nbody, m.ngeom)
@@ -289,7 +291,7 @@ def test_cmu_segments_and_helpers():
     assert abs(hand / anth.DE_LEVA_MALE["hand"].mass - 1) < 0.02
     # the thigh's CoM sits 40.95 % down the bone (de Leva)
     thigh = h.body_of_joint[sk.index("LeftHip")]
-    np.testing.assert_allclose(h.model.body_ipos[thigh], 0.4095 * sk.offsets[sk.index("LeftKnee")], atol=1e-9)
+    np.testing.assert_allclose(h.model.body_ipos[thigh], 0.4095 * sk.offsets[sk.index("LeftKnee")], atol=1e-6)
     # whole-body CoM in the standing rest pose: 53-60 % of stature above the soles
     d = mujoco.MjData(h.model)
     mujoco.mj_forward(h.model, d)
@@ -313,10 +315,10 @@ def test_handmade_skeleton():
     mujoco.mj_forward(h.model, d)
     # without a reference the soles lie ANKLE_HEIGHT * height below the ankles, flat in the rest pose
     for side, (ankle_depth, _toe) in h.sole_height.items():
-        assert abs(ankle_depth - anth.ANKLE_HEIGHT * h.height) < 1e-12
+        assert abs(ankle_depth - anth.ANKLE_HEIGHT * h.height) < 1e-6
         g = h.foot_geoms[side][0]
         ankle = h.body_of_joint[sk.index("x2" if side == "left" else "y2")]
-        assert abs(geom_lowest_z(h.model, d, [g]) - (d.xpos[ankle][2] - ankle_depth)) < 1e-9
+        assert abs(geom_lowest_z(h.model, d, [g]) - (d.xpos[ankle][2] - ankle_depth)) < 1e-6
         np.testing.assert_allclose(d.geom_xmat[g].reshape(3, 3)[:, 2], [0, 0, 1], atol=1e-12)
     lows, pz, z0, _ = pd_hold(h, h.model.qpos0.copy(), seconds=1.5)
     for side, v in lows.items():
@@ -330,7 +332,7 @@ def test_cache_and_options():
     a = build_humanoid(sk)
     assert build_humanoid(sk) is a
     b = build_humanoid(sk, mass=60.0)
-    assert b is not a and abs(b.total_mass - 60.0) < 1e-9
+    assert b is not a and abs(b.total_mass - 60.0) < 60.0 * 1e-6
     with pytest.raises(UsageError, match="not a joint"):
         build_humanoid(sk, joint_types={"nope": "hinge"})
     with pytest.raises(UsageError, match="choose one of"):

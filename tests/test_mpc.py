@@ -111,8 +111,8 @@ def test_torques_alone_reproduce_the_motion(run_clip, run_result):
     assert np.all(r.torques >= lay.force_lo - 1e-9) and np.all(r.torques <= lay.force_hi + 1e-9)
     assert np.any(np.isclose(np.abs(r.torques), lay.force_hi)), "limits should bind somewhere on a run"
     d = mujoco.MjData(model)
-    d.qpos[:] = ref.qpos[0]
-    d.qvel[:] = ref.qvel[0]
+    d.qpos[:] = r.qpos[0]  # the run starts from the reference put on the floor
+    d.qvel[:] = r.qvel[0]
     err = 0.0
     root_force = 0.0
     for i in range(r.num_steps - 1):

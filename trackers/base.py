@@ -244,6 +244,35 @@ def track(
     raise UsageError(f"unknown tracking method {method!r}; choose one of: {', '.join(METHODS)}")
 
 
+#: A start pose whose lowest point is within this height of the floor (m) is put on it.
+START_TOUCH = 0.05
+
+
+def start_clearance(model: mujoco.MjModel, data: mujoco.MjData, touch: float = START_TOUCH) -> float:
+    """Height (m) to lower the root by so that the start pose in ``data.qpos`` touches the floor.
+
+    The lowest point of the moving collision geoms is brought to ``z = 0`` when it is within
+    ``touch`` above the floor or below it (penetration would pop the body up on the first step);
+    a pose higher up (a clip that starts in flight) keeps its height (0 is returned). Why: a
+    reference whose planted foot hovers a centimetre or two above the floor (floor estimate,
+    foot geometry) started the simulation in free fall: a Bandai run lost its push-off that way
+    and fell within 0.6 s.
+    """
+    from physproj.metrics.geometry import geom_lowest_local
+
+    mujoco.mj_kinematics(model, data)
+    zmin = np.inf
+    for g in range(model.ngeom):
+        if model.body_weldid[model.geom_bodyid[g]] == 0 or not (model.geom_contype[g] or model.geom_conaffinity[g]):
+            continue
+        R = data.geom_xmat[g].reshape(1, 3, 3)
+        p = data.geom_xpos[g] + R[0] @ geom_lowest_local(model, g, R)[0]
+        zmin = min(zmin, float(p[2]))
+    if not np.isfinite(zmin) or zmin > touch:
+        return 0.0
+    return zmin
+
+
 # ---------------------------------------------------------------------- shared run machinery
 class _Run:
     """Setup and per-step recording shared by the trackers (internal).
@@ -282,6 +311,8 @@ class _Run:
         self.check_every = self.monitor.c.check_every
         d = mujoco.MjData(model)
         d.qpos[:] = reference.qpos[0] if init_qpos is None else init_qpos
+        if init_qpos is None:
+            d.qpos[self.layout.root_qpos[2]] -= start_clearance(model, d)
         # the reference's first velocity is a one-sided difference: a glitch in the first frames
         # (a limb flipping) makes it wild, so a start from the reference is clipped to SAFE_QVEL
         d.qvel[:] = safe_qvel(self.layout, reference.qvel[0]) if init_qvel is None else init_qvel
