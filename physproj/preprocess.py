@@ -28,7 +28,7 @@ from scipy.ndimage import gaussian_filter1d, minimum_filter1d
 
 from .metrics.geometry import collision_geoms, kinematics, lowest_points
 
-__all__ = ["GroundedReference", "ground_reference"]
+__all__ = ["GroundedReference", "ground_reference", "leading_glitch_frames", "GLITCH_SPEED"]
 
 
 class GroundedReference(NamedTuple):
@@ -113,3 +113,28 @@ def ground_reference(
             slide = gaussian_filter1d(slide, sigma=smooth_s * fps, axis=0, mode="nearest")
         q[:, root_qpos : root_qpos + 2] += slide
     return GroundedReference(q, floor, slide, planted)
+
+
+#: A joint moving faster than this (m/s) between two frames is a glitch, not motion (the fastest
+#: human segments, a pitcher's hand, reach ~40 m/s only at the very end of a throw; mocap rest
+#: poses spliced before the take jump at 80+ m/s).
+GLITCH_SPEED = 30.0
+
+
+def leading_glitch_frames(positions: np.ndarray, fps: float, *, speed: float = GLITCH_SPEED, max_fraction: float = 0.25) -> int:
+    """Number of leading frames of ``positions (T, J, 3)`` cut off from the take by a jump.
+
+    Many mocap files (CMU's among them) start with a calibration rest pose: frame 0 is a T-pose
+    and frame 1 the take, 0.5-1 m away for some joints. Tracked as motion, that jump asks for
+    hundreds of rad/s in one frame and ends the simulation at once. Returns ``k``: the frames
+    ``< k`` precede the last joint jump faster than ``speed`` within the first ``max_fraction``
+    of the clip (0 when there is none). The projection holds the tracker on frame ``k`` for them.
+    """
+    p = np.asarray(positions, dtype=float)
+    T = p.shape[0]
+    if T < 3:
+        return 0
+    lim = max(1, int(max_fraction * T))
+    v = np.linalg.norm(np.diff(p[: lim + 1], axis=0), axis=-1).max(axis=1) * fps  # (lim,)
+    jumps = np.flatnonzero(v > speed)
+    return int(jumps[-1] + 1) if jumps.size else 0

@@ -49,6 +49,9 @@ class ProjectionResult:
         before: metrics of the input (the humanoid-retargeted input for geometry/feasibility).
         after: metrics of the output.
         attempts: every tracker run, in order.
+        held_frames: leading input frames cut off from the take by a jump (a spliced rest pose,
+            :func:`physproj.preprocess.leading_glitch_frames`); the humanoid holds the take's
+            first pose for them (their deviation counts in ``deviation_mm``).
     """
 
     motion: Motion
@@ -69,6 +72,7 @@ class ProjectionResult:
     before: dict[str, float] = field(default_factory=dict)
     after: dict[str, float] = field(default_factory=dict)
     attempts: tuple[Attempt, ...] = ()
+    held_frames: int = 0
 
     def report(self) -> dict[str, Any]:
         """The per-clip fields of ``physproj clean --report`` (without input/output/index)."""
@@ -82,6 +86,7 @@ class ProjectionResult:
             "residual_force_max": float(self.residual_force_max),
             "residual_torque_max": float(self.residual_torque_max),
             "deviation_mm": float(self.deviation_mm),
+            "held_frames": int(self.held_frames),
             "before": {k: float(v) for k, v in self.before.items()},
             "after": {k: float(v) for k, v in self.after.items()},
             "attempts": [

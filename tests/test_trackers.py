@@ -621,3 +621,29 @@ def test_restart_from_final_state(model):
     rest = track_pd(model, ref.slice_steps(k), init_qpos=q0, init_qvel=v0)
     assert rest.success and rest.num_steps == ref.num_steps - k
     np.testing.assert_allclose(rest.qpos[:50], full.qpos[k : k + 50], atol=5e-3)
+
+
+def test_heading_is_well_conditioned_when_the_pelvis_x_axis_is_vertical():
+    """A pelvis frame whose x axis points up (as some skeletons have it) has no x heading; the
+    monitor's heading axis is the most horizontal one, so 3-degree wobbles of the pelvis move
+    the heading by about 3 degrees, not by tens."""
+    from physproj.rotations import quat_to_matrix
+    from physproj.trackers.failure import _yaw_frames, heading_axis
+
+    def rot(axis, deg):
+        a = np.radians(deg) / 2
+        return np.concatenate([[np.cos(a)], np.sin(a) * np.asarray(axis, float)])
+
+    from physproj.rotations import quat_mul
+
+    up_x = rot([0, 1, 0], -88.0)  # body x axis 2 degrees from vertical
+    rng = np.random.default_rng(0)
+    wob = [rot(v / np.linalg.norm(v), 3.0) for v in rng.normal(size=(50, 3))]
+    q = np.array([quat_mul(quat_mul(rot([0, 0, 1], 30.0), w), up_x) for w in wob])
+    R = quat_to_matrix(q)
+    ax = heading_axis(R)
+    assert ax != 0
+    yaw = lambda a: np.degrees(np.arctan2(_yaw_frames(R, a)[:, 1, 0], _yaw_frames(R, a)[:, 0, 0]))  # noqa: E731
+    spread = lambda y: np.ptp(np.unwrap(np.radians(y)) * 180 / np.pi)  # noqa: E731
+    assert spread(yaw(ax)) < 8.0
+    assert spread(yaw(0)) > 60.0  # the x heading swings: what the monitor used to do

@@ -34,7 +34,7 @@ from physproj.errors import UsageError
 from .contacts import ContactSchedule, contact_groups
 from .reference import Reference, kinematics
 
-__all__ = ["FailureCriteria", "FailureMonitor"]
+__all__ = ["FailureCriteria", "FailureMonitor", "heading_axis", "forward_axis"]
 
 
 @dataclass(frozen=True)
@@ -67,9 +67,38 @@ class FailureCriteria:
             raise UsageError(f"min_height_ratio must be in [0, 1), got {self.min_height_ratio}")
 
 
-def _yaw_frames(R: np.ndarray) -> np.ndarray:
-    """``(K, 3, 3)`` rotations about z by the heading of ``R (K, 3, 3)`` (its x axis on the floor)."""
-    a = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+def heading_axis(R: np.ndarray) -> int:
+    """The root-body axis (0, 1, 2 = x, y, z) that stays most horizontal over ``R (K, 3, 3)``.
+
+    The heading is that axis projected on the floor. A fixed x axis is ill-conditioned for
+    skeletons whose pelvis frame has x near vertical (or that pitch it there): the heading then
+    swings by large angles between two nearly equal poses, and the root-relative posture check
+    reported 0.3 m errors for a Bandai walk tracked to 8 mm.
+    """
+    return int(np.argmin(np.abs(R[:, 2, :]).mean(axis=0)))
+
+
+def forward_axis(R: np.ndarray, vel: np.ndarray) -> tuple[int, float]:
+    """``(axis, sign)``: the root-body axis that points where the clip travels.
+
+    ``R (K, 3, 3)`` root orientations, ``vel (K, 3)`` root linear velocities (world). Of the two
+    most horizontal body axes, the one whose floor projection best aligns with the horizontal
+    velocity (mean signed projection), signed so it points forward; a clip that barely moves
+    (mean speed < 0.1 m/s) gets :func:`heading_axis`, sign +1.
+    """
+    tilt = np.abs(R[:, 2, :]).mean(axis=0)
+    cand = np.argsort(tilt)[:2]
+    v = np.asarray(vel, dtype=float)[:, :2]
+    if np.linalg.norm(v, axis=1).mean() < 0.1:
+        return int(cand[0]), 1.0
+    proj = [float(np.mean(np.einsum("ki,ki->k", R[:, :2, a], v))) for a in cand]
+    i = int(np.argmax(np.abs(proj)))
+    return int(cand[i]), (1.0 if proj[i] >= 0 else -1.0)
+
+
+def _yaw_frames(R: np.ndarray, axis: int = 0) -> np.ndarray:
+    """``(K, 3, 3)`` rotations about z by the heading of ``R (K, 3, 3)`` (its ``axis`` on the floor)."""
+    a = np.arctan2(R[:, 1, axis], R[:, 0, axis])
     c, s = np.cos(a), np.sin(a)
     out = np.zeros(R.shape[:1] + (3, 3))
     out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
@@ -108,7 +137,8 @@ class FailureMonitor:
         self.ref_xpos = kin.xpos  # (K, nbody, 3)
         self.ref_root = kin.xpos[:, self.root_body]
         # root-relative body positions in the root's heading frame (yaw removed)
-        self.ref_rel = np.einsum("kji,kbj->kbi", _yaw_frames(kin.xmat[:, self.root_body]), kin.xpos[:, 1:] - self.ref_root[:, None])
+        self.axis = heading_axis(kin.xmat[:, self.root_body].reshape(-1, 3, 3))
+        self.ref_rel = np.einsum("kji,kbj->kbi", _yaw_frames(kin.xmat[:, self.root_body], self.axis), kin.xpos[:, 1:] - self.ref_root[:, None])
         self.worst_deviation = 0.0
         self.checks = 0
         # contact rule tables over bodies
@@ -163,7 +193,7 @@ class FailureMonitor:
         drift = float(np.linalg.norm(root - ref_root))
         if drift > self.c.max_root_drift:
             return f"drift: root {drift:.3f} m from the reference (> {self.c.max_root_drift:g} m) {self._where(step)}"
-        Rh = _yaw_frames(data.xmat[self.root_body].reshape(1, 3, 3))[0]
+        Rh = _yaw_frames(data.xmat[self.root_body].reshape(1, 3, 3), self.axis)[0]
         pose = float(np.mean(np.linalg.norm((xpos[1:] - root) @ Rh - self.ref_rel[k], axis=1)))
         if pose > self.c.max_pose_error:
             return f"pose: mean body error {pose:.3f} m (> {self.c.max_pose_error:g} m) {self._where(step)}"

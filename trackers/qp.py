@@ -80,9 +80,9 @@ from physproj.errors import SimulationError, UsageError
 
 from .base import SAFE_QVEL, ModelLayout, TrackResult, _Run
 from .contacts import ContactSchedule, contact_groups, support_geometry, support_points
-from .failure import FailureCriteria
+from .failure import FailureCriteria, forward_axis
 from .pd import _skew, floor_friction, pyramid
-from .reference import Reference
+from .reference import Reference, kinematics
 
 __all__ = ["QPWeights", "QPGains", "QPSolution", "QPController", "track_qp"]
 
@@ -237,6 +237,11 @@ class QPController:
         self.tau_prev = np.zeros(nu)
         self._anchor: np.ndarray | None = None
         self.nb = len(schedule.body_ids)
+        # which root-body axis is "forward" (skeletons differ: Bandai's pelvis x is vertical)
+        kin = kinematics(model, reference.qpos_frames)
+        Rr = kin.xmat[:, layout.root_body]
+        vr = np.gradient(kin.xpos[:, layout.root_body], 1.0 / reference.fps, axis=0) if reference.num_frames > 1 else np.zeros((1, 3))
+        self.fwd_axis, self.fwd_sign = forward_axis(Rr, vr)
         # tau elimination needs every joint dof driven by exactly one actuator (square, invertible
         # actuation of the joint rows); otherwise the full formulation is used
         self.eliminate_tau = bool(eliminate_tau)
@@ -418,7 +423,7 @@ class QPController:
             # sideways part only (perpendicular to the root's heading): forward errors are
             # corrected well enough by the stance leg, and shortening or lengthening steps made
             # slow walks fall
-            fwd = d.xmat[lay.root_body].reshape(3, 3)[:2, 0]
+            fwd = self.fwd_sign * d.xmat[lay.root_body].reshape(3, 3)[:2, self.fwd_axis]
             fwd = fwd / max(float(np.linalg.norm(fwd)), 1e-9)
             side = np.array([-fwd[1], fwd[0]])
             step_shift = g.step_adjust * side * float(side @ e_cp) + g.step_adjust_forward * fwd * float(fwd @ e_cp)
