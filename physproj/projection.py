@@ -71,10 +71,26 @@ def _track(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any]
 _REPLAN_ON = ("drift", "pose")
 
 
-def _yaw(q: np.ndarray) -> np.ndarray:
-    """Heading angle of root quaternions ``(..., 4)`` wxyz: the body x axis projected on the floor."""
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+def _yaw(q: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Heading angle of root quaternions ``(..., 4)`` wxyz: the body ``axis`` (0, 1, 2 = x, y, z)
+    projected on the floor (see :func:`physproj.trackers.failure.heading_axis` for the choice)."""
+    w, x, y, z = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
+    # world x and y components of the body axis (columns of the rotation matrix)
+    if axis == 0:
+        cx, cy = 1 - 2 * (y * y + z * z), 2 * (x * y + w * z)
+    elif axis == 1:
+        cx, cy = 2 * (x * y - w * z), 1 - 2 * (x * x + z * z)
+    else:
+        cx, cy = 2 * (x * z + w * y), 2 * (y * z - w * x)
+    return np.arctan2(cy, cx)
+
+
+def _heading_axis(q: np.ndarray) -> int:
+    """:func:`~physproj.trackers.failure.heading_axis` of root quaternions ``(K, 4)``."""
+    from .rotations import quat_to_matrix
+    from .trackers.failure import heading_axis
+
+    return heading_axis(quat_to_matrix(np.asarray(q, dtype=float)))
 
 
 def _reanchored(ref: Any, start: int, q_sim: np.ndarray) -> Any:
@@ -85,7 +101,8 @@ def _reanchored(ref: Any, start: int, q_sim: np.ndarray) -> Any:
     from .rotations import quat_mul
 
     sub = ref.slice_steps(start)
-    d = float(_yaw(q_sim[3:7]) - _yaw(sub.qpos[0, 3:7]))
+    ax = _heading_axis(ref.qpos_frames[:, 3:7])
+    d = float(_yaw(q_sim[3:7], ax) - _yaw(sub.qpos[0, 3:7], ax))
     c, s_ = np.cos(d), np.sin(d)
     Rz = np.array([[c, -s_], [s_, c]])
     qz = np.array([np.cos(d / 2), 0.0, 0.0, np.sin(d / 2)])
@@ -145,6 +162,13 @@ def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options:
     cat = lambda name: np.concatenate([getattr(s, name)[:c] for s, c in zip(segs[:-1], cut)] + [getattr(last, name)], axis=0)  # noqa: E731
     steps = sum(cut) + last.num_steps
     frames = ref.frames_before_step(steps) if not last.success else int(ref.num_frames)
+    reason = last.fail_reason
+    if reason is not None:
+        # the last segment's reason names its own step; say where that is in the clip
+        import re
+
+        g = sum(cut) + (last.fail_step or 0)
+        reason = re.sub(r"at t = [0-9.]+ s \(step \d+\)", f"at t = {g * ref.dt:.3f} s (step {g}, after {replans} re-plan{'s' if replans != 1 else ''})", reason)
     out = dataclasses.replace(
         last,
         qpos=cat("qpos"),
@@ -153,6 +177,7 @@ def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options:
         contact_forces=cat("contact_forces"),
         frames_tracked=frames,
         fail_step=None if last.success else sum(cut) + (last.fail_step or 0),
+        fail_reason=reason,
         worst_deviation=max(s.worst_deviation for s in segs),
         residual_force_max=max(s.residual_force_max for s in segs),
         residual_torque_max=max(s.residual_torque_max for s in segs),
@@ -263,15 +288,27 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         raise UsageError(f"unknown backend {backend!r}; choose one of: {', '.join(BACKENDS)}")
     if backend == "warp" and method not in ("auto", *WARP_METHODS):
         raise UsageError(f"the warp backend runs methods: auto, {', '.join(WARP_METHODS)}; got {method!r}")
+    from .windowed import windowed_or_none  # long clips (or window_s=): bounded memory, physproj/windowed.py
+
+    windowed = windowed_or_none(motion, method, seed=seed, backend=backend, metrics=metrics, ground=ground, options=options)
+    if windowed is not None:
+        return windowed
     from .humanoid import build_humanoid
-    from .preprocess import ground_reference
+    from .preprocess import ground_reference, leading_glitch_frames
     from .trackers import Reference
 
     t0 = time.perf_counter()
     hum, motion, ref_qpos = retarget_to_humanoid(motion)
     model = hum.model
+    # A rest pose spliced before the take (CMU frame 0): the tracker holds the take's first frame
+    # for those frames instead of jumping from one to the other.
+    held = leading_glitch_frames(motion.positions, motion.fps)
+    track_qpos = ref_qpos
+    if held:
+        track_qpos = ref_qpos.copy()
+        track_qpos[:held] = ref_qpos[held]
     grounded = ground_reference(
-        model, ref_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
+        model, track_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
         root_qpos=int(model.jnt_qposadr[0]), fix_floor=ground, fix_skate=ground,
     )
     ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
@@ -342,4 +379,5 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         before=before,
         after=after,
         attempts=tuple(attempts),
+        held_frames=int(held),
     )
