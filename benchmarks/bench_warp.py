@@ -1,35 +1,40 @@
-"""Throughput of the Warp backend: batched PD tracking vs bare MuJoCo Warp stepping.
+"""Throughput of the Warp backend: batched tracking vs bare MuJoCo Warp stepping, with success counts.
 
-For a procedural walk (``physproj.procedural.generate("walk", duration=10)``) and its humanoid,
-for batches of 1, 32, 256 and 1024 copies of the clip (one world each):
+For procedural clips of 10 s (``physproj.procedural.generate(kind, duration=10)``) and their
+humanoids, for batches of 1, 32, 256 and 1024 copies of a clip (one world each), in this order:
 
-* tracking (:func:`physproj.warp.track_batch_warp`): clip-seconds simulated per wall second of
-  the device loop (step loop incl. control, monitor and recording kernels), and end to end (host
-  setup of the distinct clip, upload, graph capture, loop, download into TrackResults);
-* bare ``mujoco_warp.step`` of the same humanoid and batch (reference start pose, zero ctrl,
-  ``--bare-steps`` steps; a CUDA graph of one step replayed, as MuJoCo Warp's testspeed does):
-  world-steps per second;
-* for scale, the CPU tracker (C MuJoCo, one core) on the same clip.
+* ``pd`` (residual-free, the warp default) on the walk: PD alone does not balance; on the CPU
+  tracker too the body drifts sideways and falls after ~1.5 s (the table shows the CPU tracker's
+  failure next to the device's: same reason, same step);
+* ``pd`` on the stand clip (10 s of standing with arm and weight shifts): tracked to the end, the
+  residual-free throughput figure;
+* ``pd+residual`` on the walk: the residual baseline, tracked to the end.
 
-Methods: ``pd+residual`` tracks this clip to the end; ``pd`` (no root residual) loses it after
-~1.5 s, so it runs with ``stop_on_failure=False`` to simulate the rest (the fallen body has
-more contacts: a heavier workload) unless a world diverges or overflows (then it is parked).
+Per row: worlds tracked to the end (``success``); **tracked clip-s / s** counts only those worlds'
+clip-seconds per wall second of the device loop (0 when none tracked), **simulated clip-s / s**
+everything simulated (worlds stop at their failure, ``stop_on_failure`` as ``project``); end to
+end (host setup, upload, capture, loop, download into TrackResults); world-steps / s; and bare
+``mujoco_warp.step`` world-steps / s for the same humanoid, batch and timestep (reference start
+pose, ctrl 0; a CUDA graph of one step replayed, as MuJoCo Warp's testspeed), measured in the same
+run. ``--variants`` adds rows at the largest batch with model options that trade accuracy for speed
+(solver iterations and tolerance, timestep), each with its own bare step.
 
 Prints a markdown table (date, device, versions, settings) and writes it to ``--out``.
 
-GPU host (see ../shared/tools/device-warp/README.md)::
+GPU host (see ../shared/tools/device-warp/README.md and docs/warp.md)::
 
     export PYTHONPATH=/tmp/site:$PWD
-    python3 benchmarks/bench_warp.py --out /tmp/out/bench_warp.md
+    python3 benchmarks/bench_warp.py --out $OUT/bench_warp.md
 
-Local smoke test::
+Local smoke test on Warp's CPU device::
 
-    python benchmarks/bench_warp.py --device cpu --quick --out /tmp/bench_warp_cpu.md
+    python benchmarks/bench_warp.py --device cpu --batches 1,2 --duration 0.3 --variants dt4ms --out /tmp/bw.md
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import datetime as _dt
 import platform
 import sys
@@ -38,21 +43,16 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+#: name -> (description, {opt field: value}); applied to a copy of the humanoid
+VARIANTS = {
+    "iter10": ("solver iterations 100 -> 10", {"iterations": 10}),
+    "tol1e-4": ("solver tolerance 1e-6 -> 1e-4", {"tolerance": 1e-4}),
+    "dt4ms": ("timestep 2 ms -> 4 ms (half the steps)", {"timestep": 0.004}),
+    "dt4ms+iter10": ("timestep 4 ms, iterations 10", {"timestep": 0.004, "iterations": 10}),
+}
 
-
-def _import_backend():
-    """physproj.warp, also when physproj comes from an install that predates the subpackage
-    (``pip install --target /tmp/site .`` with a packages list without physproj.warp): then the
-    checkout's physproj folder is added to the package's search path."""
-    import physproj
-
-    try:
-        import physproj.warp  # noqa: F401
-    except ModuleNotFoundError:
-        physproj.__path__.append(str(REPO / "physproj"))
-        import physproj.warp  # noqa: F401
-    return physproj.warp
+#: (method, clip kind) rows, in order
+ROWS = (("pd", "walk"), ("pd", "stand"), ("pd+residual", "walk"))
 
 
 def _device_label(wp, dev) -> str:
@@ -121,14 +121,21 @@ def agreement(pw, hum, model, ref, dev, *, graph: bool, chunk: int) -> str:
     return "; ".join(out)
 
 
+def _variant(model, name: str):
+    m = copy.deepcopy(model)
+    for k, v in VARIANTS[name][1].items():
+        setattr(m.opt, k, v)
+    return m
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu)")
-    ap.add_argument("--quick", action="store_true", help="smoke test: batches 1,2 of a 0.2 s clip")
-    ap.add_argument("--batches", default=None, help="comma-separated batch sizes (default 1,32,256,1024)")
-    ap.add_argument("--duration", type=float, default=None, help="clip length, s (default 10)")
-    ap.add_argument("--methods", default="pd+residual,pd", help="comma-separated: pd+residual, pd")
-    ap.add_argument("--bare-steps", type=int, default=None, help="steps of the bare-step measurement (default 500)")
+    ap.add_argument("--batches", default="1,32,256,1024", help="comma-separated batch sizes")
+    ap.add_argument("--duration", type=float, default=10.0, help="clip length, s")
+    ap.add_argument("--rows", default=",".join(f"{m}:{k}" for m, k in ROWS), help="method:clip pairs, comma-separated")
+    ap.add_argument("--variants", default="", help=f"comma-separated, at the largest batch: {', '.join(VARIANTS)}")
+    ap.add_argument("--bare-steps", type=int, default=500, help="steps of the bare-step measurement")
     ap.add_argument("--nconmax", type=int, default=None)
     ap.add_argument("--njmax", type=int, default=None)
     ap.add_argument("--chunk", type=int, default=20, help="steps per captured CUDA graph")
@@ -141,38 +148,101 @@ def main(argv: list[str] | None = None) -> int:
     import mujoco_warp as mjw
     import warp as wp
 
+    import physproj.warp as pw
+
     wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
-    pw = _import_backend()
     from physproj.humanoid import build_humanoid
     from physproj.procedural import generate
     from physproj.trackers import Reference, track_pd
     from physproj.warp.backend import DEFAULT_NCONMAX, DEFAULT_NJMAX, resolve_device
 
     dev = resolve_device(a.device)
-    batches = [int(b) for b in (a.batches or ("1,2" if a.quick else "1,32,256,1024")).split(",")]
-    duration = a.duration or (0.2 if a.quick else 10.0)
-    bare_n = a.bare_steps or (20 if a.quick else 500)
-    methods = [m.strip() for m in a.methods.split(",") if m.strip()]
+    batches = [int(b) for b in a.batches.split(",")]
+    rows_wanted = [tuple(r.split(":")) for r in a.rows.split(",") if r]
+    variants = [v for v in a.variants.split(",") if v]
+    for v in variants:
+        if v not in VARIANTS:
+            raise SystemExit(f"unknown variant {v!r}; choose: {', '.join(VARIANTS)}")
     graph = dev.is_cuda and not a.no_graph
 
-    clip = generate("walk", duration=duration).motion
-    hum = build_humanoid(clip.skeleton, reference=clip)
-    model = hum.model
-    ref = Reference.from_qpos(model, hum.qpos_from_motion(clip), clip.fps, duration=clip.num_frames / clip.fps)
-    clip_s = ref.duration + ref.dt  # N steps of dt each
+    clips = {}
+    for kind in sorted({k for _, k in rows_wanted}):
+        mo = generate(kind, duration=a.duration).motion
+        hum = build_humanoid(mo.skeleton, reference=mo)
+        q = hum.qpos_from_motion(mo)
+        ref = Reference.from_qpos(hum.model, q, mo.fps, duration=mo.num_frames / mo.fps)
+        clips[kind] = (mo, hum, q, ref)
+
+    def ref_for(kind, model):
+        mo, hum, q, ref = clips[kind]
+        if model is hum.model:
+            return ref
+        return Reference.from_qpos(model, q, mo.fps, duration=mo.num_frames / mo.fps)
 
     # warm-up: load / compile every module (and the kernel cache) outside the measurements
     t0 = time.perf_counter()
-    short = Reference.from_qpos(model, ref.qpos_frames[:4], clip.fps)
-    for m in methods:
-        pw.track_batch_warp([model], [short], method=m, device=dev, graph=graph, chunk=a.chunk, stop_on_failure=False)
+    mo, hum, q, ref = clips[rows_wanted[0][1]]
+    short = Reference.from_qpos(hum.model, ref.qpos_frames[:4], mo.fps)
+    for m in sorted({m for m, _ in rows_wanted}):
+        pw.track_batch_warp([hum.model], [short], method=m, device=dev, graph=graph, chunk=a.chunk)
     warm_s = time.perf_counter() - t0
     print(f"warm-up (compile/load) {warm_s:.1f} s on {_device_label(wp, dev)}", file=sys.stderr)
-
-    agree = agreement(pw, hum, model, ref, dev, graph=graph, chunk=a.chunk)
+    agree = agreement(pw, hum, hum.model, ref, dev, graph=graph, chunk=a.chunk)
     print(f"agreement with track_pd: {agree}", file=sys.stderr)
 
-    def render(rows, cpu) -> str:
+    cpu_rows = []  # (method, kind, loop, wall, steps, success, fail_reason)
+    if not a.no_cpu_baseline:
+        for m, kind in rows_wanted:
+            _, h, _, r = clips[kind]
+            tr = track_pd(h.model, r, residual=(m == "pd+residual"))
+            cpu_rows.append((m, kind, tr.info["loop_s"], tr.wall_s, tr.num_steps, tr.success, tr.fail_reason, r))
+
+    bare_cache: dict[tuple, tuple[float, float]] = {}
+    rows = []
+
+    def measure(m, kind, B, variant=None):
+        _, h, _, _ = clips[kind]
+        model = h.model if variant is None else _variant(h.model, variant)
+        r = ref_for(kind, model)
+        t0 = time.perf_counter()
+        res = pw.track_batch_warp(
+            [model] * B, [r] * B, method=m, device=dev, graph=graph, chunk=a.chunk, nconmax=a.nconmax, njmax=a.njmax
+        )
+        wall = time.perf_counter() - t0
+        inf = res[0].info
+        loop = inf["loop_s"]
+        steps = sum(x.num_steps for x in res)
+        ok = [x for x in res if x.success]
+        tracked_steps = sum(x.num_steps for x in ok)
+        stops: dict[str, int] = {}
+        for x in res:
+            if not x.success:
+                k = str(x.fail_reason).split(":")[0]
+                stops[k] = stops.get(k, 0) + 1
+        first_fail = next((x.fail_reason for x in res if not x.success), None)
+        key = (kind, B, variant)
+        if key not in bare_cache:
+            bare_cache[key] = bare_step(wp, mjw, model, r, B, a.bare_steps, dev, graph=graph, nconmax=a.nconmax, njmax=a.njmax)
+        sps, ncon = bare_cache[key]
+        row = dict(
+            method=m, kind=kind, B=B, variant=variant, loop=loop, wall=wall, dt=r.dt, nsteps=r.num_steps,
+            tracked=tracked_steps * r.dt / loop, simulated=steps * r.dt / loop, e2e=tracked_steps * r.dt / wall,
+            track_sps=steps / loop, bare_sps=sps, bare_ncon=ncon, ok=len(ok), stops=stops, first_fail=first_fail,
+            frac=steps / (B * r.num_steps), capture=inf["compile_s"], down=inf["download_s"],
+            worst=float(np.mean([x.worst_deviation for x in res])),
+        )
+        rows.append(row)
+        print(
+            f"{m:12s} {kind:6s} {variant or '':12s} B={B:5d} loop {loop:7.2f} s tracked {row['tracked']:9.1f} clip-s/s "
+            f"simulated {row['simulated']:9.1f}  e2e {row['e2e']:8.1f}  track {row['track_sps']:11,.0f} st/s  "
+            f"bare {sps:11,.0f} st/s  ok {len(ok)}/{B}  {first_fail or ''}",
+            file=sys.stderr,
+        )
+        save(render(rows, cpu_rows))  # partial results survive a time limit
+
+    def render(rows, cpu_rows) -> str:
+        mo0, h0, _, r0 = clips[rows_wanted[0][1]]
+        m0 = h0.model
         lines = [
             "# Warp backend throughput",
             "",
@@ -180,34 +250,37 @@ def main(argv: list[str] | None = None) -> int:
             f"- device: {_device_label(wp, dev)} (host {platform.node()}, {platform.processor() or platform.machine()})",
             f"- warp-lang {wp.__version__}, mujoco-warp {getattr(mjw, '__version__', '?')}, mujoco {mujoco.__version__}, "
             f"python {platform.python_version()}",
-            f"- clip: procedural walk, {clip_s:g} s ({ref.num_steps} steps of {ref.dt:g} s); humanoid nq {model.nq}, nv {model.nv}, "
-            f"nu {model.nu}, ngeom {model.ngeom}",
+            f"- clips: procedural {', '.join(clips)}, {a.duration:g} s ({r0.num_steps} steps of {r0.dt:g} s); humanoid nq {m0.nq}, "
+            f"nv {m0.nv}, nu {m0.nu}, ngeom {m0.ngeom}; solver Newton, iterations {m0.opt.iterations}, "
+            f"ls_iterations {m0.opt.ls_iterations}, pyramidal cone, implicitfast",
             f"- nconmax {a.nconmax or DEFAULT_NCONMAX} (per world, pooled), njmax {a.njmax or DEFAULT_NJMAX}; "
             f"CUDA graphs {'on, ' + str(a.chunk) + ' steps per graph' if graph else 'off'}; warm-up (compile/load) {warm_s:.1f} s",
-            f"- bare step: mujoco_warp.step only, reference start pose, ctrl = 0, {bare_n} steps",
-            f"- agreement with the CPU tracker on this device (first 0.5 s, Warp / CPU): {agree}",
-            "- `pd` runs with stop_on_failure=False (PD alone loses this clip after ~1.5 s; the rest is simulated unless "
-            "the world diverges or overflows). clip-s: seconds of clip simulated (world-steps x dt); 'simulated': "
-            "share of the batch's clip-steps run, with the reasons worlds stopped early",
+            f"- bare step: mujoco_warp.step only, reference start pose, ctrl = 0, {a.bare_steps} steps, same batch",
+            f"- agreement with the CPU tracker on this device (first 0.5 s of the {rows_wanted[0][1]}, Warp / CPU): {agree}",
+            "- tracked clip-s / s: clip-seconds of the worlds that tracked to the end per second of the device loop; "
+            "simulated: all clip-seconds run (failed worlds stop at their failure); end to end: tracked clip-s per "
+            "second of the whole track_batch_warp call",
             "",
-            "| method | worlds | tracking clip-s / s (loop) | end to end clip-s / s | tracking world-steps / s | "
-            "bare step world-steps / s | bare contacts / world | tracking / bare | success | simulated (stopped) | loop s | "
-            "capture s | download s |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|",
+            "| method | clip | variant | worlds | tracked to the end | tracked clip-s / s (loop) | simulated clip-s / s | "
+            "end to end clip-s / s | tracking world-steps / s | bare step world-steps / s | bare contacts / world | "
+            "tracking / bare | mean worst deviation m | loop s | capture s | download s | first failure |",
+            "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
         ]
         for r in rows:
             lines.append(
-                f"| {r['method']} | {r['B']} | {r['clip_loop']:,.1f} | {r['clip_e2e']:,.1f} | {r['track_sps']:,.0f} | "
-                f"{r['bare_sps']:,.0f} | {r['bare_ncon']:.1f} | {r['track_sps'] / r['bare_sps']:.2f} | {r['ok']}/{r['B']} | "
-                f"{100 * r['frac']:.0f} %{' (' + ', '.join(f'{k} {v}' for k, v in r['stops'].items()) + ')' if r['stops'] else ''} | "
-                f"{r['loop']:.2f} | {r['capture']:.2f} | {r['down']:.2f} |"
+                f"| {r['method']} | {r['kind']} | {r['variant'] or '-'} | {r['B']} | {r['ok']}/{r['B']} | {r['tracked']:,.1f} | "
+                f"{r['simulated']:,.1f} | {r['e2e']:,.1f} | {r['track_sps']:,.0f} | {r['bare_sps']:,.0f} | {r['bare_ncon']:.1f} | "
+                f"{r['track_sps'] / r['bare_sps']:.2f} | {r['worst']:.3f} | {r['loop']:.2f} | {r['capture']:.2f} | "
+                f"{r['down']:.2f} | {r['first_fail'] or '-'} |"
             )
-        if cpu:
-            lines += ["", "CPU tracker for scale (C MuJoCo `track_pd`, one core of this host):", ""]
-            lines += ["| method | clip-s / s (loop) | end to end clip-s / s | steps / s | success |"]
-            lines += ["|---|---:|---:|---:|---:|"]
-            for m, loop, wall, n, ok in cpu:
-                lines.append(f"| {m} | {n * ref.dt / loop:,.1f} | {n * ref.dt / wall:,.1f} | {n / loop:,.0f} | {ok} |")
+        if variants:
+            lines += ["", "Variants: " + "; ".join(f"`{v}`: {VARIANTS[v][0]}" for v in variants) + "."]
+        if cpu_rows:
+            lines += ["", "CPU tracker on the same clips (C MuJoCo `track_pd`, one core of this host):", ""]
+            lines += ["| method | clip | clip-s / s (loop) | steps / s | tracked to the end | failure |"]
+            lines += ["|---|---|---:|---:|---:|---|"]
+            for m, kind, loop, wall, n, ok, why, r in cpu_rows:
+                lines.append(f"| {m} | {kind} | {n * r.dt / loop:,.1f} | {n / loop:,.0f} | {int(ok)}/1 | {why or '-'} |")
         return "\n".join(lines) + "\n"
 
     def save(text: str) -> None:
@@ -215,52 +288,15 @@ def main(argv: list[str] | None = None) -> int:
             a.out.parent.mkdir(parents=True, exist_ok=True)
             a.out.write_text(text)
 
-    rows = []
-    for m in methods:
+    for m, kind in rows_wanted:
         for B in batches:
-            t0 = time.perf_counter()
-            res = pw.track_batch_warp(
-                [model] * B, [ref] * B, method=m, device=dev, graph=graph, chunk=a.chunk,
-                stop_on_failure=(m != "pd"), nconmax=a.nconmax, njmax=a.njmax,
-            )
-            wall = time.perf_counter() - t0
-            inf = res[0].info
-            loop = inf["loop_s"]
-            steps = sum(r.num_steps for r in res)
-            ok = sum(r.success for r in res)
-            # worlds stopped before the end of the clip (stop_on_failure, divergence, overflow)
-            stops: dict[str, int] = {}
-            for r in res:
-                why = r.info.get("stop_reason")
-                if why:
-                    stops[why.split(":")[0]] = stops.get(why.split(":")[0], 0) + 1
-            first = next((r.info["stop_reason"] for r in res if r.info.get("stop_reason")), None)
-            if first:
-                print(f"  first stop: {first}", file=sys.stderr)
-            sps, ncon = bare_step(wp, mjw, model, ref, B, bare_n, dev, graph=graph, nconmax=a.nconmax, njmax=a.njmax)
-            rows.append(
-                dict(
-                    method=m, B=B, loop=loop, wall=wall, clip_loop=steps * ref.dt / loop,
-                    clip_e2e=steps * ref.dt / wall, track_sps=steps / loop, bare_sps=sps, bare_ncon=ncon, ok=ok,
-                    stops=stops, frac=steps / (B * ref.num_steps),
-                    capture=inf["compile_s"], setup=inf["batch_setup_s"], down=inf["download_s"],
-                )
-            )
-            r = rows[-1]
-            print(
-                f"{m:12s} B={B:5d} loop {loop:8.2f} s  {r['clip_loop']:10.1f} clip-s/s  e2e {r['clip_e2e']:10.1f}  "
-                f"track {r['track_sps']:12,.0f} st/s  bare {sps:12,.0f} st/s  ok {ok}/{B}",
-                file=sys.stderr,
-            )
-            save(render(rows, None))  # partial results survive a time limit
-    cpu = None
-    if not a.no_cpu_baseline:
-        for m in methods:
-            tr = track_pd(model, ref, residual=(m == "pd+residual"), stop_on_failure=(m != "pd"))
-            cpu_row = (m, tr.info["loop_s"], tr.wall_s, tr.num_steps, tr.success)
-            cpu = (cpu or []) + [cpu_row]
+            measure(m, kind, B)
+    for v in variants:
+        for m, kind in rows_wanted:
+            if (m, kind) != ("pd", "walk"):  # pd on the walk fails either way
+                measure(m, kind, max(batches), v)
 
-    text = render(rows, cpu)
+    text = render(rows, cpu_rows)
     print(text)
     save(text)
     return 0

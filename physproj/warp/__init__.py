@@ -2,6 +2,9 @@
 
 * :func:`project_batch_warp`: clips in, one :class:`~physproj.trackers.TrackResult` per clip
   (humanoid built and clip retargeted as :func:`physproj.projection.project` does).
+* :func:`project_motions_warp` / :class:`WarpMotionProjector` (:mod:`.motions`): motions in, projected
+  motions out (``project``'s steps 1-3 per clip, one device run for the batch); the projector the
+  diffusion hook (:class:`physproj.diffusion.MotionTensorProjector`) takes.
 * :func:`track_batch_warp`: the tracker level: ``(model, Reference)`` pairs in, the batched
   counterpart of :func:`physproj.trackers.track_pd`.
 * :mod:`.backend`: devices, per-world model parameters, contact capacities, CUDA-graph loop.
@@ -10,5 +13,13 @@ Runs on any Warp device, including ``"cpu"`` (slow, for tests). See docs/warp.md
 """
 
 from .batch import METHODS, project_batch_warp, track_batch_warp
+from .motions import MotionProjection, WarpMotionProjector, project_motions_warp
 
-__all__ = ["METHODS", "project_batch_warp", "track_batch_warp"]
+__all__ = [
+    "METHODS",
+    "project_batch_warp",
+    "track_batch_warp",
+    "project_motions_warp",
+    "MotionProjection",
+    "WarpMotionProjector",
+]

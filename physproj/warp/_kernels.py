@@ -205,6 +205,7 @@ def _monitor(
     ref_ff_in: wp.array3d(dtype=float),
     ref_xpos_in: wp.array3d(dtype=wp.vec3),
     ref_rel_in: wp.array3d(dtype=wp.vec3),
+    heading_axis_in: wp.array(dtype=int),
     kp_in: wp.array2d(dtype=float),
     kd_in: wp.array2d(dtype=float),
     check_every: int,
@@ -276,10 +277,12 @@ def _monitor(
         nbody = xpos_in.shape[1]
         root = xpos_in[worldid, root_body]
         ref_root = ref_xpos_in[row, kc, root_body]
-        # heading frame of the root (rotation about z by the yaw of its x axis): the pose error
-        # compares root-relative body positions in each pose's own heading frame
+        # heading frame of the root (rotation about z by the yaw of its most horizontal axis,
+        # FailureMonitor.axis): the pose error compares root-relative body positions in each
+        # pose's own heading frame
         rm = xmat_in[worldid, root_body]
-        yaw = wp.atan2(rm[1, 0], rm[0, 0])
+        ha = heading_axis_in[row]
+        yaw = wp.atan2(rm[1, ha], rm[0, ha])
         cy = wp.cos(yaw)
         sy = wp.sin(yaw)
         dev = float(0.0)

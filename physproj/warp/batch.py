@@ -30,7 +30,9 @@ Differences from the CPU tracker (deliberate; see docs/warp.md for the measured 
 float32 physics (MuJoCo Warp), a non-finite state caught at once rather than at the next check,
 the contact rule reads the contacts of the checked state itself (the CPU monitor reads those of
 the previous ``mj_step``) and reports the lowest offending body id, MuJoCo's bad-qacc reset does
-not exist. ``init_qpos`` / ``init_qvel`` are not supported (every world starts on its reference).
+not exist. ``init_qpos`` / ``init_qvel`` are not supported: every world starts where the CPU tracker
+starts without them (the reference's first state, velocity clipped by ``safe_qvel``, root lowered by
+``start_clearance``; :func:`_start_state`).
 """
 
 from __future__ import annotations
@@ -79,6 +81,8 @@ class _Clip:
     body_ok: np.ndarray  # (nbody,) 1: may always touch the floor
     agg_col: np.ndarray  # (nbody,) contact-force column, -1 for static bodies
     park_qpos: np.ndarray  # (nq,)
+    start_qpos: np.ndarray  # (nq,) the CPU tracker's start state (see _start_state)
+    start_qvel: np.ndarray  # (nv,)
     sched_bits: np.ndarray  # (N,) bit k: schedule body k on the floor
     ff_residual_max: float
     setup_s: float
@@ -91,6 +95,23 @@ def _pd_default(name: str) -> Any:
     from physproj.trackers.pd import track_pd
 
     return inspect.signature(track_pd).parameters[name].default
+
+
+def _start_state(model: mujoco.MjModel, lay: ModelLayout, ref: Reference) -> tuple[np.ndarray, np.ndarray]:
+    """``(qpos (nq,), qvel (nv,))``: where the CPU tracker's run starts when no initial state is
+    given -- the reference's first state, its velocity clipped by ``safe_qvel`` and, where the
+    CPU tracker has it, the root lowered by ``start_clearance`` (a start pose hovering just
+    above the floor is put on it). Read from the CPU code so the two backends start alike."""
+    from physproj.trackers import base as tb
+
+    q = np.array(ref.qpos[0], dtype=float)
+    v = tb.safe_qvel(lay, ref.qvel[0]) if hasattr(tb, "safe_qvel") else np.array(ref.qvel[0], dtype=float)
+    clearance = getattr(tb, "start_clearance", None)
+    if clearance is not None:
+        d = mujoco.MjData(model)
+        d.qpos[:] = q
+        q[lay.root_qpos[2]] -= clearance(model, d)
+    return q, v
 
 
 def _actuator_coefficients(model: mujoco.MjModel, lay: ModelLayout) -> np.ndarray:
@@ -162,6 +183,7 @@ def _prepare(
     park[lay.root_qpos[2]] = ref.qpos[0, lay.root_qpos[2]] + _PARK_HEIGHT
     steps = np.asarray(sched.steps, bool)
     bits = (steps.astype(np.int64) << np.arange(steps.shape[1])).sum(axis=1) if steps.shape[1] else np.zeros(len(steps), int)
+    q0, v0 = _start_state(model, lay, ref)
     return _Clip(
         model=model,
         reference=ref,
@@ -179,10 +201,17 @@ def _prepare(
         body_ok=np.asarray(mon.always_ok, np.int64),
         agg_col=np.asarray(agg),
         park_qpos=park,
+        start_qpos=q0,
+        start_qvel=v0,
         sched_bits=bits,
         ff_residual_max=float(np.max(np.linalg.norm(ffr.tau[:, rd[:3]], axis=1))),
         setup_s=time.perf_counter() - t0,
     )
+
+
+def _prepare_job(args: tuple[mujoco.MjModel, Reference, dict[str, Any]]) -> _Clip:
+    m, r, kw = args
+    return _prepare(m, r, **kw)
 
 
 _PARK_HEIGHT = K.PARK_HEIGHT
@@ -266,6 +295,7 @@ def _run_group(
         # FailureMonitor.ref_rel covers bodies 1..nbody-1; row 0 (world) is unused
         rel = [np.concatenate([np.zeros_like(c.monitor.ref_rel[:, :1]), c.monitor.ref_rel], axis=1) for c in clips]
         ref_rel = wp.array(_pad(rel, K_, True).astype(f32), dtype=wp.vec3)
+        heading_axis = wp.array(np.array([getattr(c.monitor, "axis", 0) for c in clips], dtype=np.int32), dtype=int)
         sched_bits = wp.array(_pad([c.sched_bits for c in clips], T, True).astype(np.int32), dtype=int)
         kp = wp.array(np.stack([c.kp for c in clips]).astype(f32), dtype=float)
         kd = wp.array(np.stack([c.kd for c in clips]).astype(f32), dtype=float)
@@ -296,8 +326,8 @@ def _run_group(
         rec_qvel = wp.zeros((nworld, T, nv), dtype=float)
         rec_force = wp.zeros((nworld, T, nu), dtype=float)
         rec_cforce = wp.zeros((nworld, T if record_contacts else 1, ncol), dtype=wp.vec3)
-        q_init = np.stack([clips[r].reference.qpos[0] for r in world_rows]).astype(f32)
-        v_init = np.stack([clips[r].reference.qvel[0] for r in world_rows]).astype(f32)
+        q_init = np.stack([clips[r].start_qpos for r in world_rows]).astype(f32)
+        v_init = np.stack([clips[r].start_qvel for r in world_rows]).astype(f32)
         lay = c0.layout
         root_body, root_q, root_d = int(lay.root_body), int(lay.root_qpos[0]), int(lay.root_dofs[0])
         ovf_mask = 0
@@ -338,7 +368,7 @@ def _run_group(
                 dim=nworld,
                 inputs=[
                     root_body, root_q, root_d, dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.overflow, step, nstep, ref_row,
-                    ref_qpos, ref_qvel, ref_ff, ref_xpos, ref_rel, kp, kd, every, float(criteria.min_height_ratio),
+                    ref_qpos, ref_qvel, ref_ff, ref_xpos, ref_rel, heading_axis, kp, kd, every, float(criteria.min_height_ratio),
                     float(criteria.max_root_drift), float(criteria.max_pose_error), float(criteria.max_qvel),
                     ovf_mask, int(stop_on_failure), int(residual),
                 ],
@@ -456,6 +486,7 @@ def track_batch_warp(
     njmax: int | None = None,
     graph: bool | None = None,
     chunk: int = 20,
+    workers: int = 1,
 ) -> list[TrackResult]:
     """Track ``references[k]`` with ``models[k]`` for every ``k`` at once on a Warp device.
 
@@ -479,6 +510,7 @@ def track_batch_warp(
             with an ``overflow`` reason.
         graph: replay the step loop as a CUDA graph (default: on CUDA devices).
         chunk: steps per captured graph.
+        workers: processes for the per-clip host setup (1: in this process).
 
     Returns:
         One :class:`~physproj.trackers.TrackResult` per input, in order, with ``info["backend"]
@@ -501,18 +533,24 @@ def track_batch_warp(
     dev = resolve_device(device)
     # distinct (model, reference) pairs -> rows
     row_of: dict[tuple[int, int], int] = {}
-    clips: list[_Clip] = []
+    pairs: list[tuple[mujoco.MjModel, Reference]] = []
     world_row = np.empty(len(models), np.int64)
     for k, (m, r) in enumerate(zip(models, references)):
         key = (id(m), id(r))
         if key not in row_of:
-            row_of[key] = len(clips)
-            clips.append(
-                _prepare(
-                    m, r, residual=residual, **gains, contact_bodies=contact_bodies, criteria=crit,
-                )
-            )
+            row_of[key] = len(pairs)
+            pairs.append((m, r))
         world_row[k] = row_of[key]
+    kw = dict(residual=residual, **gains, contact_bodies=contact_bodies, criteria=crit)
+    if workers > 1 and len(pairs) > 1:
+        # host setup (gains, feed-forward NNLS, monitor tables) is C MuJoCo + numpy per clip: in
+        # processes; the clips come back pickled (their models are copies of equal content)
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(int(workers), len(pairs))) as ex:
+            clips = list(ex.map(_prepare_job, [(m, r, kw) for m, r in pairs]))
+    else:
+        clips = [_prepare(m, r, **kw) for m, r in pairs]
     t_setup = time.perf_counter() - t_start
     results: list[TrackResult | None] = [None] * len(models)
     groups = group_by_structure([clips[r].model for r in world_row])

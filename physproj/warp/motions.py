@@ -1,0 +1,180 @@
+"""Motions in, projected motions out, a whole batch per call on the Warp backend.
+
+:func:`project_motions_warp` is the batched counterpart of :func:`physproj.projection.project` for
+``method`` in ``("pd", "pd+residual")``: per clip, on the host, the same steps 1-3 as ``project``
+(:func:`~physproj.projection.retarget_to_humanoid`: humanoid built for the clip, rotation data
+mapped directly, position-only data through branch-offset fitting and IK; then
+:func:`~physproj.preprocess.ground_reference` and the resampled
+:class:`~physproj.trackers.Reference`), then **one** :func:`~physproj.warp.track_batch_warp` call for
+all clips, then each simulated trajectory mapped back onto its clip's skeleton and rate.
+
+:class:`WarpMotionProjector` wraps it as the ``motions -> motions`` callable that
+:class:`physproj.diffusion.MotionTensorProjector` takes (the DDIM hook projects the whole batch
+in one device run per scheduled step).
+
+A clip the humanoid does not track to the end (fell, drifted, ...) keeps its simulated frames up to
+the failure and its own input frames after it (``MotionProjection.frames_tracked`` says where);
+its ``success`` is False. Host work per clip (retargeting, IK, grounding, gains, feed-forward) is
+the part that does not run on the device; ``workers > 1`` spreads the retargeting over processes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from physproj.errors import UsageError
+from physproj.motion import Motion
+from physproj.trackers.base import TrackResult
+
+from .batch import METHODS, track_batch_warp
+
+__all__ = ["MotionProjection", "prepare_motion", "project_motions_warp", "WarpMotionProjector"]
+
+
+@dataclass(frozen=True, eq=False)
+class MotionProjection:
+    """One clip's projection.
+
+    ``motion``: same skeleton, fps and frame count as the input; ``track``: the device run's
+    :class:`~physproj.trackers.TrackResult` (``qpos (N, nq)`` at ``1 / dt``); ``frames_tracked``:
+    input frames covered by the simulation (all of them when ``success``).
+    """
+
+    motion: Motion
+    track: TrackResult
+    success: bool
+    frames_tracked: int
+    fail_reason: str | None
+
+
+def prepare_motion(motion: Motion, *, ground: bool = True) -> tuple[Any, Motion, Any]:
+    """``(humanoid, motion on the humanoid's skeleton, Reference)``: steps 1-3 of ``project``."""
+    from physproj.preprocess import ground_reference
+    from physproj.projection import retarget_to_humanoid
+    from physproj.trackers import Reference
+
+    hum, mo, ref_qpos = retarget_to_humanoid(motion)
+    model = hum.model
+    feet = [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms]
+    g = ground_reference(
+        model, ref_qpos, mo.fps, feet, root_qpos=int(model.jnt_qposadr[0]), fix_floor=ground, fix_skate=ground
+    )
+    ref = Reference.from_qpos(model, g.qpos, mo.fps, duration=mo.num_frames / mo.fps)
+    return hum, mo, ref
+
+
+def _prepare_for_pool(args: tuple[Motion, bool]) -> tuple[Any, Motion, Any]:
+    return prepare_motion(args[0], ground=args[1])
+
+
+def project_motions_warp(
+    motions: Sequence[Motion],
+    *,
+    method: str = "pd",
+    device: Any = None,
+    ground: bool = True,
+    workers: int = 1,
+    timings: dict[str, float] | None = None,
+    **options: Any,
+) -> list[MotionProjection]:
+    """Project every clip of ``motions`` in one batched Warp run (module docstring).
+
+    Args:
+        method: ``"pd"`` (residual-free, default) or ``"pd+residual"``.
+        device: Warp device (``None``: ``cuda:0`` if present, else ``cpu``).
+        ground: pre-correct floor offset and foot skating of each reference, as ``project``.
+        workers: processes for the per-clip host work (retargeting, grounding; then gains and
+            feed-forward in :func:`~physproj.warp.track_batch_warp`); 1: in this process.
+        timings: if given, filled with ``prepare_s`` (host steps 1-3), ``track_s`` (the whole
+            ``track_batch_warp`` call) and ``map_s`` (simulated qpos back to motions).
+        **options: passed to :func:`~physproj.warp.track_batch_warp` (``stop_on_failure``,
+            ``criteria``, ``nconmax``, ...).
+    """
+    from physproj.qpos import resample_qpos
+
+    if method not in METHODS:
+        raise UsageError(f"unknown Warp tracking method {method!r}; choose one of: {', '.join(METHODS)}")
+    motions = list(motions)
+    if not motions:
+        return []
+    t0 = time.perf_counter()
+    if workers > 1 and len(motions) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=int(workers)) as ex:
+            prepared = list(ex.map(_prepare_for_pool, [(m, ground) for m in motions]))
+    else:
+        prepared = [prepare_motion(m, ground=ground) for m in motions]
+    t1 = time.perf_counter()
+    trs = track_batch_warp(
+        [p[0].model for p in prepared], [p[2] for p in prepared], method=method, device=device, workers=workers,
+        **options,
+    )
+    t2 = time.perf_counter()
+    out = []
+    for m, (hum, mo, ref), tr in zip(motions, prepared, trs):
+        n_sim = mo.num_frames if tr.success else max(0, min(mo.num_frames, int(tr.frames_tracked)))
+        pos = np.array(m.positions, dtype=float)
+        if n_sim > 0 and tr.num_steps > 0:
+            q = resample_qpos(hum.model, tr.qpos, 1.0 / tr.dt, mo.fps, n_out=n_sim)
+            sim = hum.motion_from_qpos(q, mo.fps, mo.slice(0, n_sim) if n_sim < mo.num_frames else mo)
+            pos[:n_sim] = sim.positions[:n_sim]
+        meta = dict(m.meta)
+        meta["projection"] = {"backend": "warp", "method": method, "success": bool(tr.success), "frames_tracked": n_sim}
+        proj = Motion.from_positions(m.skeleton, m.fps, pos, meta=meta)
+        out.append(MotionProjection(proj, tr, bool(tr.success), int(n_sim), tr.fail_reason))
+    t3 = time.perf_counter()
+    if timings is not None:
+        timings.update(prepare_s=t1 - t0, track_s=t2 - t1, map_s=t3 - t2)
+    return out
+
+
+@dataclass
+class WarpMotionProjector:
+    """``motions -> motions`` for :class:`physproj.diffusion.MotionTensorProjector`: one
+    :func:`project_motions_warp` call per scheduled step, with the whole batch.
+
+    Counts what happened: ``calls`` (batches), ``clips``, ``failures`` and their ``reasons`` (first
+    word of ``fail_reason``), and the summed ``timings`` (``prepare_s``, ``track_s``, ``map_s``,
+    ``loop_s`` = device step loop).
+    """
+
+    method: str = "pd"
+    device: Any = None
+    ground: bool = True
+    workers: int = 1
+    options: dict[str, Any] = field(default_factory=dict)
+    calls: int = 0
+    clips: int = 0
+    failures: int = 0
+    reasons: dict[str, int] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def __call__(self, motions: list[Motion]) -> list[Motion]:
+        tim: dict[str, float] = {}
+        res = project_motions_warp(
+            motions, method=self.method, device=self.device, ground=self.ground, workers=self.workers, timings=tim,
+            **self.options,
+        )
+        self.calls += 1
+        self.clips += len(res)
+        if res:
+            tim["loop_s"] = float(res[0].track.info["loop_s"])
+        for k, v in tim.items():
+            self.timings[k] = self.timings.get(k, 0.0) + v
+        for r in res:
+            if not r.success:
+                self.failures += 1
+                kind = str(r.fail_reason).split(":")[0]
+                self.reasons[kind] = self.reasons.get(kind, 0) + 1
+        return [r.motion for r in res]
+
+    def reset(self) -> None:
+        self.calls = self.clips = self.failures = 0
+        self.reasons = {}
+        self.timings = {}
