@@ -24,18 +24,28 @@ Decision variables (per frame ``k``)
 
 Constraints
 -----------
-* dynamics, all ``nv`` rows (``k < N - 1``): ``rne(q_k, v_k, a_k) - J_c^T f_k = moment^T tau_k``
-  with ``a_k = (v_{k+1} - v_k) / dt``; the 6 root rows have zero actuation, so the root wrench
-  is carried by the contact forces alone;
+* dynamics, all ``nv`` rows (``k < N - 1``): ``rne(q_k, (v_k + v_{k+1}) / 2, a_k) - J_c^T f_k =
+  moment^T tau_k`` with ``a_k = (v_{k+1} - v_k) / dt``; the 6 root rows have zero actuation, so
+  the root wrench is carried by the contact forces alone. ``v_k`` is the velocity over
+  ``[k-1, k]`` (the integration below), so this is the central second difference of the
+  positions at frame ``k``: velocity ``(v_{k-1/2} + v_{k+1/2}) / 2``, acceleration
+  ``(v_{k+1/2} - v_{k-1/2}) / dt``, exactly what :func:`physproj.metrics.finite_differences`
+  recovers from the output ``qpos`` alone. (With the one-sided ``v_k`` the velocity-product
+  terms were off by ``O(a dt)``: the independent check saw up to 1.2 body weights unexplained in
+  the DeepMimic jump's flight, 5 % on average, at 30 Hz.) The contact-feasibility check of the
+  output at its own rate therefore agrees with the solver to the solver's tolerance at every
+  frame but the two ends, where the check's one-sided differences differ;
 * semi-implicit Euler: ``q_{k+1} = q_k (+) v_{k+1} dt`` (quaternions:
   ``vec(conj(Q_{k+1}) Q_k exp(omega dt)) = 0``, which holds for both signs of ``Q_{k+1}``);
 * contacts (:class:`ContactPlan`, from the schedule and the reference): in stance a column rests
   on the corners of one support box that the reference holds on the floor (a flat sole, or a
   heel/toe edge): they are at ``z = 0``, do not slide between consecutive stance frames, and are
   the only points that may carry force; every other point keeps ``z >= 0``;
-* friction: ``f_z >= 0`` and the inscribed 4-sided pyramid ``|f_x|, |f_y| <= mu / sqrt(2) f_z``
-  (so every force lies inside the circular cone of coefficient ``mu``); points off the floor
-  carry ``f = 0``;
+* friction: ``f_z >= 0`` and the inscribed 4-sided pyramid ``|f_x| + |f_y| <= mu f_z`` (edges
+  ``(+-mu, 0, 1)``, ``(0, +-mu, 1)`` on the circular cone of coefficient ``mu``: the pyramid the
+  contact-feasibility check uses, so every solver force is one the check can reproduce; the
+  axis-aligned square ``|f_x|, |f_y| <= mu / sqrt(2) f_z``, also inscribed in the cone, reaches
+  outside the check's pyramid along the diagonals); points off the floor carry ``f = 0``;
 * joint limits (hinge/slide ranges as bounds, ball ranges as ``w^2 >= cos^2(range/2)``),
   actuator force limits as bounds; optionally the first state fixed (window continuity).
 
@@ -53,10 +63,24 @@ MUMPS, ``print_level 0``, a monotone barrier from ``mu_init = 1e-2``. A built
 (the reference, schedule, contact plan and initial state are parameters and bounds), so
 :mod:`.windows` reuses it across windows.
 
-Cost at 30 Hz on one CPU core: the DeepMimic humanoid (34 DoF) solves its 1.78 s jump in 29
-Ipopt iterations and 7.8 s as one window (4.4 s per clip-second; 8.4 s in 1 s windows); a 96-DoF
-CMU humanoid takes ~55 s per clip-second. MUMPS factorisations of the KKT system and the stage
-Hessians (~1.5 ms per stage for 34 DoF) dominate; iterations barely depend on the window length.
+Clip ends: the independent check differentiates one-sidedly at a clip's first and last frames
+(velocity ``v_{1/2}`` with frame 1's acceleration at ``q_0``; ``v_{N-3/2}`` with frame
+``N-2``'s acceleration at ``q_{N-1}``). Two extra blocks of 6 root rows demand that those
+wrenches, too, be carried by pyramid forces at the end frame's floor points (their own force
+variables, ``info["end_forces"]``); a window whose first state is fixed (a continuation) or that
+is not the clip's last (``solve(clip_end=False)``) switches its block off by bounds. Without
+them a 0.8 s run showed 2 % of body weight unexplained on average, all of it at the two ends.
+
+Cost at 30 Hz on one CPU core (2026-12 session 2, machine shared with 2-3 other processes, CPU
+time): the DeepMimic humanoid (34 DoF) solves its 1.78 s jump in 28-50 Ipopt iterations, 6-10 s
+of CPU per clip-second (13 s in 1 s windows, whence :mod:`.windows`' 2 s default); 20 Hz takes
+5 s and 15 Hz 3 s per clip-second (fewer frames and iterations). Per iteration about half is
+MUMPS (the KKT band is ~240 wide: ~90 ms per factorisation for the jump, more when Ipopt must
+regularise an indefinite Hessian) and half the exact stage Hessians (~2 ms per stage, 0.5 M
+SX instructions). Tried and rejected: a cost-only (Gauss-Newton-like) Hessian (no convergence
+in 300 iterations), adaptive / other ``mu_init`` barrier rules, small ``bound_push`` (all 50-62
+iterations, no faster), JIT-compiling the stage derivatives with gcc (Hessian 3.4x faster but
+200 s to compile, per humanoid).
 """
 
 from __future__ import annotations
@@ -574,7 +598,11 @@ class SpacetimeProblem:
         pts = [self.rbm.point(kin, int(b), loc) for b, loc in zip(points.point_body, points.local)]
         th, fh = u[:nu], u[nu:]
         ext = [ExternalForce(int(points.point_body[p]), pts[p], self.weight * fh[3 * p : 3 * p + 3]) for p in range(P)]
-        res = self.rbm.rne(q, v, (vn - v) / dt, ext, kin=kin)
+        # central velocity (v_k + v_{k+1}) / 2 with the acceleration (v_{k+1} - v_k) / dt: the
+        # second-order central difference of the positions, exactly what an independent check
+        # recovers from qpos alone (physproj.metrics.feasibility); the one-sided v_k would leave
+        # O(a dt) velocity-product errors (up to a body weight at 30 Hz in a flip's flight)
+        res = self.rbm.rne(q, 0.5 * (v + vn), (vn - v) / dt, ext, kin=kin)
         res = (res - ca.mtimes(ca.DM(self.moment.T), ca.DM(self.tau_scale) * th)) / self.weight
         qn = self._compose(qbn, dn)
         integ = self._integration_residual(q, qn, vn, dt)
@@ -598,10 +626,12 @@ class SpacetimeProblem:
             slip += [dA[0], dA[1], (e[0] * e_n[1] - e[1] * e_n[0]) * inv_c]
         self.n_slip_par = o
         sl = ca.vertcat(*slip_par) if slip_par else ca.SX(0, 1)
-        mu = options.friction / np.sqrt(2.0)
+        # the 4-sided pyramid |f_x| + |f_y| <= mu f_z, edges (+-mu, 0, 1), (0, +-mu, 1) on the
+        # circular cone: the pyramid physproj.metrics.feasibility explains forces with
         F3 = ca.reshape(fh, 3, P)
-        fz = mu * F3[2, :]
-        cone = ca.reshape(ca.vertcat(fz - F3[0, :], fz + F3[0, :], fz - F3[1, :], fz + F3[1, :]), 4 * P, 1)
+        fz = options.friction * F3[2, :]
+        fx, fy = F3[0, :], F3[1, :]
+        cone = ca.reshape(ca.vertcat(fz - fx - fy, fz - fx + fy, fz + fx - fy, fz + fx + fy), 4 * P, 1)
         pts_k = ca.vertcat(*pts) if P else ca.SX(0, 1)
         lim_k = ca.vertcat(*[q[qa] ** 2 for qa, _ in self.ball_limits]) if self.ball_limits else ca.SX(0, 1)
         g_s = ca.vertcat(res, integ, pts_k[2::3] if P else ca.SX(0, 1), *slip, cone, lim_k)
@@ -617,8 +647,34 @@ class SpacetimeProblem:
         J_t = state_cost(x, pts_t, tgt, vref) / N
         self.F_term = ca.Function("term", [x, pt], [g_t, J_t])
         self.ng_stage, self.ng_term = int(g_s.shape[0]), int(g_t.shape[0])
-        self.nw = N * nx + (N - 1) * nuu
-        self.ng = (N - 1) * self.ng_stage + self.ng_term
+
+        # clip ends: the contact-feasibility check differentiates one-sidedly there (frame 0:
+        # velocity v_{1/2}, acceleration of frame 1; frame N-1: velocity v_{N-3/2}, acceleration
+        # of frame N-2). Its root rows get their own forces fe (3P, at the end frame's points),
+        # so the output explains itself at the ends too. Start: (x_0, x_1, x_2, fe); end:
+        # (x_{N-2}, x_{N-1}, fe); parameters: the frames' qb.
+        xa, xb, xc, fe = ca.SX.sym("xa", nx), ca.SX.sym("xb", nx), ca.SX.sym("xc", nx), ca.SX.sym("fe", 3 * P)
+        qba, qbb, qbc = ca.SX.sym("qba", nq), ca.SX.sym("qbb", nq), ca.SX.sym("qbc", nq)
+
+        def end_rows(q_at, vel, acc):
+            kin_e = self.rbm.kinematics(q_at, normalize=False)
+            pts_e = [self.rbm.point(kin_e, int(b), loc) for b, loc in zip(points.point_body, points.local)]
+            ext_e = [ExternalForce(int(points.point_body[p]), pts_e[p], self.weight * fe[3 * p : 3 * p + 3]) for p in range(P)]
+            root = self.rbm.rne(q_at, vel, acc, ext_e, kin=kin_e)[:6] / self.weight
+            Fe = ca.reshape(fe, 3, P)
+            fze, fxe, fye = options.friction * Fe[2, :], Fe[0, :], Fe[1, :]
+            cone_e = ca.reshape(ca.vertcat(fze - fxe - fye, fze - fxe + fye, fze + fxe - fye, fze + fxe + fye), 4 * P, 1)
+            return ca.vertcat(root, cone_e)
+
+        qa_ = self._compose(qba, xa[:nv])
+        g_es = end_rows(qa_, xb[nv:], (xc[nv:] - xb[nv:]) / dt)
+        qb_ = self._compose(qbb, xb[:nv])
+        g_ee = end_rows(qb_, xb[nv:], (xb[nv:] - xa[nv:]) / dt)
+        J_e = options.w_force * ca.sumsqr(fe) / (N - 1)
+        self._end = (xa, xb, xc, fe, qba, qbb, qbc, g_es, g_ee, J_e)
+        self.ng_end = int(g_es.shape[0])
+        self.nw = N * nx + (N - 1) * nuu + 2 * 3 * P
+        self.ng = (N - 1) * self.ng_stage + self.ng_term + 2 * self.ng_end
         self._build_nlp(z, ps, g_s, J_s, x, pt, g_t, J_t)
 
         self.build_s = time.perf_counter() - t0
@@ -658,6 +714,7 @@ class SpacetimeProblem:
         stage_gr = ca.Function("stage_gr", [z, ps], [gr])
         stage_h = ca.Function("stage_h", [z, ps, sig, lam], [Hnz])
 
+
         Jgt = ca.jacobian(g_t, x)
         grt = ca.gradient(J_t, x)
         lamt = ca.SX.sym("lamt", ng_t)
@@ -690,7 +747,9 @@ class SpacetimeProblem:
         ns = self.n_slip_par
         p = ca.MX.sym("p", self.nq * N + 3 * self.P * N + nv * N + ns * (N - 1))
         X = ca.reshape(w[: N * nx], nx, N)
-        U = ca.reshape(w[N * nx :], nuu, N - 1)
+        nU = N * nx + (N - 1) * nuu
+        U = ca.reshape(w[N * nx : nU], nuu, N - 1)
+        FE_s, FE_e = w[nU : nU + 3 * self.P], w[nU + 3 * self.P :]
         QB = ca.reshape(p[: self.nq * N], self.nq, N)
         o = self.nq * N
         TG = ca.reshape(p[o : o + 3 * self.P * N], 3 * self.P, N)
@@ -706,24 +765,57 @@ class SpacetimeProblem:
 
         g_all, Js_all = self.F_stage.map(N - 1, "serial")(Z, PS)
         gT, JT = self.F_term(X[:, N - 1], PT)
-        f = ca.sum2(Js_all) + JT + J_d
-        g = ca.vertcat(ca.vec(g_all), gT)
+
+        # clip-end blocks (see __init__): each a function of (its states, its forces) and qb's
+        xa, xb, xc, fe, qba, qbb, qbc, g_es, g_ee, J_e = self._end
+        ng_e, nP3 = self.ng_end, 3 * self.P
+        ends = []  # (symbolic z, g, function inputs, global indices of z, z and parameters in the NLP)
+        ze_s = ca.vertcat(xa, xb, xc, fe)
+        ends.append((ze_s, g_es, [ze_s, ca.vertcat(qba, qbb, qbc)],
+                     np.concatenate([np.arange(3 * nx), nU + np.arange(nP3)]),
+                     ca.vertcat(X[:, 0], X[:, 1], X[:, 2], FE_s), ca.vertcat(QB[:, 0], QB[:, 1], QB[:, 2])))
+        ze_e = ca.vertcat(xa, xb, fe)
+        ends.append((ze_e, g_ee, [ze_e, ca.vertcat(qba, qbb)],
+                     np.concatenate([(N - 2) * nx + np.arange(2 * nx), nU + nP3 + np.arange(nP3)]),
+                     ca.vertcat(X[:, N - 2], X[:, N - 1], FE_e), ca.vertcat(QB[:, N - 2], QB[:, N - 1])))
+        lam_e = ca.SX.sym("lam_e", ng_e)
+        end_f, end_j, end_gr, end_h, end_J, end_H = [], [], [], [], [], []
+        for i, (ze, ge, ins, gi, zval, pval) in enumerate(ends):
+            Je = ca.jacobian(ge, ze)
+            he = ca.hessian(sig * J_e + ca.dot(lam_e, ge), ze)[0]
+            er, ec = he.sparsity().get_triplet()
+            kp = [t for t, (r_, c_) in enumerate(zip(er, ec)) if r_ <= c_]  # gi is increasing: upper triangle
+            fg = ca.Function(f"end{i}", ins, [ge, J_e])
+            fj = ca.Function(f"end{i}_j", ins, [Je.nz[:] if Je.nnz() else ca.SX(0, 1)])
+            fgr = ca.Function(f"end{i}_gr", ins, [ca.gradient(J_e, ze)])
+            fh = ca.Function(f"end{i}_h", ins + [sig, lam_e], [he.nz[kp] if kp else ca.SX(0, 1)])
+            er_, ec_ = (np.asarray(a) for a in Je.sparsity().get_triplet())
+            end_f.append(fg(zval, pval))
+            end_j.append(fj(zval, pval))
+            end_gr.append(fgr(zval, pval))
+            lo_g = (N - 1) * ng_s + ng_t + i * ng_e
+            end_h.append((fh, zval, pval, lo_g))
+            end_J.append((lo_g + er_, gi[ec_]))
+            end_H.append((gi[np.asarray(er)[kp]], gi[np.asarray(ec)[kp]]))
+
+        f = ca.sum2(Js_all) + JT + J_d + end_f[0][1] + end_f[1][1]
+        g = ca.vertcat(ca.vec(g_all), gT, end_f[0][0], end_f[1][0])
         jnz = stage_j.map(N - 1, "serial")(Z, PS)
         grs = stage_gr.map(N - 1, "serial")(Z, PS)
         jtnz, grT = term_j(X[:, N - 1], PT), term_gr(X[:, N - 1], PT)
 
         # gradient: scatter-add stage gradients
-        rows = np.concatenate([gidx(k) for k in range(N - 1)] + [xT])
+        rows = np.concatenate([gidx(k) for k in range(N - 1)] + [xT, ends[0][3], ends[1][3]])
         A_g = _scatter(rows, self.nw)
-        grad = ca.mtimes(A_g, ca.vertcat(ca.vec(grs), grT))
+        grad = ca.mtimes(A_g, ca.vertcat(ca.vec(grs), grT, end_gr[0], end_gr[1]))
         if c_d and nu:
             grad = grad + ca.gradient(J_d, w)
 
         # Jacobian of g: every nonzero has one source
-        jr = np.concatenate([k * ng_s + Jr for k in range(N - 1)] + [(N - 1) * ng_s + Jtr])
-        jc = np.concatenate([gidx(k)[Jc] for k in range(N - 1)] + [xT[Jtc]])
+        jr = np.concatenate([k * ng_s + Jr for k in range(N - 1)] + [(N - 1) * ng_s + Jtr, end_J[0][0], end_J[1][0]])
+        jc = np.concatenate([gidx(k)[Jc] for k in range(N - 1)] + [xT[Jtc], end_J[0][1], end_J[1][1]])
         sp_J, A_J = _assemble(jr, jc, self.ng, self.nw)
-        Jnz = ca.mtimes(A_J, ca.vertcat(ca.vec(jnz), jtnz))
+        Jnz = ca.mtimes(A_J, ca.vertcat(ca.vec(jnz), jtnz, end_j[0], end_j[1]))
         jac_g = ca.Function("jac_g", [w, p], [g, ca.MX(sp_J, Jnz)])
         grad_f = ca.Function("grad_f", [w, p], [f, grad])
 
@@ -732,11 +824,12 @@ class SpacetimeProblem:
         lg = ca.MX.sym("lam_g", self.ng)
         LAM = ca.reshape(lg[: (N - 1) * ng_s], ng_s, N - 1)
         hnz = stage_h.map(N - 1, "serial")(Z, PS, ca.repmat(lf, 1, N - 1), LAM)
-        htnz = term_h(X[:, N - 1], PT, lf, lg[(N - 1) * ng_s :])
-        hr = np.concatenate([gidx(k)[Hr] for k in range(N - 1)] + [xT[Htr], Dr])
-        hc = np.concatenate([gidx(k)[Hc] for k in range(N - 1)] + [xT[Htc], Dc])
+        htnz = term_h(X[:, N - 1], PT, lf, lg[(N - 1) * ng_s : (N - 1) * ng_s + ng_t])
+        ehnz = [fh(zval, pval, lf, lg[lo_g : lo_g + ng_e]) for fh, zval, pval, lo_g in end_h]
+        hr = np.concatenate([gidx(k)[Hr] for k in range(N - 1)] + [xT[Htr], end_H[0][0], end_H[1][0], Dr])
+        hc = np.concatenate([gidx(k)[Hc] for k in range(N - 1)] + [xT[Htc], end_H[0][1], end_H[1][1], Dc])
         sp_H, A_H = _assemble(hr, hc, self.nw, self.nw)
-        contrib = ca.vertcat(ca.vec(hnz), htnz, lf * ca.DM(Dv)) if len(Dv) else ca.vertcat(ca.vec(hnz), htnz)
+        contrib = ca.vertcat(ca.vec(hnz), htnz, ehnz[0], ehnz[1], *([lf * ca.DM(Dv)] if len(Dv) else []))
         hess_lag = ca.Function("hess_lag", [w, p, lf, lg], [ca.MX(sp_H, ca.mtimes(A_H, contrib))])
 
         nlp = {"x": w, "p": p, "f": f, "g": g}
@@ -794,11 +887,15 @@ class SpacetimeProblem:
         warm_qvel: np.ndarray | None = None,
         warm_tau: np.ndarray | None = None,
         warm_forces: np.ndarray | None = None,
+        clip_end: bool = True,
     ) -> TrajOptResult:
         """Solve for the reference ``ref_q (N, nq)`` at the solver rate and ``schedule (N, C)``.
 
         ``init_state = (qpos0, qvel0)`` fixes the first state. ``warm_*`` give initial guesses
-        for the first rows (any number up to ``N``); the rest start at the reference.
+        for the first rows (any number up to ``N``); the rest start at the reference. The
+        window's first frame (without ``init_state``) and, with ``clip_end``, its last frame are
+        the clip's ends: their one-sided-difference root wrench must be carried by contact
+        forces too (see ``__init__``).
         """
         N, nq, nv, nu, P, dt = self.N, self.nq, self.nv, self.nu, self.P, self.dt
         model, opt = self.model, self.options
@@ -905,9 +1002,21 @@ class SpacetimeProblem:
         ulo[:, nu:], uhi[:, nu:] = flo.reshape(N - 1, -1), fhi.reshape(N - 1, -1)
         x0 = np.clip(X0, xlo, xhi)
         u0 = np.clip(np.concatenate([tau_guess, f_guess.reshape(N - 1, -1)], axis=1), ulo, uhi)
-        lbw = np.concatenate([xlo.ravel(), ulo.ravel()])
-        ubw = np.concatenate([xhi.ravel(), uhi.ravel()])
-        w0 = np.concatenate([x0.ravel(), u0.ravel()])
+        # clip-end forces: on the end frame's floor points, like the stage forces; off: fixed 0
+        ends_on = (init_state is None, bool(clip_end))
+        elo, ehi, e0, eglo, eghi = [], [], [], [], []
+        for on, k, kf in ((ends_on[0], 0, 0), (ends_on[1], N - 1, N - 2)):
+            lo_, hi_ = np.zeros((P, 3)), np.zeros((P, 3))
+            act = carrying[k] if on else np.zeros(P, bool)
+            lo_[act, :2], hi_[act, :2], hi_[act, 2] = -np.inf, np.inf, np.inf
+            guess = np.where(act[:, None], f_guess[kf], 0.0)
+            elo.append(lo_.ravel()), ehi.append(hi_.ravel()), e0.append(np.clip(guess.ravel(), lo_.ravel(), hi_.ravel()))
+            r6 = np.zeros(6) if on else np.full(6, -np.inf)
+            eglo.append(np.concatenate([r6, np.where(np.repeat(act, 4), 0.0, -np.inf)]))
+            eghi.append(np.concatenate([-r6 if on else np.full(6, np.inf), np.full(4 * P, np.inf)]))
+        lbw = np.concatenate([xlo.ravel(), ulo.ravel(), *elo])
+        ubw = np.concatenate([xhi.ravel(), uhi.ravel(), *ehi])
+        w0 = np.concatenate([x0.ravel(), u0.ravel(), *e0])
 
         # ---- constraint bounds: stage [dyn nv, int nv, z P, slip 3C, cone 4P, ball nb], terminal [z P, ball nb]
         nb = len(self.ball_limits)
@@ -924,8 +1033,8 @@ class SpacetimeProblem:
         zeros = np.zeros((N - 1, 2 * nv))
         lbs = np.concatenate([zeros, zlo[:-1], slo, clo, llo], axis=1)
         ubs = np.concatenate([zeros, zhi[:-1], shi, np.full((N - 1, 4 * P), np.inf), np.ones((N - 1, nb))], axis=1)
-        lbg = np.concatenate([lbs.ravel(), zlo[-1], cos2])
-        ubg = np.concatenate([ubs.ravel(), zhi[-1], np.ones(nb)])
+        lbg = np.concatenate([lbs.ravel(), zlo[-1], cos2, *eglo])
+        ubg = np.concatenate([ubs.ravel(), zhi[-1], np.ones(nb), *eghi])
         assert lbs.shape[1] == self.ng_stage and len(lbg) == self.ng, (lbs.shape, self.ng_stage, len(lbg), self.ng)
         par = np.concatenate([qb.ravel(), tgt.reshape(N, 3 * P).ravel(), v_ref.ravel(), slip_par.ravel()])
 
@@ -937,7 +1046,9 @@ class SpacetimeProblem:
         gopt = np.asarray(sol["g"]).ravel()
 
         X = wopt[: N * self.nx].reshape(N, self.nx)
-        U = wopt[N * self.nx :].reshape(N - 1, self.nuu)
+        nU = N * self.nx + (N - 1) * self.nuu
+        U = wopt[N * self.nx : nU].reshape(N - 1, self.nuu)
+        end_forces = wopt[nU:].reshape(2, P, 3) * self.weight
         d_opt, v_opt = X[:, :nv], X[:, nv:]
         t_opt = U[:, :nu] * self.tau_scale
         f_opt = U[:, nu:].reshape(N - 1, P, 3) * self.weight
@@ -959,7 +1070,12 @@ class SpacetimeProblem:
             solve_s=float(solve_s),
             build_s=float(self.build_s),
             objective=float(sol["f"]),
-            info={"constr_viol": float(np.max(np.abs(np.clip(gopt, lbg, ubg) - gopt), initial=0.0))},
+            info={
+                "constr_viol": float(np.max(np.abs(np.clip(gopt, lbg, ubg) - gopt), initial=0.0)),
+                # forces carrying the one-sided root wrench at the clip's first / last frame
+                "end_forces": end_forces,
+                "ends": ends_on,
+            },
         )
 
 
@@ -1058,9 +1174,11 @@ class DynamicsResidual(NamedTuple):
 def dynamics_residual(model: mujoco.MjModel, result: TrajOptResult) -> DynamicsResidual:
     """Recompute the dynamics of ``result`` with ``mj_inverse`` on its qpos.
 
-    Velocities come from ``mj_differentiatePos`` of consecutive qpos (the first from
-    ``result.qvel[0]``), accelerations from their differences at ``result.qpos_fps``; contact
-    Jacobians from ``mj_jac`` at the contact points.
+    Half-step velocities ``v[k] = mj_differentiatePos(qpos[k-1], qpos[k]) / dt`` (``v[0]`` from
+    ``result.qvel[0]``); row ``k`` is evaluated at ``qpos[k]`` with the central velocity
+    ``(v[k] + v[k+1]) / 2`` and acceleration ``(v[k+1] - v[k]) / dt`` (the solver's scheme, and
+    that of :func:`physproj.metrics.finite_differences` away from the ends); contact Jacobians
+    from ``mj_jac`` at the contact points.
     """
     m = copy.copy(model)  # the caller's model (maybe shared by a cache) keeps its flags
     m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT
@@ -1076,7 +1194,8 @@ def dynamics_residual(model: mujoco.MjModel, result: TrajOptResult) -> DynamicsR
     root, joints, wrench = np.zeros((N - 1, 6)), np.zeros((N - 1, m.nv - 6)), np.zeros((N - 1, 6))
     jacp = np.zeros((3, m.nv))
     for k in range(N - 1):
-        d.qpos[:], d.qvel[:], d.qacc[:] = result.qpos[k], v[k], (v[k + 1] - v[k]) / dt
+        # the solver's scheme: central velocity and acceleration of the positions at frame k
+        d.qpos[:], d.qvel[:], d.qacc[:] = result.qpos[k], 0.5 * (v[k] + v[k + 1]), (v[k + 1] - v[k]) / dt
         mujoco.mj_inverse(m, d)
         gen = d.qfrc_inverse.copy()
         wrench[k] = gen[:6]

@@ -70,7 +70,7 @@ def optimise_clip(
     contacts: np.ndarray,
     *,
     options: SpacetimeOptions | None = None,
-    window_s: float = 1.0,
+    window_s: float = 2.0,
     overlap_s: float = 0.3,
     contact_bodies: Sequence[str] | None = None,
     init_state: tuple[np.ndarray, np.ndarray] | None = None,
@@ -78,7 +78,9 @@ def optimise_clip(
     """Spacetime-optimise a clip of any length by overlapping windows; returns the stitched result.
 
     Arguments as :func:`~.spacetime.spacetime`; ``window_s`` and ``overlap_s`` (seconds) set
-    the windows. ``info["windows"]`` lists each window's start frame, length, status, Ipopt
+    the windows (2 s by default: Ipopt's iteration count barely depends on the window length,
+    so longer windows re-solve less overlap; the DeepMimic jump, 1.73 s, took 13.1 s of CPU per
+    clip-second in 1 s windows and 10.2 s in one). ``info["windows"]`` lists each window's start frame, length, status, Ipopt
     iterations and solve time.
     """
     t_all = time.perf_counter()
@@ -115,7 +117,7 @@ def optimise_clip(
         kw = {}
         if warm is not None:
             kw = dict(warm_qpos=warm[0], warm_qvel=warm[1], warm_tau=warm[2], warm_forces=warm[3])
-        r = prob.solve(qr[s : s + L], sched[s : s + L], init_state=state, **kw)
+        r = prob.solve(qr[s : s + L], sched[s : s + L], init_state=state, clip_end=i + 1 == len(spans), **kw)
         results.append(r)
         info_w.append({"start": s, "frames": L, "status": r.status, "iterations": r.iterations, "solve_s": r.solve_s})
         if i + 1 < len(spans):

@@ -286,6 +286,7 @@ def check_physical(m: mujoco.MjModel, r, *, mu: float = 1.0) -> dict:
     fz, ft = f[..., 2], np.linalg.norm(f[..., :2], axis=-1)
     assert np.all(fz >= -1e-6 * W)
     assert np.all(ft <= mu * fz + 1e-6 * W), "force outside the friction cone"
+    assert np.all(np.abs(f[..., 0]) + np.abs(f[..., 1]) <= mu * fz + 1e-6 * W), "force outside the pyramid"
     act = r.contact_active
     assert not np.any(act[~r.contacts[:, r.points.point_group]]), "active point of a swing body"
     assert np.all(f[~act[:-1]] == 0.0), "force at a point off the floor"
@@ -311,8 +312,7 @@ def _pyramid_fit(m: mujoco.MjModel, r, res, mu: float) -> float:
 
     d = mujoco.MjData(m)
     jacp = np.zeros((3, m.nv))
-    c = mu / np.sqrt(2)
-    edges = np.array([[-c, 0, 1], [c, 0, 1], [0, -c, 1], [0, c, 1]])
+    edges = np.array([[-mu, 0, 1], [mu, 0, 1], [0, -mu, 1], [0, mu, 1]])  # the solver's pyramid
     worst = 0.0
     for k in range(len(r.tau)):
         cols = []
@@ -371,6 +371,16 @@ def test_hop_solves_with_ballistic_flight(model):
     mid = np.nonzero(flight)[0][len(np.nonzero(flight)[0]) // 2]
     assert r.contact_positions[mid, :, 2].min() > 0.02
     assert r.qpos[:, 2].max() > 0.98
+    # the independent contact-feasibility check of the output at its own rate (it differentiates
+    # qpos itself and finds its own contact forces) agrees with the solver at every frame:
+    # central differences are the solver's scheme, the check's pyramid is the solver's, and the
+    # end frames' one-sided differences have their own forces (info["end_forces"])
+    from physproj.metrics import contact_feasibility
+
+    fe = contact_feasibility(model, r.qpos, r.qpos_fps, mu=1.0)
+    assert fe.force_per_frame.max() < 1e-5 and fe.torque_per_frame.max() < 1e-5, fe.force_per_frame
+    assert r.info["ends"] == (True, True) and np.all(r.info["end_forces"][..., 2] >= -1e-6)
+    nums["check_force"], nums["check_torque"] = fe.unexplained_force, fe.unexplained_torque
     per_s = r.solve_s / 0.75
     print(f"hop 0.75 s: {r.iterations} iterations, {r.solve_s:.2f} s ({per_s:.2f} s per clip-second), {nums}")
 
@@ -387,6 +397,11 @@ def test_windows_stitch_continuously(model):
         mujoco.mj_differentiatePos(model, v, 1 / r.qpos_fps, r.qpos[k - 1], r.qpos[k])
         assert np.max(np.abs(v - r.qvel[k])) < 1e-6
     nums = check_physical(model, r)
+    # the independent check sees no seam at the junction (and the clip ends are explained)
+    from physproj.metrics import contact_feasibility
+
+    fe = contact_feasibility(model, r.qpos, r.qpos_fps, mu=1.0)
+    assert fe.force_per_frame.max() < 1e-5 and fe.torque_per_frame.max() < 1e-5, fe.force_per_frame
     print(f"windows: {r.iterations} iterations in {len(wins)} windows, {r.solve_s:.2f} s, {nums}")
 
 
