@@ -27,7 +27,7 @@ from .motion import Motion
 from .qpos import resample_qpos
 from .result import Attempt, ProjectionResult
 
-__all__ = ["project", "METHODS", "AUTO_CHAIN", "retarget_to_humanoid", "sizing_reference", "track_with_replanning"]
+__all__ = ["project", "METHODS", "AUTO_CHAIN", "retarget_to_humanoid", "sizing_reference", "track_with_replanning", "prepare_reference"]
 
 
 class _TrajAsTrack:
@@ -239,6 +239,30 @@ def retarget_to_humanoid(motion: Motion) -> tuple[Any, Motion, np.ndarray]:
     return hum, motion, qpos
 
 
+def prepare_reference(motion: Motion, *, ground: bool = True) -> tuple[Any, Motion, np.ndarray, int, Any]:
+    """``(humanoid, motion, ref_qpos (T, nq), held, grounded)``: what tracking starts from.
+
+    :func:`retarget_to_humanoid`, then a rest pose spliced before the take (CMU frame 0,
+    :func:`~physproj.preprocess.leading_glitch_frames`: ``held`` frames) is held at the take's
+    first frame instead of being tracked as a jump, then :func:`~physproj.preprocess.ground_reference`
+    (floor and planted-foot slide when ``ground``). ``ref_qpos`` is the untouched retargeted clip.
+    """
+    from .preprocess import ground_reference, leading_glitch_frames
+
+    hum, motion, ref_qpos = retarget_to_humanoid(motion)
+    model = hum.model
+    held = leading_glitch_frames(motion.positions, motion.fps)
+    track_qpos = ref_qpos
+    if held:
+        track_qpos = ref_qpos.copy()
+        track_qpos[:held] = ref_qpos[held]
+    grounded = ground_reference(
+        model, track_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
+        root_qpos=int(model.jnt_qposadr[0]), fix_floor=ground, fix_skate=ground,
+    )
+    return hum, motion, ref_qpos, held, grounded
+
+
 def _foot_schedule(model: Any, qpos: np.ndarray, bodies: tuple[str, ...], height: float = 0.02) -> np.ndarray:
     """``(T, C)`` bool: a contact body (with its descendants' geoms) is within ``height`` of the floor."""
     import mujoco
@@ -294,23 +318,11 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     if windowed is not None:
         return windowed
     from .humanoid import build_humanoid
-    from .preprocess import ground_reference, leading_glitch_frames
     from .trackers import Reference
 
     t0 = time.perf_counter()
-    hum, motion, ref_qpos = retarget_to_humanoid(motion)
+    hum, motion, ref_qpos, held, grounded = prepare_reference(motion, ground=ground)
     model = hum.model
-    # A rest pose spliced before the take (CMU frame 0): the tracker holds the take's first frame
-    # for those frames instead of jumping from one to the other.
-    held = leading_glitch_frames(motion.positions, motion.fps)
-    track_qpos = ref_qpos
-    if held:
-        track_qpos = ref_qpos.copy()
-        track_qpos[:held] = ref_qpos[held]
-    grounded = ground_reference(
-        model, track_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
-        root_qpos=int(model.jnt_qposadr[0]), fix_floor=ground, fix_skate=ground,
-    )
     ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
     chain = AUTO_CHAIN if method == "auto" else (method,)
     attempts: list[Attempt] = []

@@ -507,8 +507,7 @@ def project_windowed(
     """
     from .metrics import foot_joints, joint_metrics, mpjpe
     from .metrics.streaming import StreamingTrajectoryMetrics
-    from .preprocess import ground_reference, leading_glitch_frames
-    from .projection import AUTO_CHAIN, METHODS, _heading_axis, retarget_to_humanoid
+    from .projection import AUTO_CHAIN, METHODS, _heading_axis, prepare_reference
 
     if method not in METHODS or method not in WINDOWED_METHODS:
         raise UsageError(f"windowed projection runs methods: {', '.join(WINDOWED_METHODS)}; got {method!r}")
@@ -521,24 +520,14 @@ def project_windowed(
     max_replans = 25
 
     t0 = time.perf_counter()
-    hum, motion, ref_qpos = retarget_to_humanoid(motion)
+    hum, motion, ref_qpos, held, grounded = prepare_reference(motion, ground=ground)
     model = hum.model
-    # as project(): a rest pose spliced before the take is held at the take's first frame
-    held = leading_glitch_frames(motion.positions, motion.fps)
-    track_qpos = ref_qpos
-    if held:
-        track_qpos = ref_qpos.copy()
-        track_qpos[:held] = ref_qpos[held]
-    grounded = ground_reference(
-        model, track_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
-        root_qpos=int(model.jnt_qposadr[0]), fix_floor=ground, fix_skate=ground,
-    )
     fps = float(motion.fps)
     T = motion.num_frames
     dt = float(model.opt.timestep)
     sim_fps = 1.0 / dt
     frames = reference_frames(model, grounded.qpos)
-    del grounded, track_qpos
+    del grounded
     axis = _heading_axis(frames[:, 3:7])  # the heading re-plans turn by (as project's re-planning)
     N = int(np.floor((T / fps) / dt + 1e-9)) + 1  # Reference.from_qpos(duration=T / fps).num_steps
     W = _window_steps(window_s, fps, dt)
