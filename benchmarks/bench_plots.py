@@ -46,13 +46,9 @@ def _clip(duration: float = 10.0, fps: float = 30.0) -> tuple[Motion, Motion, st
 
 
 def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    from _machine import cpu_name
+
+    return cpu_name()
 
 
 def _gl_renderer() -> str:

@@ -50,13 +50,9 @@ CLIPS = [
 
 
 def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
+    from _machine import cpu_name
+
+    return cpu_name()
 
 
 def _commit() -> str:
