@@ -48,7 +48,7 @@ class _TrajAsTrack:
         self.residual_torque_max = 0.0
         self.num_steps = len(traj.qpos)
 
-METHODS = ("auto", "qp", "pd", "mpc", "trajopt", "trajopt+track", "pd+residual")
+METHODS = ("auto", "qp", "qp+mpc", "pd", "mpc", "trajopt", "trajopt+track", "pd+residual")
 #: Rate at which trajectory optimisation works (Hz).
 TRAJOPT_FPS = 30.0
 #: What ``auto`` tries, in order (residual-free methods only).
@@ -58,9 +58,127 @@ BACKENDS = ("mujoco", "warp")
 WARP_METHODS = ("pd", "pd+residual")
 
 
+#: ``qp+mpc``: how far before a QP failure the MPC takes over (s), and for how long (s).
+HYBRID_BACKUP_S = 0.3
+HYBRID_MPC_S = 1.0
+#: Hand-overs per clip before the hybrid gives up.
+HYBRID_MAX_SWITCHES = 8
+
+
+def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, backup_s: float = HYBRID_BACKUP_S, mpc_s: float = HYBRID_MPC_S, max_switches: int = HYBRID_MAX_SWITCHES) -> Any:
+    """``qp+mpc``: the QP tracks; where it fails, the sampling MPC takes over for a while.
+
+    When the QP fails at step ``f``, the simulation goes back to its own state at
+    ``f - backup_s`` (the humanoid was still recoverable there) and the MPC, which looks ahead,
+    tracks from that state for ``mpc_s`` seconds; then the QP takes over again from the MPC's
+    final state. Every segment starts from the previous segment's state at that step, so the
+    stitched trajectory is one forward simulation whose controller changes, with no reset and no
+    root actuation. A QP that drifts off the reference's track while upright (``drift``) is not
+    handed over: the rest of the reference is re-anchored where the humanoid is and the QP goes on.
+    Each hand-over re-anchors the reference the same way. Returns a TrackResult whose ``info["segments"]`` lists ``(method, start step,
+    steps)``; its ``method`` is ``"qp+mpc"`` once the MPC was used.
+    """
+    import dataclasses
+
+    from .trackers import track
+
+    N = ref.num_steps
+    back = max(1, int(round(backup_s / ref.dt)))
+    span = max(1, int(round(mpc_s / ref.dt)))
+    pieces: list[tuple[Any, int, int]] = []  # (result, start step, steps used)
+    start, init = 0, None
+    switches = 0
+    cur, base = ref, 0  # the reference from absolute step ``base`` on (re-anchored at hand-overs)
+    while True:
+        opts = dict(options)
+        if init is not None:
+            opts.update(init_qpos=init[0], init_qvel=init[1])
+        sub = cur if start == base else cur.slice_steps(start - base)
+        qp = track(model, sub, method="qp", seed=seed, **opts)
+        if qp.success or qp.fail_step is None or switches >= max_switches:
+            pieces.append((qp, start, qp.num_steps))
+            break
+        if (qp.fail_reason or "").startswith("drift") and qp.fail_step >= 25:
+            # upright but off the reference's track: re-anchor the reference where the humanoid
+            # is and go on with the QP (as re-planning does); the MPC is for falls
+            f = int(qp.fail_step)
+            pieces.append((qp, start, f))
+            init = (qp.qpos[f].copy(), qp.qvel[f].copy())
+            start += f
+            cur, base = _reanchored(cur, start - base, init[0]), start
+            switches += 1
+            continue
+        b = max(0, int(qp.fail_step) - back)
+        if start + b >= N - 1:
+            pieces.append((qp, start, qp.num_steps))
+            break
+        if b > 0:
+            pieces.append((qp, start, b))
+            init = (qp.qpos[b].copy(), qp.qvel[b].copy())
+        elif init is None:
+            init = (qp.qpos[0].copy(), qp.qvel[0].copy())
+        s1 = start + b
+        stop = min(N, s1 + span)
+        opts = dict(options)
+        opts.update(init_qpos=init[0], init_qvel=init[1])
+        # as re-planning does: the rest of the reference turned and moved on the floor to start
+        # where the humanoid is, so the MPC is not asked to win back the QP's drift at once
+        cur, base = _reanchored(cur, s1 - base, init[0]), s1
+        mp = track(model, cur.slice_steps(0, stop - s1), method="mpc", seed=seed, **opts)
+        switches += 1
+        if not mp.success and s1 + int(mp.fail_step or 0) <= start + int(qp.fail_step):
+            # the MPC failed sooner than the QP did: keep the QP's run to its own failure
+            if b > 0:
+                pieces[-1] = (qp, start, qp.num_steps)
+            else:
+                pieces.append((qp, start, qp.num_steps))
+            break
+        if not mp.success or stop >= N:
+            pieces.append((mp, s1, mp.num_steps))
+            break
+        used = mp.num_steps - 1  # its last row is the state the QP starts from
+        pieces.append((mp, s1, used))
+        init = (mp.qpos[used].copy(), mp.qvel[used].copy())
+        start = s1 + used
+    last, s_last, _ = pieces[-1]
+    if len(pieces) == 1:
+        return last
+    pieces = [p for p in pieces if p[2] > 0]
+    cat = lambda name: np.concatenate([getattr(r, name)[:n] for r, _, n in pieces], axis=0)  # noqa: E731
+    steps = sum(n for _, _, n in pieces)
+    reason = last.fail_reason
+    fail_step = None
+    if not last.success:
+        fail_step = s_last + int(last.fail_step or 0)
+        import re
+
+        reason = re.sub(r"at t = [0-9.]+ s \(step \d+\)", f"at t = {fail_step * ref.dt:.3f} s (step {fail_step})", reason or "")
+    frames = int(ref.num_frames) if last.success else ref.frames_before_step(fail_step)
+    used_mpc = any(r.method == "mpc" for r, _, _ in pieces)
+    return dataclasses.replace(
+        last,
+        method="qp+mpc" if used_mpc else "qp",
+        qpos=cat("qpos"),
+        qvel=cat("qvel"),
+        torques=cat("torques"),
+        contact_forces=cat("contact_forces"),
+        success=bool(last.success),
+        frames_tracked=frames,
+        fail_step=fail_step,
+        fail_reason=reason if not last.success else None,
+        worst_deviation=max(r.worst_deviation for r, _, _ in pieces),
+        residual_force_max=max(r.residual_force_max for r, _, _ in pieces),
+        residual_torque_max=max(r.residual_torque_max for r, _, _ in pieces),
+        wall_s=sum(r.wall_s for r, _, _ in pieces),
+        info={**dict(last.info), "segments": [(r.method, s0, n) for r, s0, n in pieces]},
+    )
+
+
 def _track(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any]) -> Any:
     from .trackers import track
 
+    if method == "qp+mpc":
+        return track_hybrid(model, ref, seed, options)
     if method == "pd+residual":
         return track(model, ref, method="pd", residual=True, seed=seed, **options)
     return track(model, ref, method=method, seed=seed, **options)

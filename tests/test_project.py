@@ -74,3 +74,37 @@ def test_residual_baseline_reports_its_root_wrench(walk):
 def test_unknown_method_lists_choices(walk):
     with pytest.raises(UsageError, match="choose one of: auto"):
         project(walk.motion, method="magic")
+
+
+def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp():
+    """``qp+mpc``: where the QP falls (a procedural run, at ~1 s), the MPC takes over from the QP's
+    own state 0.3 s earlier. The stitched result tracks at least as far as the QP alone, and
+    replaying its torques from its first state in C MuJoCo reproduces it (no reset, no root force
+    at the hand-overs)."""
+    from physproj.projection import prepare_reference, track_hybrid
+    from physproj.trackers import Reference, model_layout, track
+
+    clip = generate("run", duration=2.0)
+    hum, motion, _, _, grounded = prepare_reference(clip.motion)
+    model = hum.model
+    ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
+    qp = track(model, ref, method="qp")
+    assert not qp.success  # the premise: the QP alone falls on this run
+    hy = track_hybrid(model, ref, 0, {})
+    assert hy.frames_tracked >= qp.frames_tracked
+    segs = hy.info.get("segments", [])
+    assert [s[0] for s in segs][:2] == ["qp", "mpc"] and hy.method == "qp+mpc"
+    # the segments tile the trajectory: each starts where the previous one stopped
+    starts = [s[1] for s in segs]
+    assert starts[0] == 0 and all(a[1] + a[2] == b[1] for a, b in zip(segs, segs[1:]))
+    assert sum(s[2] for s in segs) == hy.num_steps
+    assert hy.residual_force_max == 0.0 and hy.residual_torque_max == 0.0
+    lay = model_layout(model)
+    d = mujoco.MjData(model)
+    d.qpos[:], d.qvel[:] = hy.qpos[0], hy.qvel[0]
+    err = 0.0
+    for i in range(hy.num_steps - 1):
+        d.ctrl[:] = hy.torques[i] * lay.ctrl_per_force
+        mujoco.mj_step(model, d)
+        err = max(err, float(np.max(np.abs(d.qpos - hy.qpos[i + 1]))))
+    assert err < 1e-6

@@ -647,3 +647,13 @@ def test_heading_is_well_conditioned_when_the_pelvis_x_axis_is_vertical():
     spread = lambda y: np.ptp(np.unwrap(np.radians(y)) * 180 / np.pi)  # noqa: E731
     assert spread(yaw(ax)) < 8.0
     assert spread(yaw(0)) > 60.0  # the x heading swings: what the monitor used to do
+
+
+def test_early_contact_flags_match_a_brute_force_window():
+    from physproj.trackers.qp import flags_within
+
+    rng = np.random.default_rng(3)
+    st = rng.random((200, 3)) < 0.1
+    for L in (0, 1, 7, 50):
+        want = np.array([[st[i + 1 : i + 1 + L, b].any() for b in range(3)] for i in range(200)])
+        np.testing.assert_array_equal(flags_within(st, L), want)

@@ -87,6 +87,17 @@ from .reference import Reference, kinematics
 __all__ = ["QPWeights", "QPGains", "QPSolution", "QPController", "track_qp"]
 
 
+def flags_within(steps: np.ndarray, L: int) -> np.ndarray:
+    """``(N, B)`` bool: ``out[i] = any(steps[i + 1 : i + 1 + L])`` (a flag turns on within ``L``
+    steps after ``i``), through a cumulative count: O(N B)."""
+    st = np.asarray(steps, bool)
+    if L <= 0 or not st.size:
+        return np.zeros_like(st)
+    cs = np.concatenate([np.zeros((1, st.shape[1]), int), np.cumsum(st, axis=0)], axis=0)
+    idx = np.arange(st.shape[0])
+    return (cs[np.minimum(idx + 1 + L, st.shape[0])] - cs[np.minimum(idx + 1, st.shape[0])]) > 0
+
+
 @dataclass(frozen=True)
 class QPWeights:
     """Objective weights (dimensionless multipliers on squared acceleration errors, m/s^2 or rad/s^2)."""
@@ -116,6 +127,10 @@ class QPGains:
     ``step_adjust_forward``: the same along the heading (default 0).
     ``anchor``: fraction of the stance feet's horizontal offset from the reference added to the
     CoM, root and swing targets; ``anchor_tau``: its low-pass time constant (s).
+    ``early_contact`` (s): a contact body that MuJoCo has touching the floor up to this long
+    before its scheduled landing is supported (stance) at once: a foot that lands early (the body
+    runs lower than the reference) otherwise stays a swing foot whose floor forces the QP does not
+    model. 0: the schedule alone decides.
     """
 
     pose: float = 4.0
@@ -130,6 +145,7 @@ class QPGains:
     step_adjust_forward: float = 0.0
     anchor: float = 1.0
     anchor_tau: float = 0.1
+    early_contact: float = 0.1
 
     def kp_kd(self, f: float) -> tuple[float, float]:
         w = 2 * np.pi * f
@@ -237,6 +253,8 @@ class QPController:
         self.tau_prev = np.zeros(nu)
         self._anchor: np.ndarray | None = None
         self.nb = len(schedule.body_ids)
+        # flags "landing within early_contact seconds" (see QPGains.early_contact)
+        self._soon = flags_within(schedule.steps, int(round(self.g.early_contact / reference.dt)))
         # which root-body axis is "forward" (skeletons differ: Bandai's pelvis x is vertical)
         kin = kinematics(model, reference.qpos_frames)
         Rr = kin.xmat[:, layout.root_body]
@@ -353,14 +371,16 @@ class QPController:
 
         # support points of the scheduled bodies that MuJoCo has touching the floor (a foot
         # hovering a few millimetres up cannot push: it stays in landing mode until it touches)
-        sched = self.sched.steps[i]
+        sched = self.sched.steps[i] | self._soon[i]
         touching = self._touching(d)
         pts, pbod, pgrp = support_points(m, d, self.geo, sched & touching, self.tol, hull=True)
         P = len(pts)
         nb4 = 4 * P
         stance = np.zeros(self.nb, bool)
         stance[np.unique(pgrp)] = True
-        off = self._anchor_offset(d, stance, kc)
+        # the anchor measures where scheduled stance feet stand against the reference's; a foot
+        # that landed early is still moving in the reference and would drag the targets along
+        off = self._anchor_offset(d, stance & self.sched.steps[i], kc)
 
         # Objective in two parts: Hq/fq over qacc (nv), Hx/fx over x = [tau (nu), beta (4P)].
         Hq = np.zeros((nv, nv))
