@@ -6,7 +6,8 @@ Pipeline:
 2. Retarget: rotation data maps directly onto qpos; position-only data goes through IK
    (:mod:`physproj.retarget`).
 3. Track the reference with a residual-free controller in MuJoCo. ``method="auto"`` (the default)
-   tries the whole-body QP controller, then sampling MPC, then PD with inverse-dynamics
+   tracks with the whole-body QP controller, handing over to the sampling MPC where the QP falls
+   (``qp+mpc``, :func:`track_hybrid`), then tries the MPC alone, then PD with inverse-dynamics
    feed-forward, and keeps the
    first that succeeds (else the one that tracked the most frames). The residual baseline
    ``pd+residual`` is never chosen automatically; it reports the root wrench it applied.
@@ -52,7 +53,7 @@ METHODS = ("auto", "qp", "qp+mpc", "pd", "mpc", "trajopt", "trajopt+track", "pd+
 #: Rate at which trajectory optimisation works (Hz).
 TRAJOPT_FPS = 30.0
 #: What ``auto`` tries, in order (residual-free methods only).
-AUTO_CHAIN = ("qp", "mpc", "pd")
+AUTO_CHAIN = ("qp+mpc", "mpc", "pd")
 BACKENDS = ("mujoco", "warp")
 #: Methods the Warp backend runs (``auto`` means ``pd`` there).
 WARP_METHODS = ("pd", "pd+residual")
@@ -466,7 +467,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
             tr, replans = track_with_replanning(m, model, ref, seed, dict(options))
             attempts.append(Attempt(m if method != "trajopt+track" else "trajopt+track", bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s), replans))
             if best is None or (tr.success and not best.success) or (not best.success and tr.frames_tracked > best.frames_tracked):
-                best, best_method = tr, (m if method != "trajopt+track" else method)
+                best, best_method = tr, (method if method == "trajopt+track" else (tr.method if m == "qp+mpc" else m))
             if tr.success:
                 break
     else:

@@ -576,8 +576,11 @@ def project_windowed(
             if run.success:
                 break
         assert best is not None
-        if best.method not in used:
-            used.append(best.method)
+        name = best.method
+        if name == "qp+mpc" and not any(tr.method == "qp+mpc" for tr, _ in best.pieces):
+            name = "qp"  # as project(): the hybrid is named for the trackers it actually used
+        if name not in used:
+            used.append(name)
         for tr, keep in best.pieces:
             sink.add(tr.qpos[:keep], tr.qvel[:keep], tr.torques[:keep], tr.contact_forces[:keep])
             res_f = max(res_f, float(tr.residual_force_max))

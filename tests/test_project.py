@@ -21,7 +21,7 @@ def result(walk):
 
 def test_default_method_succeeds_without_residual(result):
     assert result.success and result.frames_tracked == result.frames
-    assert result.method in ("qp", "pd", "mpc")
+    assert result.method in ("qp", "qp+mpc", "pd", "mpc")
     assert result.residual_force_max == 0.0 and result.residual_torque_max == 0.0
 
 
