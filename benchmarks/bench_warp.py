@@ -8,7 +8,9 @@ humanoids, for batches of 1, 32, 256 and 1024 copies of a clip (one world each),
   failure next to the device's: same reason, same step);
 * ``pd`` on the stand clip (10 s of standing with arm and weight shifts): tracked to the end, the
   residual-free throughput figure;
-* ``pd+residual`` on the walk: the residual baseline, tracked to the end.
+* ``pd+residual`` on the walk: the residual baseline, tracked to the end;
+* ``pd+balance`` (``pd`` with ``balance=1.0``, the stance-leg / swing-foot balance feedback of
+  trackers/pd.py) on the walk and the stand clip.
 
 Per row: worlds tracked to the end (``success``); **tracked clip-s / s** counts only those worlds'
 clip-seconds per wall second of the device loop (0 when none tracked), **simulated clip-s / s**
@@ -49,10 +51,22 @@ VARIANTS = {
     "tol1e-4": ("solver tolerance 1e-6 -> 1e-4", {"tolerance": 1e-4}),
     "dt4ms": ("timestep 2 ms -> 4 ms (half the steps)", {"timestep": 0.004}),
     "dt4ms+iter10": ("timestep 4 ms, iterations 10", {"timestep": 0.004, "iterations": 10}),
+    "ls10": ("line-search iterations 50 -> 10", {"ls_iterations": 10}),
+    "cg": ("solver Newton -> CG", {"solver": 1}),
+    "elliptic": ("friction cone pyramidal -> elliptic", {"cone": 1}),
+    # not model options: backend capacities and the CUDA graph length
+    "cap16x64": ("nconmax 32 -> 16, njmax 128 -> 64", {"nconmax": 16, "njmax": 64}),
+    "chunk100": ("CUDA graph of 20 -> 100 steps", {"chunk": 100}),
 }
 
+#: keys of VARIANTS that are track_batch_warp arguments rather than model options
+_RUN_KEYS = ("nconmax", "njmax", "chunk")
+
+#: row labels -> (track_batch_warp method, extra options)
+LABELS = {"pd": ("pd", {}), "pd+balance": ("pd", {"balance": 1.0}), "pd+residual": ("pd+residual", {})}
+
 #: (method, clip kind) rows, in order
-ROWS = (("pd", "walk"), ("pd", "stand"), ("pd+residual", "walk"))
+ROWS = (("pd", "walk"), ("pd+balance", "walk"), ("pd", "stand"), ("pd+balance", "stand"), ("pd+residual", "walk"))
 
 
 def _device_label(wp, dev) -> str:
@@ -109,9 +123,10 @@ def agreement(pw, hum, model, ref, dev, *, graph: bool, chunk: int) -> str:
 
     short = Reference.from_qpos(model, ref.qpos_frames[:16], ref.fps)  # 0.5 s at 30 fps
     out = []
-    for m in ("pd", "pd+residual"):
-        cpu = track_pd(model, short, residual=(m == "pd+residual"))
-        w = pw.track_batch_warp([model], [short], method=m, device=dev, graph=graph, chunk=chunk)[0]
+    for m in ("pd", "pd+balance", "pd+residual"):
+        meth, extra = LABELS[m]
+        cpu = track_pd(model, short, residual=(m == "pd+residual"), **extra)
+        w = pw.track_batch_warp([model], [short], method=meth, device=dev, graph=graph, chunk=chunk, **extra)[0]
         n = min(cpu.num_steps, w.num_steps)
         e = np.linalg.norm(hum.body_positions(w.qpos[:n]) - hum.body_positions(cpu.qpos[:n]), axis=-1)
         out.append(
@@ -124,8 +139,17 @@ def agreement(pw, hum, model, ref, dev, *, graph: bool, chunk: int) -> str:
 def _variant(model, name: str):
     m = copy.deepcopy(model)
     for k, v in VARIANTS[name][1].items():
-        setattr(m.opt, k, v)
+        if k not in _RUN_KEYS:
+            setattr(m.opt, k, v)
     return m
+
+
+def _run_opts(name, a) -> dict:
+    """nconmax / njmax / chunk of a row: the command line's, overridden by the variant's."""
+    o = {"nconmax": a.nconmax, "njmax": a.njmax, "chunk": a.chunk}
+    if name:
+        o.update({k: v for k, v in VARIANTS[name][1].items() if k in _RUN_KEYS})
+    return o
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -183,8 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     mo, hum, q, ref = clips[rows_wanted[0][1]]
     short = Reference.from_qpos(hum.model, ref.qpos_frames[:4], mo.fps)
-    for m in sorted({m for m, _ in rows_wanted}):
-        pw.track_batch_warp([hum.model], [short], method=m, device=dev, graph=graph, chunk=a.chunk)
+    for lab in sorted({m for m, _ in rows_wanted}):
+        meth, extra = LABELS[lab]
+        pw.track_batch_warp([hum.model], [short], method=meth, device=dev, graph=graph, chunk=a.chunk, **extra)
     warm_s = time.perf_counter() - t0
     print(f"warm-up (compile/load) {warm_s:.1f} s on {_device_label(wp, dev)}", file=sys.stderr)
     agree = agreement(pw, hum, hum.model, ref, dev, graph=graph, chunk=a.chunk)
@@ -194,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     if not a.no_cpu_baseline:
         for m, kind in rows_wanted:
             _, h, _, r = clips[kind]
-            tr = track_pd(h.model, r, residual=(m == "pd+residual"))
+            tr = track_pd(h.model, r, residual=(m == "pd+residual"), **LABELS[m][1])
             cpu_rows.append((m, kind, tr.info["loop_s"], tr.wall_s, tr.num_steps, tr.success, tr.fail_reason, r))
 
     bare_cache: dict[tuple, tuple[float, float]] = {}
@@ -204,10 +229,10 @@ def main(argv: list[str] | None = None) -> int:
         _, h, _, _ = clips[kind]
         model = h.model if variant is None else _variant(h.model, variant)
         r = ref_for(kind, model)
+        ro = _run_opts(variant, a)
+        meth, extra = LABELS[m]
         t0 = time.perf_counter()
-        res = pw.track_batch_warp(
-            [model] * B, [r] * B, method=m, device=dev, graph=graph, chunk=a.chunk, nconmax=a.nconmax, njmax=a.njmax
-        )
+        res = pw.track_batch_warp([model] * B, [r] * B, method=meth, device=dev, graph=graph, **ro, **extra)
         wall = time.perf_counter() - t0
         inf = res[0].info
         loop = inf["loop_s"]
@@ -222,7 +247,9 @@ def main(argv: list[str] | None = None) -> int:
         first_fail = next((x.fail_reason for x in res if not x.success), None)
         key = (kind, B, variant)
         if key not in bare_cache:
-            bare_cache[key] = bare_step(wp, mjw, model, r, B, a.bare_steps, dev, graph=graph, nconmax=a.nconmax, njmax=a.njmax)
+            bare_cache[key] = bare_step(
+                wp, mjw, model, r, B, a.bare_steps, dev, graph=graph, nconmax=ro["nconmax"], njmax=ro["njmax"]
+            )
         sps, ncon = bare_cache[key]
         row = dict(
             method=m, kind=kind, B=B, variant=variant, loop=loop, wall=wall, dt=r.dt, nsteps=r.num_steps,
@@ -293,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
             measure(m, kind, B)
     for v in variants:
         for m, kind in rows_wanted:
-            if (m, kind) != ("pd", "walk"):  # pd on the walk fails either way
+            if (m, kind) in (("pd", "stand"), ("pd+residual", "walk")):  # the rows that track to the end
                 measure(m, kind, max(batches), v)
 
     text = render(rows, cpu_rows)

@@ -100,15 +100,22 @@ def test_step_matches_c_mujoco(clips):
     assert ncon > 0  # the feet were on the floor: contacts took part
 
 
-def test_control_kernel_matches_formula(clips):
+@pytest.mark.parametrize("balance", [0.0, 1.0])
+def test_control_kernel_matches_formula(clips, balance):
     """_pd_control on random states (ball joints turned up to ~170 deg) equals the CPU tracker's
-    formula tau = ff + Kp dq + Kd dv (dq by mj_differentiatePos), mapped and clipped per actuator."""
+    formula tau = ff + Kp dq + Kd dv (dq by mj_differentiatePos), mapped and clipped per actuator;
+    with ``balance`` plus trackers.pd.balance_torque (stance-leg wrench and swing-foot terms) for a
+    random root wrench, on the state's C MuJoCo kinematics (xanchor, cdof)."""
+    from physproj.trackers.pd import balance_torque
+
     mo, hum, ref, _ = clips[0]
     mm = hum.model
     opts = {k: _pd_default(k) for k in ("freq", "zeta", "support_freq", "root_freq", "ff_every")}
-    c = _prepare(mm, ref, residual=False, **opts, contact_bodies=None, criteria=FailureCriteria())
+    c = _prepare(mm, ref, residual=False, **opts, contact_bodies=None, criteria=FailureCriteria(), balance=balance)
     rng = np.random.default_rng(3)
-    W, t = 4, 7
+    W = 4
+    # a single-stance step (one foot's balance chain active, the other's swing hip)
+    t = int(np.nonzero(c.sched_bits == 1)[0][0])
     qpos = np.repeat(ref.qpos[t][None], W, 0)
     for w in range(W):
         mujoco.mj_integratePos(mm, qpos[w], rng.normal(0, 1.0, mm.nv), 1.0)
@@ -118,6 +125,17 @@ def test_control_kernel_matches_formula(clips):
     kd = rng.uniform(0.1, 5.0, mm.nv)
     lo, hi = -np.full(mm.nu, 60.0), np.full(mm.nu, 60.0)
     f32 = np.float32
+    wrench = rng.normal(0, 30.0, (W, 3, 3))
+    wrench[:, 2] *= 0.001  # e: centimetres
+    wrench[:, 2, 2] = 0.0
+    xanchor = np.zeros((W, mm.njnt, 3))
+    cdof = np.zeros((W, mm.nv, 6))
+    dk = mujoco.MjData(mm)
+    for w in range(W):
+        dk.qpos[:] = qpos[w]
+        mujoco.mj_kinematics(mm, dk)
+        mujoco.mj_comPos(mm, dk)
+        xanchor[w], cdof[w] = dk.xanchor, dk.cdof
 
     def A(x, dt=float):
         return wp.array(np.asarray(x, dtype=f32)[None], dtype=dt)
@@ -136,6 +154,9 @@ def test_control_kernel_matches_formula(clips):
                 wp.full(W, t, dtype=int), wp.full(W, ref.num_steps, dtype=int), wp.zeros(W, dtype=int),
                 wp.zeros(W, dtype=int), ref_qpos, A(ref.qvel), A(c.ff), A(kp), A(kd), A(c.act_coef, wp.vec3),
                 A(lo * c.layout.ctrl_per_force), A(hi * c.layout.ctrl_per_force), A(c.force_per_ctrl),
+                int(balance > 0), int(c.layout.root_qpos[0]), wp.array(xanchor.astype(f32), dtype=wp.vec3),
+                wp.array(cdof.astype(f32), dtype=wp.spatial_vector), A(c.sched_bits, int), A(c.bal_bits, int),
+                A(c.bal_hip), A(c.bal_w), wp.array(wrench.astype(f32), dtype=wp.vec3),
             ],
             outputs=[ctrl, rec],
         )
@@ -145,9 +166,37 @@ def test_control_kernel_matches_formula(clips):
         dq = np.zeros(mm.nv)
         mujoco.mj_differentiatePos(mm, dq, 1.0, qpos[w], ref.qpos[t].astype(f32).astype(np.float64))
         tau = c.ff[t] + kp * dq + kd * (ref.qvel[t] - qvel[w])
+        if balance:
+            dk.qpos[:] = qpos[w]
+            mujoco.mj_kinematics(mm, dk)
+            mujoco.mj_comPos(mm, dk)
+            bt = balance_torque(mm, c.layout, dk, _tables(c), kp, t, *wrench[w])
+            assert np.count_nonzero(bt) > 9  # stance chain and swing hip
+            tau = tau + bt
         want = np.clip(P @ tau, lo, hi)
         assert np.max(np.abs(got[w] - want)) < 1e-4 * max(1.0, np.max(np.abs(P @ tau)))
         assert 0 < np.sum(np.abs(want) < 60.0) < mm.nu  # some clipped, some not
+
+
+def _tables(c):
+    from physproj.trackers.pd import BalanceTables
+
+    return BalanceTables(bits=c.bal_bits, hip_inv_len=c.bal_hip, weight=c.bal_w, sched_bits=c.sched_bits)
+
+
+def test_balance_tracking_matches_cpu(clips):
+    """pd with balance feedback (monitor kernel: wrench; control kernel: stance legs and swing hip)
+    against track_pd(balance=1) on the long clip: same outputs within the tracker tolerances, and
+    the feedback changed the motion (else the comparison would prove nothing)."""
+    _, hum, ref, plain = clips[0]
+    cpu = track_pd(hum.model, ref, balance=1.0)
+    r = track_batch_warp([hum.model], [ref], method="pd", balance=1.0, device=DEV)[0]
+    assert r.success == cpu.success and r.num_steps == cpu.num_steps
+    e = _body_dev(hum, r.qpos, cpu.qpos)
+    assert e.mean() < 2e-3 and e.max() < 10e-3, (e.mean(), e.max())
+    assert abs(np.abs(r.torques).mean() - np.abs(cpu.torques).mean()) < 0.02 * np.abs(cpu.torques).mean()
+    assert _body_dev(hum, cpu.qpos, plain.qpos).max() > 0.02
+    assert r.residual_force_max == 0.0
 
 
 def _body_dev(hum, qa, qb):

@@ -29,6 +29,30 @@ a planted ankle carries the whole body and needs a stiffness above its gravity s
 integrates only passive damping implicitly). Using ``M_jj`` for the caps made the root PD of the
 residual variant blow up within 10 steps.
 
+Balance feedback (``balance > 0``; residual-free, off by default): two terms added to ``tau``.
+
+1. Stance-leg wrench (virtual model / Jacobian transpose). The root PD of the residual variant
+   (gains from the same rule at ``balance_freq``, times ``balance``, times the per-axis weights
+   ``balance_weights = (horizontal force, vertical force, torque)``; no feed-forward rows) gives
+   a wrench ``F`` (world, at the root's origin ``x_r``), ``T`` (world) that is never applied on
+   the root: every rotational dof ``j`` on the chain from a stance contact body up to the root
+   adds ``-w_k * cdof_rot_j . ((x_r - a_j) x F + T)`` (``a_j``: the dof's joint anchor; MuJoCo's
+   joint torque acts on the child, so the root side gets the opposite), i.e. the stance legs push
+   the root with ``(F, T)`` (checked by virtual work in tests/test_pd_balance.py). For the hip
+   this is SIMBICON's stance-hip torso correction (the hip carries minus the root torque).
+   ``w_k = 1 / (schedule bodies on the floor at step k)``; with none down the term is dropped.
+2. Swing-foot placement (SIMBICON's ``c_d d + c_v v``): while some schedule body is in stance,
+   the hip dofs (the root's child joints) of the chains whose contact body is in the air get
+   ``Kp_j * cdof_rot_j . ((e x z) / L)`` with ``e = balance_cd (x_r - x_ref) + balance_cv (v_r -
+   v_ref)`` horizontal (root position / velocity error, world) and ``L`` the hip-to-contact-body
+   distance at the first reference frame: the hip target turns so that the foot moves by ``e``.
+
+Contact state comes from the schedule (reference); kinematics (``xanchor``, ``cdof``) of the
+current state from ``mj_step1`` (ctrl is set between ``mj_step1`` and ``mj_step2``, together
+``mj_step``). The Warp backend evaluates the same formulas after ``mujoco_warp.step1``. Actuator
+clipping applies to the sum. Measured (docs/warp.md): it delays the falls of residual-free PD on
+walks (10 s procedural walk: 1.36 s -> 2.7 s) but does not make it track them.
+
 ``residual=True`` (baseline "residual force control"): the root rows of ``tau`` (feed-forward
 residual plus a root PD with gains from the same rule and the root's own inertia) are applied as
 a generalized force on the free joint (``qfrc_applied``); their maximum force and torque norms
@@ -55,7 +79,7 @@ from .contacts import ContactSchedule, support_geometry, support_points
 from .failure import FailureCriteria
 from .reference import Reference
 
-__all__ = ["track_pd", "pd_gains", "feedforward", "FeedForward", "pyramid"]
+__all__ = ["track_pd", "pd_gains", "feedforward", "FeedForward", "pyramid", "BalanceTables", "balance_tables", "balance_gains", "balance_torque"]
 
 
 def pyramid(mu: float) -> np.ndarray:
@@ -252,6 +276,118 @@ def feedforward(
     return FeedForward(tau, con, steps)
 
 
+@dataclass(frozen=True, eq=False)
+class BalanceTables:
+    """Static tables of the balance feedback (module docstring).
+
+    Attributes:
+        bits: ``(nv,)`` int: bit ``c`` set where the dof is on the chain from schedule body ``c``
+            up to the root (the root's own dofs excluded).
+        hip_inv_len: ``(nv,)`` ``1 / L`` on the hip dofs (the root's child joints on a chain; ``L``
+            the hip-anchor-to-contact-body distance at ``qpos``), 0 elsewhere.
+        weight: ``(N,)`` ``1 / (schedule bodies on the floor at the step)``, 0 where none is.
+        sched_bits: ``(N,)`` int: bit ``c`` set where schedule body ``c`` is on the floor.
+    """
+
+    bits: np.ndarray
+    hip_inv_len: np.ndarray
+    weight: np.ndarray
+    sched_bits: np.ndarray
+
+
+def balance_tables(
+    model: mujoco.MjModel, layout: ModelLayout, schedule: ContactSchedule, qpos: np.ndarray
+) -> BalanceTables:
+    """:class:`BalanceTables` of a model and contact schedule (leg lengths at ``qpos``)."""
+    d = mujoco.MjData(model)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(model, d)
+    bits = np.zeros(model.nv, np.int64)
+    inv_len = np.zeros(model.nv)
+    rd = set(int(j) for j in layout.root_dofs)
+    for c, b in enumerate(schedule.body_ids):
+        on = _support_chain(model, [int(b)], layout.root_body)
+        on[layout.root_dofs] = False
+        bits[on] |= 1 << c
+        for j in np.nonzero(on)[0]:
+            if int(model.body_parentid[model.dof_bodyid[j]]) == layout.root_body and int(j) not in rd:
+                L = float(np.linalg.norm(d.xanchor[model.dof_jntid[j]] - d.xpos[int(b)]))
+                inv_len[j] = 1.0 / max(L, 1e-3)
+    steps = np.asarray(schedule.steps, bool).reshape(len(schedule.steps), -1)
+    n = steps.sum(axis=1)
+    weight = np.where(n > 0, 1.0 / np.maximum(n, 1), 0.0)
+    sb = (steps.astype(np.int64) << np.arange(steps.shape[1])).sum(axis=1) if steps.shape[1] else np.zeros(len(steps), np.int64)
+    return BalanceTables(bits=bits, hip_inv_len=inv_len, weight=weight, sched_bits=sb)
+
+
+class _BalanceMap:
+    """The balance torques of :class:`BalanceTables` for one model (the CPU loop's kernel)."""
+
+    def __init__(self, model: mujoco.MjModel, layout: ModelLayout, tables: BalanceTables, kp: np.ndarray) -> None:
+        self.dofs = np.nonzero(tables.bits)[0]
+        self.jnt = model.dof_jntid[self.dofs]
+        self.bits = tables.bits[self.dofs]
+        self.hip = np.nonzero(tables.hip_inv_len)[0]
+        self.hbits = tables.bits[self.hip]
+        self.hkp = kp[self.hip] * tables.hip_inv_len[self.hip]
+        self.sched, self.weight = tables.sched_bits, tables.weight
+        self.rq = layout.root_qpos
+        self.rot = np.zeros(2)
+
+    def add(self, tau: np.ndarray, i: int, data: mujoco.MjData, F: np.ndarray, T: np.ndarray, e: np.ndarray) -> None:
+        """``tau (nv,) +=`` the balance torques at step ``i`` for root wrench ``F``, ``T`` (world)
+        and foot-placement vector ``e`` (world, horizontal); kinematics of ``data`` current."""
+        sb = int(self.sched[i])
+        if not sb:
+            return
+        act = (self.bits & sb) != 0
+        dd = self.dofs[act]
+        mom = _cross(data.qpos[self.rq[:3]] - data.xanchor[self.jnt[act]], F) + T
+        tau[dd] -= self.weight[i] * np.einsum("ij,ij->i", data.cdof[dd, :3], mom)
+        hs = (self.hbits & ~sb) != 0
+        if hs.any():
+            # swing-foot placement: hip target turned by (e x z) / L
+            self.rot[0], self.rot[1] = e[1], -e[0]
+            hd = self.hip[hs]
+            tau[hd] += self.hkp[hs] * (data.cdof[hd, :2] @ self.rot)
+
+
+def balance_torque(
+    model: mujoco.MjModel,
+    layout: ModelLayout,
+    data: mujoco.MjData,
+    tables: BalanceTables,
+    kp: np.ndarray,
+    step: int,
+    F: np.ndarray,
+    T: np.ndarray,
+    e: np.ndarray,
+) -> np.ndarray:
+    """``(nv,)`` balance torques of the module docstring at ``step`` for the root wrench ``F``,
+    ``T`` (world) and the swing-foot vector ``e`` (world); ``data``'s kinematics must be current."""
+    tau = np.zeros(model.nv)
+    _BalanceMap(model, layout, tables, kp).add(tau, step, data, np.asarray(F, float), np.asarray(T, float), np.asarray(e, float))
+    return tau
+
+
+def balance_gains(
+    model: mujoco.MjModel,
+    layout: ModelLayout,
+    qpos: np.ndarray,
+    *,
+    balance: float,
+    balance_freq: float,
+    balance_weights: Sequence[float],
+    zeta: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(Kp (6,), Kd (6,))`` of the balance wrench on the root dofs (module docstring)."""
+    kpb, kdb = pd_gains(model, layout, qpos, freq=balance_freq, zeta=zeta)
+    wh, wz, wa = (float(x) for x in balance_weights)
+    w = float(balance) * np.array([wh, wh, wz, wa, wa, wa])
+    rd = layout.root_dofs
+    return w * kpb[rd], w * kdb[rd]
+
+
 def track_pd(
     model: mujoco.MjModel,
     reference: Reference,
@@ -270,6 +406,11 @@ def track_pd(
     stop_on_failure: bool = True,
     record_contacts: bool = True,
     seed: int = 0,
+    balance: float = 0.0,
+    balance_freq: float = 2.0,
+    balance_weights: Sequence[float] = (0.2, 0.0, 0.5),
+    balance_cd: float = 0.0,
+    balance_cv: float = 0.2,
 ) -> TrackResult:
     """PD tracking (module docstring). ``seed`` is accepted for the common interface; the
     method is deterministic.
@@ -284,6 +425,12 @@ def track_pd(
         criteria: failure thresholds; ``stop_on_failure=False`` runs to the end and reports the first.
         init_qpos, init_qvel: start state (default: the reference's first state).
         record_contacts: record contact forces per step (``mj_rnePostConstraint``; 10-30% of the loop).
+        balance: gain factor of the balance feedback through the stance legs (module
+            docstring); 0 switches it off. Ignored with ``residual`` (the root is driven directly).
+        balance_freq: gain rule frequency of the balance wrench (root PD), Hz.
+        balance_weights: ``(horizontal force, vertical force, torque)`` weights of that wrench.
+        balance_cd, balance_cv: swing-foot placement per metre of root position error and per
+            m/s of root velocity error (metres of foot displacement).
     """
     del seed
     t_start = time.perf_counter()
@@ -308,6 +455,20 @@ def track_pd(
     else:
         kp[rd] = 0.0
         kd[rd] = 0.0
+    bal = float(balance) > 0.0 and not residual
+    if bal:
+        # root PD of the balance wrench (realized by the stance legs, never applied on the root)
+        kp[rd], kd[rd] = balance_gains(
+            model, lay, reference.qpos[0], balance=balance, balance_freq=balance_freq,
+            balance_weights=balance_weights, zeta=zeta,
+        )
+        bmap = _BalanceMap(model, lay, balance_tables(model, lay, sched, reference.qpos[0]), kp)
+        cdp, cvp = float(balance_cd), float(balance_cv)
+        rq = lay.root_qpos
+        Rr = np.zeros(9)
+        Fw = np.zeros(3)
+        Tw = np.zeros(3)
+        ev = np.zeros(3)
     ff = feedforward(model, lay, reference, sched, every=ff_every)
     tau_ff = ff.tau
     if not residual:
@@ -348,12 +509,23 @@ def track_pd(
                 if stop_on_failure:
                     n = i + 1
                     break
+        if bal:
+            mujoco.mj_step1(m, d)  # kinematics of state i for the balance map (mj_step2 below)
         diff(m, dq, 1.0, qpos, qref[i])
         np.subtract(vref[i], qvel, out=dv)
         dv *= kd
         dq *= kp
         dq += dv
         dq += tau_ff[i]
+        if bal:
+            # root wrench (F world, T root-local) -> stance-chain joint torques
+            Fw[:] = dq[r0 : r0 + 3]
+            mujoco.mju_quat2Mat(Rr, qpos[rq[3] : rq[3] + 4])
+            np.dot(Rr.reshape(3, 3), dq[r0 + 3 : r1], out=Tw)
+            dq[r0:r1] = 0.0
+            for k in range(2):
+                ev[k] = cdp * (qpos[rq[k]] - qref[i, rq[k]]) + cvp * (qvel[r0 + k] - vref[i, r0 + k])
+            bmap.add(dq, i, d, Fw, Tw, ev)
         np.dot(P, dq, out=cbuf)
         np.maximum(cbuf, clo, out=cbuf)  # two ufuncs: cheaper than np.clip's Python wrapper
         np.minimum(cbuf, chi, out=ctrl)
@@ -361,7 +533,10 @@ def track_pd(
         if residual:
             qfrc_applied[r0:r1] = dq[r0:r1]
             rootf[i] = dq[r0:r1]
-        step(m, d)
+        if bal:
+            mujoco.mj_step2(m, d)
+        else:
+            step(m, d)
         if rec_contacts:
             store(i)
     t_loop = time.perf_counter() - t_loop

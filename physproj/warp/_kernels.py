@@ -27,8 +27,8 @@ One simulation step of the batch is::
     mujoco_warp.step1          kinematics, collision, constraints of state i
     _record_state              rows i of qpos / qvel (worlds still running)
     _contact_check             forbidden floor contacts of state i (check steps only)
-    _monitor                   failure criteria of state i; root residual wrench
-    _pd_control                ctrl = clip(P (ff + Kp dq + Kd dv)) per actuator
+    _monitor                   failure criteria of state i; root residual wrench (or balance wrench)
+    _pd_control                ctrl = clip(P (ff + Kp dq + Kd dv [+ balance])) per actuator
     mujoco_warp.step2          actuation, constraint solve, implicitfast integration
     _post                      contact forces of step i; park done worlds; step += 1
 """
@@ -99,6 +99,46 @@ def _ref_quat(ref_qpos: wp.array3d(dtype=float), row: int, t: int, adr: int) -> 
     return wp.vec4(
         ref_qpos[row, t, adr], ref_qpos[row, t, adr + 1], ref_qpos[row, t, adr + 2], ref_qpos[row, t, adr + 3]
     )
+
+
+@wp.func
+def _balance(
+    worldid: int,
+    row: int,
+    t: int,
+    dof: int,
+    jnt: int,
+    root_qposadr: int,
+    qpos: wp.array2d(dtype=float),
+    xanchor: wp.array2d(dtype=wp.vec3),
+    cdof: wp.array2d(dtype=wp.spatial_vector),
+    kp: wp.array2d(dtype=float),
+    sched_bits: wp.array2d(dtype=int),
+    bal_bits: wp.array2d(dtype=int),
+    bal_hip: wp.array2d(dtype=float),
+    bal_w: wp.array2d(dtype=float),
+    bal_wrench: wp.array2d(dtype=wp.vec3),
+) -> float:
+    """Balance torque on ``dof`` (track_pd's module docstring): the stance-leg share of the root
+    wrench ``-w cdof_rot . ((x_r - a) x F + T)`` on stance chains, the swing-foot placement
+    ``Kp L^-1 cdof_rot . (e x z)`` on the hips of chains in the air."""
+    sb = sched_bits[row, t]
+    if sb == 0:
+        return 0.0
+    bits = bal_bits[row, dof]
+    if bits == 0:
+        return 0.0
+    ax = wp.spatial_top(cdof[worldid, dof])
+    out = float(0.0)
+    if (bits & sb) != 0:
+        xr = wp.vec3(qpos[worldid, root_qposadr], qpos[worldid, root_qposadr + 1], qpos[worldid, root_qposadr + 2])
+        mom = wp.cross(xr - xanchor[worldid, jnt], bal_wrench[worldid, 0]) + bal_wrench[worldid, 1]
+        out -= bal_w[row, t] * wp.dot(ax, mom)
+    hk = bal_hip[row, dof]
+    if hk > 0.0 and (bits & ~sb) != 0:
+        e = bal_wrench[worldid, 2]
+        out += kp[row, dof] * hk * (ax[0] * e[1] - ax[1] * e[0])
+    return out
 
 
 @wp.kernel
@@ -216,6 +256,9 @@ def _monitor(
     overflow_mask: int,
     stop_on_failure: int,
     residual: int,
+    balance: int,
+    bal_cd: float,
+    bal_cv: float,
     # Data out:
     qfrc_applied_out: wp.array2d(dtype=float),
     # Out:
@@ -229,12 +272,19 @@ def _monitor(
     stop_code_out: wp.array(dtype=int),
     stop_step_out: wp.array(dtype=int),
     stop_val_out: wp.array(dtype=wp.vec2),
+    bal_wrench_out: wp.array2d(dtype=wp.vec3),
 ):
     """Failure criteria of state ``step`` (after ``step1``, so ``xpos`` is fresh), in
     FailureMonitor's order. A non-finite state and MuJoCo Warp capacity overflow are checked every
     step, the rest (``|qvel| > max_qvel``, fall, drift, pose, contact) every ``check_every`` steps
     like the CPU monitor.
-    A world that diverged, overflowed or (with ``stop_on_failure``) failed is marked done."""
+    A world that diverged, overflowed or (with ``stop_on_failure``) failed is marked done.
+
+    Root wrench: ``residual``: ff root rows + root PD, applied on the free joint; ``balance`` (pd
+    only): the root PD (balance gains in the root rows of ``kp``/``kd``, ff root rows zero) is
+    stored instead, as ``bal_wrench[w] = (F world, T world, e)`` with ``e`` the swing-foot
+    placement vector ``bal_cd (x - x_ref) + bal_cv (v - v_ref)`` (horizontal) for :func:`_pd_control`
+    (track_pd's balance feedback)."""
     worldid = wp.tid()
     bad = bad_body_out[worldid]
     bad_body_out[worldid] = _NO_BODY
@@ -324,7 +374,7 @@ def _monitor(
                 qfrc_applied_out[worldid, root_dofadr + j] = 0.0
             return
     # ---- root residual wrench (pd+residual): ff root rows + root PD, on the free joint
-    if residual != 0:
+    if residual != 0 or balance != 0:
         t = wp.min(step, nstep_in[worldid] - 1)
         a = root_qposadr
         dv = root_dofadr
@@ -343,10 +393,20 @@ def _monitor(
             dv1 = ref_qvel_in[row, t, d1] - qvel_in[worldid, d1]
             f[k] = ref_ff_in[row, t, d0] + kp_in[row, d0] * e_lin[k] + kd_in[row, d0] * dv0
             tq[k] = ref_ff_in[row, t, d1] + kp_in[row, d1] * e_ang[k] + kd_in[row, d1] * dv1
-            qfrc_applied_out[worldid, d0] = f[k]
-            qfrc_applied_out[worldid, d1] = tq[k]
-        m = resmax_out[worldid]
-        resmax_out[worldid] = wp.vec2(wp.max(m[0], wp.length(f)), wp.max(m[1], wp.length(tq)))
+            if residual != 0:
+                qfrc_applied_out[worldid, d0] = f[k]
+                qfrc_applied_out[worldid, d1] = tq[k]
+        if residual != 0:
+            m = resmax_out[worldid]
+            resmax_out[worldid] = wp.vec2(wp.max(m[0], wp.length(f)), wp.max(m[1], wp.length(tq)))
+        else:
+            qr = _qpos_quat(qpos_in, worldid, a + 3)
+            tw = wp.quat_rotate(wp.quat(qr[1], qr[2], qr[3], qr[0]), tq)  # root-local -> world
+            ex = -bal_cd * e_lin[0] + bal_cv * (qvel_in[worldid, dv] - ref_qvel_in[row, t, dv])
+            ey = -bal_cd * e_lin[1] + bal_cv * (qvel_in[worldid, dv + 1] - ref_qvel_in[row, t, dv + 1])
+            bal_wrench_out[worldid, 0] = f
+            bal_wrench_out[worldid, 1] = tw
+            bal_wrench_out[worldid, 2] = wp.vec3(ex, ey, 0.0)
 
 
 @wp.kernel
@@ -373,6 +433,15 @@ def _pd_control(
     ctrl_lo_in: wp.array2d(dtype=float),
     ctrl_hi_in: wp.array2d(dtype=float),
     force_per_ctrl_in: wp.array2d(dtype=float),
+    balance: int,
+    root_qposadr: int,
+    xanchor_in: wp.array2d(dtype=wp.vec3),
+    cdof_in: wp.array2d(dtype=wp.spatial_vector),
+    sched_bits_in: wp.array2d(dtype=int),
+    bal_bits_in: wp.array2d(dtype=int),
+    bal_hip_in: wp.array2d(dtype=float),
+    bal_w_in: wp.array2d(dtype=float),
+    bal_wrench_in: wp.array2d(dtype=wp.vec3),
     # Data out:
     ctrl_out: wp.array2d(dtype=float),
     # Out:
@@ -386,7 +455,9 @@ def _pd_control(
 
     ``act_coef`` is the actuator's row of ``pinv(moment^T) / gain`` restricted to its joint's
     dofs (joint transmissions only touch their own joint). The free joint has no actuator, so the
-    root is never driven here. Done worlds get ``ctrl = 0``."""
+    root is never driven here. Done worlds get ``ctrl = 0``.
+
+    ``balance``: track_pd's balance feedback is added to ``tau`` of each dof (:func:`_balance`)."""
     worldid, actid = wp.tid()
     if done_in[worldid] != 0:
         ctrl_out[worldid, actid] = 0.0
@@ -406,11 +477,21 @@ def _pd_control(
             d = da + k
             dv = ref_qvel_in[row, t, d] - qvel_in[worldid, d]
             tau = ref_ff_in[row, t, d] + kp_in[row, d] * dq[k] + kd_in[row, d] * dv
+            if balance != 0:
+                tau += _balance(
+                    worldid, row, t, d, jnt, root_qposadr, qpos_in, xanchor_in, cdof_in, kp_in, sched_bits_in,
+                    bal_bits_in, bal_hip_in, bal_w_in, bal_wrench_in,
+                )
             force += coef[k] * tau
     elif jt == JNT_HINGE or jt == JNT_SLIDE:
         dq0 = ref_qpos_in[row, t, qa] - qpos_in[worldid, qa]
         dv0 = ref_qvel_in[row, t, da] - qvel_in[worldid, da]
         tau0 = ref_ff_in[row, t, da] + kp_in[row, da] * dq0 + kd_in[row, da] * dv0
+        if balance != 0:
+            tau0 += _balance(
+                worldid, row, t, da, jnt, root_qposadr, qpos_in, xanchor_in, cdof_in, kp_in, sched_bits_in,
+                bal_bits_in, bal_hip_in, bal_w_in, bal_wrench_in,
+            )
         force = coef[0] * tau0
     ctrl = wp.clamp(force, ctrl_lo_in[row, actid], ctrl_hi_in[row, actid])
     ctrl_out[worldid, actid] = ctrl

@@ -26,6 +26,9 @@ max_qvel``), fall (root height below ``min_height_ratio`` x the reference's), dr
 and forbidden floor contacts every ``check_every`` steps; each world gets a flag and the step. A
 world that is done (clip ended, or failed with ``stop_on_failure``) is parked above the floor.
 
+Balance feedback (`balance > 0`, pd only): track_pd's, with the wrench from `_monitor` and the per-dof torques
+in `_pd_control` (same formulas; tests/test_warp.py checks them against `trackers.pd.balance_torque`).
+
 Differences from the CPU tracker (deliberate; see docs/warp.md for the measured agreement):
 float32 physics (MuJoCo Warp), a non-finite state caught at once rather than at the next check,
 the contact rule reads the contacts of the checked state itself (the CPU monitor reads those of
@@ -50,7 +53,7 @@ from physproj.motion import Motion
 from physproj.trackers.base import ModelLayout, TrackResult, model_layout
 from physproj.trackers.contacts import ContactSchedule, contact_groups, contact_schedule
 from physproj.trackers.failure import FailureCriteria, FailureMonitor
-from physproj.trackers.pd import feedforward, pd_gains
+from physproj.trackers.pd import balance_gains, balance_tables, feedforward, pd_gains
 from physproj.trackers.reference import Reference
 
 from . import _kernels as K
@@ -86,6 +89,9 @@ class _Clip:
     sched_bits: np.ndarray  # (N,) bit k: schedule body k on the floor
     ff_residual_max: float
     setup_s: float
+    bal_bits: np.ndarray  # (nv,) balance chains (BalanceTables.bits; zeros without balance)
+    bal_hip: np.ndarray  # (nv,) 1 / leg length on the hip dofs
+    bal_w: np.ndarray  # (N,) stance weight per step
 
 
 def _pd_default(name: str) -> Any:
@@ -146,6 +152,11 @@ def _prepare(
     ff_every: int | None,
     contact_bodies: Sequence[str] | None,
     criteria: FailureCriteria,
+    balance: float = 0.0,
+    balance_freq: float = 2.0,
+    balance_weights: Sequence[float] = (0.2, 0.0, 0.5),
+    balance_cd: float = 0.0,
+    balance_cv: float = 0.2,
 ) -> _Clip:
     """Everything :func:`~physproj.trackers.track_pd` sets up before its loop, for one clip."""
     t0 = time.perf_counter()
@@ -170,6 +181,16 @@ def _prepare(
         kp[rd], kd[rd] = kpr[rd], kdr[rd]
     else:
         kp[rd], kd[rd] = 0.0, 0.0
+    N = ref.num_steps
+    bal_bits, bal_hip, bal_w = np.zeros(model.nv, np.int64), np.zeros(model.nv), np.zeros(N)
+    if float(balance) > 0.0 and not residual:
+        # track_pd's balance feedback: balance gains in the (otherwise unused) root rows
+        kp[rd], kd[rd] = balance_gains(
+            model, lay, ref.qpos[0], balance=balance, balance_freq=balance_freq, balance_weights=balance_weights,
+            zeta=zeta,
+        )
+        bt = balance_tables(model, lay, sched, ref.qpos[0])
+        bal_bits, bal_hip, bal_w = bt.bits, bt.hip_inv_len, bt.weight
     ffr = feedforward(model, lay, ref, sched, every=ff_every)
     ff = ffr.tau.copy()
     if not residual:
@@ -206,6 +227,9 @@ def _prepare(
         sched_bits=bits,
         ff_residual_max=float(np.max(np.linalg.norm(ffr.tau[:, rd[:3]], axis=1))),
         setup_s=time.perf_counter() - t0,
+        bal_bits=bal_bits,
+        bal_hip=bal_hip,
+        bal_w=bal_w,
     )
 
 
@@ -264,6 +288,8 @@ def _run_group(
     njmax: int | None,
     graph: bool | None,
     chunk: int,
+    bal_cd: float = 0.0,
+    bal_cv: float = 0.0,
 ) -> _GroupOut:
     """Track the clips of one structure group: world ``w`` follows ``clips[world_rows[w]]``."""
     import mujoco_warp as mjw
@@ -307,6 +333,11 @@ def _run_group(
         body_ok = wp.array(np.stack([c.body_ok for c in clips]).astype(np.int32), dtype=int)
         agg_col = wp.array(np.stack([c.agg_col for c in clips]).astype(np.int32), dtype=int)
         park_qpos = wp.array(np.stack([c.park_qpos for c in clips]).astype(f32), dtype=float)
+        balance = int(any(c.bal_bits.any() for c in clips))
+        bal_bits = wp.array(np.stack([c.bal_bits for c in clips]).astype(np.int32), dtype=int)
+        bal_hip = wp.array(np.stack([c.bal_hip for c in clips]).astype(f32), dtype=float)
+        bal_w = wp.array(_pad([c.bal_w for c in clips], T, True).astype(f32), dtype=float)
+        bal_wrench = wp.zeros((nworld, 3), dtype=wp.vec3)
         # ---- per-world state and recordings
         ref_row = wp.array(world_rows.astype(np.int32), dtype=int)
         nstep = wp.array(np.array([clips[r].reference.num_steps for r in world_rows], np.int32), dtype=int)
@@ -343,7 +374,7 @@ def _run_group(
                 a.zero_()
             for a in (step, done, fail_code, fail_step, fail_val, worst, resmax, nrows, stop_code, stop_step, stop_val):
                 a.zero_()
-            for a in (rec_qpos, rec_qvel, rec_force, rec_cforce):
+            for a in (rec_qpos, rec_qvel, rec_force, rec_cforce, bal_wrench):
                 a.zero_()
             bad_body.fill_(K.NO_BODY)
 
@@ -370,11 +401,11 @@ def _run_group(
                     root_body, root_q, root_d, dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.overflow, step, nstep, ref_row,
                     ref_qpos, ref_qvel, ref_ff, ref_xpos, ref_rel, heading_axis, kp, kd, every, float(criteria.min_height_ratio),
                     float(criteria.max_root_drift), float(criteria.max_pose_error), float(criteria.max_qvel),
-                    ovf_mask, int(stop_on_failure), int(residual),
+                    ovf_mask, int(stop_on_failure), int(residual), balance, bal_cd, bal_cv,
                 ],
                 outputs=[
                     dd.qfrc_applied, done, fail_code, fail_step, fail_val, worst, bad_body, resmax, stop_code,
-                    stop_step, stop_val,
+                    stop_step, stop_val, bal_wrench,
                 ],
             )
             wp.launch(
@@ -382,7 +413,8 @@ def _run_group(
                 dim=(nworld, nu),
                 inputs=[
                     dm.jnt_type, dm.jnt_qposadr, dm.jnt_dofadr, dm.actuator_trnid, dd.qpos, dd.qvel, step, nstep, done,
-                    ref_row, ref_qpos, ref_qvel, ref_ff, kp, kd, act_coef, ctrl_lo, ctrl_hi, fpc,
+                    ref_row, ref_qpos, ref_qvel, ref_ff, kp, kd, act_coef, ctrl_lo, ctrl_hi, fpc, balance, root_q,
+                    dd.xanchor, dd.cdof, sched_bits, bal_bits, bal_hip, bal_w, bal_wrench,
                 ],
                 outputs=[dd.ctrl, rec_force],
             )
@@ -482,6 +514,11 @@ def track_batch_warp(
     criteria: FailureCriteria | None = None,
     stop_on_failure: bool = True,
     record_contacts: bool = True,
+    balance: float | None = None,
+    balance_freq: float | None = None,
+    balance_weights: Sequence[float] | None = None,
+    balance_cd: float | None = None,
+    balance_cv: float | None = None,
     nconmax: int | None = None,
     njmax: int | None = None,
     graph: bool | None = None,
@@ -503,7 +540,8 @@ def track_batch_warp(
             reduction order on the GPU.
         device: Warp device (``None``: ``cuda:0`` if present, else ``cpu``).
         freq, zeta, support_freq, root_freq, ff_every, contact_bodies, criteria,
-        stop_on_failure, record_contacts: as :func:`~physproj.trackers.track_pd`; ``None`` takes
+        stop_on_failure, record_contacts, balance, balance_freq, balance_weights, balance_cd,
+        balance_cv: as :func:`~physproj.trackers.track_pd`; ``None`` takes
             track_pd's own default (read from its signature, so the two cannot drift apart).
         nconmax, njmax: MuJoCo Warp capacities (contacts per world, pooled; constraint rows per
             world); defaults in :mod:`physproj.warp.backend`. A world that overflows them fails
@@ -528,7 +566,11 @@ def track_batch_warp(
         return []
     residual = method == "pd+residual"
     crit = criteria or FailureCriteria()
-    given = {"freq": freq, "zeta": zeta, "support_freq": support_freq, "root_freq": root_freq, "ff_every": ff_every}
+    given = {
+        "freq": freq, "zeta": zeta, "support_freq": support_freq, "root_freq": root_freq, "ff_every": ff_every,
+        "balance": balance, "balance_freq": balance_freq, "balance_weights": balance_weights,
+        "balance_cd": balance_cd, "balance_cv": balance_cv,
+    }
     gains = {k: (_pd_default(k) if v is None else v) for k, v in given.items()}
     dev = resolve_device(device)
     # distinct (model, reference) pairs -> rows
@@ -563,7 +605,7 @@ def track_batch_warp(
         out = _run_group(
             gclips, np.array([local[int(world_row[w])] for w in worlds]), dev, residual=residual, criteria=crit,
             stop_on_failure=stop_on_failure, record_contacts=record_contacts, nconmax=nconmax, njmax=njmax,
-            graph=graph, chunk=chunk,
+            graph=graph, chunk=chunk, bal_cd=float(gains["balance_cd"]), bal_cv=float(gains["balance_cv"]),
         )
         gouts.append((g, worlds, gclips, [local[int(world_row[w])] for w in worlds], out))
     wall = time.perf_counter() - t_start
