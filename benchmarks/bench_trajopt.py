@@ -67,6 +67,7 @@ def main() -> int:
     ap.add_argument("--clips", nargs="*", default=None, help="labels to run (default: all)")
     ap.add_argument("--no-track", action="store_true", help="skip trajopt+track and qp")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--note", default="", help="timing-noise note for the table (other processes on the machine)")
     a = ap.parse_args()
     if not DATA.is_dir():
         print(f"{DATA} not found: shared data absent; nothing to benchmark")
@@ -123,7 +124,7 @@ def main() -> int:
         rows.append(row)
         print(row, flush=True)
         if a.out:
-            write(Path(a.out), rows)
+            write(Path(a.out), rows, a.note)
     return 0
 
 
@@ -133,7 +134,7 @@ def mujoco_nv(r) -> int:
     return mujoco.MjModel.from_xml_string(r.motion.mjcf).nv
 
 
-def write(path: Path, rows: list[dict]) -> None:
+def write(path: Path, rows: list[dict], note: str = "") -> None:
     from physproj.projection import TRAJOPT_FPS
 
     lines = [
@@ -143,10 +144,10 @@ def write(path: Path, rows: list[dict]) -> None:
         f"{_cpu_name()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
         f"OMP/OPENBLAS threads {os.environ.get('OMP_NUM_THREADS', 'unset')}/{os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}.",
         "",
-        "**Timing noise: 2-3 other processes (other helpers' tests and benchmarks) shared the 2 cores during this run**; "
-        "wall-clock figures are inflated by up to ~3x, CPU seconds (this process) less so.",
+        f"**Timing noise: {note}**" if note else "No other CPU-heavy process was noted during this run.",
         "",
-        f"`physproj.project(method=\"trajopt\")` at {TRAJOPT_FPS:g} Hz (windows of `solvers.windows.optimise_clip`'s default length). "
+        f"`physproj.project(method=\"trajopt\")` at {TRAJOPT_FPS:g} Hz (windows of `solvers.windows.optimise_clip`'s default length; "
+        f"stage derivatives {'gcc-compiled ' + os.environ['PHYSPROJ_TRAJOPT_COMPILE'] if os.environ.get('PHYSPROJ_TRAJOPT_COMPILE') else 'in the CasADi SX virtual machine'}). "
         "Ipopt s/clip-s: seconds inside Ipopt per clip-second (wall); CPU s/clip-s: CPU of the whole trajopt step (resample, schedule, build, all windows). "
         "F, F p95, T: the contact-feasibility check (`physproj.metrics.feasibility`, independent of the solver) of the output qpos at its own rate, "
         "unexplained force mean / 95th percentile / unexplained torque mean, in body weights (target <= 0.01 / 0.05 / 0.01); "

@@ -18,9 +18,10 @@ Decision variables (per frame ``k``)
   chart is smooth for all rotations within 180 degrees of the reference frame.
 * ``v_k (nv)``: MuJoCo qvel (free joint: world linear, body angular).
 * ``tau_k (nu)``: actuator forces, ``k < N - 1``, within the actuator force limits.
-* ``f_k (P, 3)``: world-frame forces at the contact points, ``k < N - 1``: the 4 bottom corners
-  of every box geom of each contact column (a contact body and its non-listed descendants, e.g.
-  foot + toe), see :class:`ContactPoints`.
+* ``lam_k (P, 4)``: the world-frame forces at the contact points, ``k < N - 1``, as weights on
+  the 4 edges of the friction pyramid (:func:`pyramid_edges`): ``f = m g E lam``, ``lam >= 0``.
+  The points are the 4 bottom corners of every box geom of each contact column (a contact body
+  and its non-listed descendants, e.g. foot + toe), see :class:`ContactPoints`.
 
 Constraints
 -----------
@@ -41,11 +42,16 @@ Constraints
   on the corners of one support box that the reference holds on the floor (a flat sole, or a
   heel/toe edge): they are at ``z = 0``, do not slide between consecutive stance frames, and are
   the only points that may carry force; every other point keeps ``z >= 0``;
-* friction: ``f_z >= 0`` and the inscribed 4-sided pyramid ``|f_x| + |f_y| <= mu f_z`` (edges
-  ``(+-mu, 0, 1)``, ``(0, +-mu, 1)`` on the circular cone of coefficient ``mu``: the pyramid the
+* friction: the inscribed 4-sided pyramid ``|f_x| + |f_y| <= mu f_z`` (edges ``(+-mu, 0, 1)``,
+  ``(0, +-mu, 1)`` on the circular cone of coefficient ``mu``: the pyramid the
   contact-feasibility check uses, so every solver force is one the check can reproduce; the
   axis-aligned square ``|f_x|, |f_y| <= mu / sqrt(2) f_z``, also inscribed in the cone, reaches
-  outside the check's pyramid along the diagonals); points off the floor carry ``f = 0``;
+  outside the check's pyramid along the diagonals), exactly as the bounds ``lam >= 0`` (the
+  conic hull of the edges is the pyramid): no constraint rows. (As 4 inequality rows per point
+  on ``f``, with ``f`` free, the cone cost Ipopt 4 rows and 4 slacks per point and frame, and the
+  rows of points off the floor stayed in the KKT system with infinite bounds: 2445 inequality
+  rows for the DeepMimic jump, now 717.) Points off the floor carry ``lam = 0`` (fixed, so
+  Ipopt removes them);
 * joint limits (hinge/slide ranges as bounds, ball ranges as ``w^2 >= cos^2(range/2)``),
   actuator force limits as bounds; optionally the first state fixed (window continuity).
 
@@ -71,21 +77,31 @@ variables, ``info["end_forces"]``); a window whose first state is fixed (a conti
 is not the clip's last (``solve(clip_end=False)``) switches its block off by bounds. Without
 them a 0.8 s run showed 2 % of body weight unexplained on average, all of it at the two ends.
 
-Cost at 30 Hz on one CPU core (2026-12 session 2, machine shared with 2-3 other processes, CPU
-time): the DeepMimic humanoid (34 DoF) solves its 1.78 s jump in 28-50 Ipopt iterations, 6-10 s
-of CPU per clip-second (13 s in 1 s windows, whence :mod:`.windows`' 2 s default); 20 Hz takes
-5 s and 15 Hz 3 s per clip-second (fewer frames and iterations). Per iteration about half is
-MUMPS (the KKT band is ~240 wide: ~90 ms per factorisation for the jump, more when Ipopt must
-regularise an indefinite Hessian) and half the exact stage Hessians (~2 ms per stage, 0.5 M
-SX instructions). Tried and rejected: a cost-only (Gauss-Newton-like) Hessian (no convergence
-in 300 iterations), adaptive / other ``mu_init`` barrier rules, small ``bound_push`` (all 50-62
-iterations, no faster), JIT-compiling the stage derivatives with gcc (Hessian 3.4x faster but
-200 s to compile, per humanoid).
+Cost at 30 Hz on one CPU core (2026-12 session 2, CPU time): the DeepMimic humanoid (34 DoF)
+solves its 1.78 s jump in 28-50 Ipopt iterations, 6-10 s of CPU per clip-second (13 s in 1 s
+windows, whence :mod:`.windows`' 2 s default); 20 Hz takes 5 s and 15 Hz 3 s per clip-second
+(fewer frames and iterations). Measured split for the jump (edge-basis forces, 44 iterations,
+14.4 s in Ipopt, idle machine): Lagrangian Hessians 4.8 s, constraint Jacobians 1.1 s, Ipopt's
+search direction 6.8 s (MUMPS; the Hessian is indefinite, so most iterations factorise 2-3
+times while Ipopt finds its inertia correction, the ``lg(rg)`` column of its log). With
+``compile_flags="-O1"`` (:mod:`.compiled`, cached library) the Hessians take 1.7 s and the
+Jacobians 0.35 s: 10.4 s in Ipopt, ~75 % of it MUMPS. Tried and rejected: a cost-only
+(Gauss-Newton-like) Hessian (no convergence in 300 iterations), adaptive / other ``mu_init``
+barrier rules, small ``bound_push`` (all 50-62 iterations, no faster); MUMPS orderings
+(``mumps_pivot_order`` 0, 2-6: within 5 % of the default), ``mumps_pivtol`` 1e-8 (65
+iterations), no MUMPS scaling (within noise), ``perturb_dec_fact`` 0.9 (115 iterations) or 0.6
+with ``perturb_inc_fact`` 4 (41, within noise); ``tol = 1e-4`` (40 iterations instead of 44,
+but the standing test's end-frame forces then miss the body weight by 9 %). MA27/MA57 are not
+in this CasADi build's Ipopt. Compiled derivatives are cached per generated source, and the
+retargeted humanoid's masses and foot boxes differ from clip to clip (DeepMimic jump, backflip,
+run and walk: four different models), so the cache saves the compile only when the same clip
+(or humanoid) is optimised again.
 """
 
 from __future__ import annotations
 
 import copy
+import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -122,6 +138,8 @@ __all__ = [
     "default_contact_bodies",
     "resample_schedule",
     "chart_coordinates",
+    "pyramid_edges",
+    "edge_weights",
     "DynamicsResidual",
     "dynamics_residual",
 ]
@@ -145,6 +163,12 @@ class SpacetimeOptions:
         contact_tol: metres; a stance body rests on the corners of its support box that the
             reference holds within this of the lowest (see :class:`ContactPlan`).
         ipopt_options: extra Ipopt options (override the defaults above).
+        compile_flags: ``None``: stage derivatives run in CasADi's SX virtual machine; e.g.
+            ``"-O1"``: gcc-compiled with these flags, cached on disk per humanoid
+            (:mod:`.compiled`: Hessian 2.8x, Jacobian 3.2x faster in the solve, but the first
+            build of a humanoid compiles for ~2 minutes at 34 DoF, ``-O0`` ~30 s for 2x less).
+            Default: ``$PHYSPROJ_TRAJOPT_COMPILE`` (unset: ``None``), so the CLI and
+            :func:`physproj.project` can opt in without an API change.
     """
 
     fps: float = 30.0
@@ -166,6 +190,7 @@ class SpacetimeOptions:
     contact_tol: float = 0.02
     w_vel: float = 1e-3
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
+    compile_flags: str | None = field(default_factory=lambda: os.environ.get("PHYSPROJ_TRAJOPT_COMPILE") or None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -535,6 +560,25 @@ def chart_coordinates(model: mujoco.MjModel, q_base: np.ndarray, q: np.ndarray) 
     return d
 
 
+def pyramid_edges(mu: float) -> np.ndarray:
+    """``E (3, 4)``: the edges ``(+-mu, 0, 1)``, ``(0, +-mu, 1)`` of the friction pyramid.
+
+    A point force is ``f = E lam`` with ``lam >= 0``: exactly the pyramid ``|f_x| + |f_y| <= mu f_z``
+    (the conic hull of the edges), the one :mod:`physproj.metrics.feasibility` explains forces
+    with. As bounds on ``lam`` it costs Ipopt no constraint rows (4 inequality rows and their
+    slacks per point with ``f`` as the variable).
+    """
+    return np.array([[mu, -mu, 0.0, 0.0], [0.0, 0.0, mu, -mu], [1.0, 1.0, 1.0, 1.0]])
+
+
+def edge_weights(f: np.ndarray, mu: float) -> np.ndarray:
+    """``lam (..., 4) >= 0`` with ``pyramid_edges(mu) @ lam = f (..., 3)`` for ``f`` in the pyramid
+    (the vertical remainder shared equally; outside it, ``f`` is projected in by clipping)."""
+    a, b = f[..., 0] / mu, f[..., 1] / mu
+    r = np.maximum(f[..., 2] - np.abs(a) - np.abs(b), 0.0) / 4.0
+    return np.stack([np.maximum(a, 0) + r, np.maximum(-a, 0) + r, np.maximum(b, 0) + r, np.maximum(-b, 0) + r], axis=-1)
+
+
 def _conj(q: np.ndarray) -> np.ndarray:
     return np.array([q[0], -q[1], -q[2], -q[3]])
 
@@ -567,9 +611,15 @@ class SpacetimeProblem:
             if model.jnt_type[j] == _BALL and model.jnt_limited[j] and options.joint_limits
         ]
 
-        # ---- per-frame SX functions; x = (d, v) (2 nv), u = (tau / tau_scale, f / weight) (nu + 3P)
-        nx, nuu = 2 * nv, nu + 3 * P
+        # ---- per-frame SX functions; x = (d, v) (2 nv), u = (tau / tau_scale, lam) (nu + 4P) with
+        # lam the point forces' weights on the pyramid edges (f = weight E lam, see pyramid_edges)
+        nx, nuu = 2 * nv, nu + 4 * P
         self.nx, self.nuu = nx, nuu
+        self.edges = pyramid_edges(options.friction)
+        E = ca.DM(self.edges)
+
+        def forces(lam):  # (4P,) edge weights -> (3P,) world forces / weight
+            return ca.vec(ca.mtimes(E, ca.reshape(lam, 4, P))) if P else ca.SX(0, 1)
         d, qb = ca.SX.sym("d", nv), ca.SX.sym("qb", nq)
         q = self._compose(qb, d)
         self.F_q = ca.Function("q", [d, qb], [q])
@@ -596,7 +646,8 @@ class SpacetimeProblem:
         q = self._compose(qb, d)
         kin = self.rbm.kinematics(q, normalize=False)
         pts = [self.rbm.point(kin, int(b), loc) for b, loc in zip(points.point_body, points.local)]
-        th, fh = u[:nu], u[nu:]
+        th, lh = u[:nu], u[nu:]
+        fh = forces(lh)
         ext = [ExternalForce(int(points.point_body[p]), pts[p], self.weight * fh[3 * p : 3 * p + 3]) for p in range(P)]
         # central velocity (v_k + v_{k+1}) / 2 with the acceleration (v_{k+1} - v_k) / dt: the
         # second-order central difference of the positions, exactly what an independent check
@@ -626,17 +677,13 @@ class SpacetimeProblem:
             slip += [dA[0], dA[1], (e[0] * e_n[1] - e[1] * e_n[0]) * inv_c]
         self.n_slip_par = o
         sl = ca.vertcat(*slip_par) if slip_par else ca.SX(0, 1)
-        # the 4-sided pyramid |f_x| + |f_y| <= mu f_z, edges (+-mu, 0, 1), (0, +-mu, 1) on the
-        # circular cone: the pyramid physproj.metrics.feasibility explains forces with
-        F3 = ca.reshape(fh, 3, P)
-        fz = options.friction * F3[2, :]
-        fx, fy = F3[0, :], F3[1, :]
-        cone = ca.reshape(ca.vertcat(fz - fx - fy, fz - fx + fy, fz + fx - fy, fz + fx + fy), 4 * P, 1)
         pts_k = ca.vertcat(*pts) if P else ca.SX(0, 1)
         lim_k = ca.vertcat(*[q[qa] ** 2 for qa, _ in self.ball_limits]) if self.ball_limits else ca.SX(0, 1)
-        g_s = ca.vertcat(res, integ, pts_k[2::3] if P else ca.SX(0, 1), *slip, cone, lim_k)
+        g_s = ca.vertcat(res, integ, pts_k[2::3] if P else ca.SX(0, 1), *slip, lim_k)
         J_ctrl = options.w_tau * ca.sumsqr(th) + options.w_force * ca.sumsqr(fh)
-        J_s = state_cost(x, pts_k, tgt, vref) / N + J_ctrl / (N - 1)
+        # kept apart so the compiled stage Hessian does not depend on N (weights are inputs)
+        self._stage_costs = (state_cost(x, pts_k, tgt, vref), J_ctrl)
+        J_s = self._stage_costs[0] / N + J_ctrl / (N - 1)
         z = ca.vertcat(x, u, xn)
         ps = ca.vertcat(qb, qbn, tgt, vref, sl)
         self.F_stage = ca.Function("stage", [z, ps], [g_s, J_s])
@@ -653,27 +700,24 @@ class SpacetimeProblem:
         # of frame N-2). Its root rows get their own forces fe (3P, at the end frame's points),
         # so the output explains itself at the ends too. Start: (x_0, x_1, x_2, fe); end:
         # (x_{N-2}, x_{N-1}, fe); parameters: the frames' qb.
-        xa, xb, xc, fe = ca.SX.sym("xa", nx), ca.SX.sym("xb", nx), ca.SX.sym("xc", nx), ca.SX.sym("fe", 3 * P)
+        xa, xb, xc, le = ca.SX.sym("xa", nx), ca.SX.sym("xb", nx), ca.SX.sym("xc", nx), ca.SX.sym("le", 4 * P)
+        fe = forces(le)
         qba, qbb, qbc = ca.SX.sym("qba", nq), ca.SX.sym("qbb", nq), ca.SX.sym("qbc", nq)
 
         def end_rows(q_at, vel, acc):
             kin_e = self.rbm.kinematics(q_at, normalize=False)
             pts_e = [self.rbm.point(kin_e, int(b), loc) for b, loc in zip(points.point_body, points.local)]
             ext_e = [ExternalForce(int(points.point_body[p]), pts_e[p], self.weight * fe[3 * p : 3 * p + 3]) for p in range(P)]
-            root = self.rbm.rne(q_at, vel, acc, ext_e, kin=kin_e)[:6] / self.weight
-            Fe = ca.reshape(fe, 3, P)
-            fze, fxe, fye = options.friction * Fe[2, :], Fe[0, :], Fe[1, :]
-            cone_e = ca.reshape(ca.vertcat(fze - fxe - fye, fze - fxe + fye, fze + fxe - fye, fze + fxe + fye), 4 * P, 1)
-            return ca.vertcat(root, cone_e)
+            return self.rbm.rne(q_at, vel, acc, ext_e, kin=kin_e)[:6] / self.weight
 
         qa_ = self._compose(qba, xa[:nv])
         g_es = end_rows(qa_, xb[nv:], (xc[nv:] - xb[nv:]) / dt)
         qb_ = self._compose(qbb, xb[:nv])
         g_ee = end_rows(qb_, xb[nv:], (xb[nv:] - xa[nv:]) / dt)
         J_e = options.w_force * ca.sumsqr(fe) / (N - 1)
-        self._end = (xa, xb, xc, fe, qba, qbb, qbc, g_es, g_ee, J_e)
+        self._end = (xa, xb, xc, le, qba, qbb, qbc, g_es, g_ee, J_e)
         self.ng_end = int(g_es.shape[0])
-        self.nw = N * nx + (N - 1) * nuu + 2 * 3 * P
+        self.nw = N * nx + (N - 1) * nuu + 2 * 4 * P
         self.ng = (N - 1) * self.ng_stage + self.ng_term + 2 * self.ng_end
         self._build_nlp(z, ps, g_s, J_s, x, pt, g_t, J_t)
 
@@ -704,7 +748,8 @@ class SpacetimeProblem:
         Jg = ca.jacobian(g_s, z)
         gr = ca.gradient(J_s, z)
         sig, lam = ca.SX.sym("sigma"), ca.SX.sym("lam", ng_s)
-        H = ca.hessian(sig * J_s + ca.dot(lam, g_s), z)[0]
+        s2 = ca.SX.sym("s2", 2)  # the objective multiplier times (1 / N, 1 / (N - 1))
+        H = ca.hessian(s2[0] * self._stage_costs[0] + s2[1] * self._stage_costs[1] + ca.dot(lam, g_s), z)[0]
         Hr, Hc = H.sparsity().get_triplet()
         keep = [i for i, (r, c) in enumerate(zip(Hr, Hc)) if rank[r] <= rank[c]]
         Hnz = H.nz[keep] if keep else ca.SX(0, 1)
@@ -712,7 +757,11 @@ class SpacetimeProblem:
         Jr, Jc = (np.asarray(a) for a in Jg.sparsity().get_triplet())
         stage_j = ca.Function("stage_j", [z, ps], [ca.vec(Jg.nz[:]) if Jg.nnz() else ca.SX(0, 1)])
         stage_gr = ca.Function("stage_gr", [z, ps], [gr])
-        stage_h = ca.Function("stage_h", [z, ps, sig, lam], [Hnz])
+        stage_h = ca.Function("stage_h", [z, ps, s2, lam], [Hnz])
+        if opt.compile_flags:  # the two big ones: ~0.5 M and 0.15 M instructions for 34 DoF
+            from .compiled import compiled
+
+            stage_j, stage_h = compiled(stage_j, opt.compile_flags), compiled(stage_h, opt.compile_flags)
 
 
         Jgt = ca.jacobian(g_t, x)
@@ -749,7 +798,7 @@ class SpacetimeProblem:
         X = ca.reshape(w[: N * nx], nx, N)
         nU = N * nx + (N - 1) * nuu
         U = ca.reshape(w[N * nx : nU], nuu, N - 1)
-        FE_s, FE_e = w[nU : nU + 3 * self.P], w[nU + 3 * self.P :]
+        FE_s, FE_e = w[nU : nU + 4 * self.P], w[nU + 4 * self.P :]
         QB = ca.reshape(p[: self.nq * N], self.nq, N)
         o = self.nq * N
         TG = ca.reshape(p[o : o + 3 * self.P * N], 3 * self.P, N)
@@ -768,7 +817,7 @@ class SpacetimeProblem:
 
         # clip-end blocks (see __init__): each a function of (its states, its forces) and qb's
         xa, xb, xc, fe, qba, qbb, qbc, g_es, g_ee, J_e = self._end
-        ng_e, nP3 = self.ng_end, 3 * self.P
+        ng_e, nP3 = self.ng_end, 4 * self.P
         ends = []  # (symbolic z, g, function inputs, global indices of z, z and parameters in the NLP)
         ze_s = ca.vertcat(xa, xb, xc, fe)
         ends.append((ze_s, g_es, [ze_s, ca.vertcat(qba, qbb, qbc)],
@@ -823,7 +872,7 @@ class SpacetimeProblem:
         lf = ca.MX.sym("lam_f")
         lg = ca.MX.sym("lam_g", self.ng)
         LAM = ca.reshape(lg[: (N - 1) * ng_s], ng_s, N - 1)
-        hnz = stage_h.map(N - 1, "serial")(Z, PS, ca.repmat(lf, 1, N - 1), LAM)
+        hnz = stage_h.map(N - 1, "serial")(Z, PS, ca.repmat(lf * ca.DM([1.0 / N, 1.0 / (N - 1)]), 1, N - 1), LAM)
         htnz = term_h(X[:, N - 1], PT, lf, lg[(N - 1) * ng_s : (N - 1) * ng_s + ng_t])
         ehnz = [fh(zval, pval, lf, lg[lo_g : lo_g + ng_e]) for fh, zval, pval, lo_g in end_h]
         hr = np.concatenate([gidx(k)[Hr] for k in range(N - 1)] + [xT[Htr], end_H[0][0], end_H[1][0], Dr])
@@ -961,6 +1010,7 @@ class SpacetimeProblem:
         if warm_forces is not None:
             f_guess[: len(warm_forces)] = warm_forces[: N - 1] / self.weight
         f_guess[~carrying[: N - 1]] = 0.0
+        l_guess = edge_weights(f_guess, opt.friction)  # (N - 1, P, 4)
         tau_guess = np.zeros((N - 1, nu))
         A = self.moment.T * self.tau_scale[None, :]
         X0 = np.concatenate([d_guess, v_guess], axis=1)
@@ -969,7 +1019,7 @@ class SpacetimeProblem:
             mujoco.mj_differentiatePos(model, v_ref[k], dt, ref_q[k - 1], ref_q[k])
         v_ref[0] = v_ref[1]
         for k in range(N - 1):
-            u0 = np.concatenate([np.zeros(nu), f_guess[k].ravel()])
+            u0 = np.concatenate([np.zeros(nu), l_guess[k].ravel()])
             z0 = np.concatenate([X0[k], u0, X0[k + 1]])
             p0 = np.concatenate([qb[k], qb[k + 1], tgt[k].ravel(), v_ref[k], slip_par[k]])
             res = np.asarray(self.F_stage(z0, p0)[0]).ravel()[:nv]
@@ -993,46 +1043,42 @@ class SpacetimeProblem:
         if init_state is not None:
             xlo[0, :nv] = xhi[0, :nv] = 0.0
             xlo[0, nv:] = xhi[0, nv:] = init_state[1]
-        ulo, uhi = np.zeros((N - 1, nu + 3 * P)), np.zeros((N - 1, nu + 3 * P))
+        # edge weights: >= 0 on points that carry force (the friction pyramid as bounds), else fixed 0
+        ulo, uhi = np.zeros((N - 1, nu + 4 * P)), np.zeros((N - 1, nu + 4 * P))
         ulo[:, :nu] = self.tau_lo / self.tau_scale if opt.torque_limits else -np.inf
         uhi[:, :nu] = self.tau_hi / self.tau_scale if opt.torque_limits else np.inf
-        flo, fhi = np.zeros((N - 1, P, 3)), np.zeros((N - 1, P, 3))
         cr = carrying[: N - 1]
-        flo[cr, :2], fhi[cr, :2], fhi[cr, 2] = -np.inf, np.inf, np.inf
-        ulo[:, nu:], uhi[:, nu:] = flo.reshape(N - 1, -1), fhi.reshape(N - 1, -1)
+        uhi[:, nu:] = np.where(np.repeat(cr, 4, axis=1), np.inf, 0.0)
         x0 = np.clip(X0, xlo, xhi)
-        u0 = np.clip(np.concatenate([tau_guess, f_guess.reshape(N - 1, -1)], axis=1), ulo, uhi)
+        u0 = np.clip(np.concatenate([tau_guess, l_guess.reshape(N - 1, -1)], axis=1), ulo, uhi)
         # clip-end forces: on the end frame's floor points, like the stage forces; off: fixed 0
         ends_on = (init_state is None, bool(clip_end))
         elo, ehi, e0, eglo, eghi = [], [], [], [], []
         for on, k, kf in ((ends_on[0], 0, 0), (ends_on[1], N - 1, N - 2)):
-            lo_, hi_ = np.zeros((P, 3)), np.zeros((P, 3))
             act = carrying[k] if on else np.zeros(P, bool)
-            lo_[act, :2], hi_[act, :2], hi_[act, 2] = -np.inf, np.inf, np.inf
-            guess = np.where(act[:, None], f_guess[kf], 0.0)
-            elo.append(lo_.ravel()), ehi.append(hi_.ravel()), e0.append(np.clip(guess.ravel(), lo_.ravel(), hi_.ravel()))
+            lo_, hi_ = np.zeros((P, 4)), np.where(np.repeat(act[:, None], 4, axis=1), np.inf, 0.0)
+            guess = np.where(act[:, None], l_guess[kf], 0.0)
+            elo.append(lo_.ravel()), ehi.append(hi_.ravel()), e0.append(guess.ravel())
             r6 = np.zeros(6) if on else np.full(6, -np.inf)
-            eglo.append(np.concatenate([r6, np.where(np.repeat(act, 4), 0.0, -np.inf)]))
-            eghi.append(np.concatenate([-r6 if on else np.full(6, np.inf), np.full(4 * P, np.inf)]))
+            eglo.append(r6)
+            eghi.append(-r6 if on else np.full(6, np.inf))
         lbw = np.concatenate([xlo.ravel(), ulo.ravel(), *elo])
         ubw = np.concatenate([xhi.ravel(), uhi.ravel(), *ehi])
         w0 = np.concatenate([x0.ravel(), u0.ravel(), *e0])
 
-        # ---- constraint bounds: stage [dyn nv, int nv, z P, slip 3C, cone 4P, ball nb], terminal [z P, ball nb]
+        # ---- constraint bounds: stage [dyn nv, int nv, z P, slip 3C, ball nb], terminal [z P, ball nb]
         nb = len(self.ball_limits)
         cos2 = np.array([np.cos(min(r, np.pi) / 2.0) ** 2 for _, r in self.ball_limits])
         zlo = np.where(plan.zeq | plan.guard, 0.0, -np.inf)  # implied corners and near-duplicates: no row
         zhi = np.where(plan.zeq, 0.0, np.inf)
         slo = np.where(slip_on.reshape(N - 1, -1), 0.0, -np.inf)
         shi = np.where(slip_on.reshape(N - 1, -1), 0.0, np.inf)
-        # cone rows of points without force are constant (0 >= 0): leave them out (infinite bounds)
-        clo = np.where(np.repeat(cr, 4, axis=1), 0.0, -np.inf)
         llo = np.tile(cos2, (N - 1, 1))
         if init_state is not None:  # frame 0 is fixed: its own rows would have no free variable
             zlo[0], zhi[0], llo[0] = -np.inf, np.inf, -np.inf
         zeros = np.zeros((N - 1, 2 * nv))
-        lbs = np.concatenate([zeros, zlo[:-1], slo, clo, llo], axis=1)
-        ubs = np.concatenate([zeros, zhi[:-1], shi, np.full((N - 1, 4 * P), np.inf), np.ones((N - 1, nb))], axis=1)
+        lbs = np.concatenate([zeros, zlo[:-1], slo, llo], axis=1)
+        ubs = np.concatenate([zeros, zhi[:-1], shi, np.ones((N - 1, nb))], axis=1)
         lbg = np.concatenate([lbs.ravel(), zlo[-1], cos2, *eglo])
         ubg = np.concatenate([ubs.ravel(), zhi[-1], np.ones(nb), *eghi])
         assert lbs.shape[1] == self.ng_stage and len(lbg) == self.ng, (lbs.shape, self.ng_stage, len(lbg), self.ng)
@@ -1048,10 +1094,10 @@ class SpacetimeProblem:
         X = wopt[: N * self.nx].reshape(N, self.nx)
         nU = N * self.nx + (N - 1) * self.nuu
         U = wopt[N * self.nx : nU].reshape(N - 1, self.nuu)
-        end_forces = wopt[nU:].reshape(2, P, 3) * self.weight
+        end_forces = wopt[nU:].reshape(2, P, 4) @ self.edges.T * self.weight
         d_opt, v_opt = X[:, :nv], X[:, nv:]
         t_opt = U[:, :nu] * self.tau_scale
-        f_opt = U[:, nu:].reshape(N - 1, P, 3) * self.weight
+        f_opt = U[:, nu:].reshape(N - 1, P, 4) @ self.edges.T * self.weight
         q_opt = np.stack([np.asarray(self.F_q(d_opt[k], qb[k])).ravel() for k in range(N)])
         pos = np.stack([np.asarray(self.F_pts(d_opt[k], qb[k])[0]).reshape(P, 3) for k in range(N)])
         return TrajOptResult(
