@@ -60,10 +60,13 @@ def ground_reference(
     smooth_s: float = 0.1,
     fix_floor: bool = True,
     fix_skate: bool = True,
+    stance_floor: bool = False,
 ) -> GroundedReference:
     """Ground ``qpos (T, nq)`` at ``fps``; ``foot_groups`` lists each foot's geom ids.
 
-    ``root_qpos`` is the qpos address of the free joint (position xyz first).
+    ``root_qpos`` is the qpos address of the free joint (position xyz first). ``stance_floor``:
+    put every standing foot on the floor (:func:`_stance_floor`), for data whose floor is known
+    and whose floating stance feet are an artifact (generated HumanML3D-convention motion).
     """
     q = np.array(qpos, dtype=float)
     T = q.shape[0]
@@ -77,6 +80,8 @@ def ground_reference(
         w = max(1, int(round(floor_window * fps)))
         env = minimum_filter1d(low, size=w, mode="nearest")
         floor = gaussian_filter1d(env, sigma=max(1.0, w / 6), mode="nearest") if T > 2 else env
+        if stance_floor and foot_groups and T > 2:
+            floor = _stance_floor(model, kin, foot_groups, fps, low, floor)
         # The smoothing must not push any frame below the floor it is meant to fix.
         floor = np.minimum(floor, low)
         q[:, root_qpos + 2] -= floor
@@ -113,6 +118,43 @@ def ground_reference(
             slide = gaussian_filter1d(slide, sigma=smooth_s * fps, axis=0, mode="nearest")
         q[:, root_qpos : root_qpos + 2] += slide
     return GroundedReference(q, floor, slide, planted)
+
+
+def _stance_floor(model, kin, foot_groups, fps, low, floor, height: float = 0.06, speed: float = 0.5):
+    """``(T,)`` floor that puts every standing foot on it.
+
+    The rolling minimum puts the lowest frame of a 1.5 s window on the floor; a generated clip
+    whose planted feet float 2-4 cm in other frames (MDM's "float" artifact) keeps them floating,
+    and the tracker, whose feet cannot stand in the air, runs that much lower than its targets.
+    Here a frame where some foot stands (its lowest point within ``height`` above the rolling
+    floor, that material point slower than ``speed`` m/s) gets the floor at the lowest standing
+    foot; frames without a standing foot (flight) interpolate between stance values; smoothed
+    over 40 ms. Not used for mocap: there it measured worse (4/18 clips tracked against 6/18 on
+    Bandai and CMU locomotion), where stance feet differ in height through foot fitting, not
+    floating.
+    """
+    T = low.shape[0]
+    best = np.full(T, np.inf)
+    t = np.arange(T)
+    nxt, prv = np.minimum(t + 1, T - 1), np.maximum(t - 1, 0)
+    for grp in foot_groups:
+        g = np.array(grp, dtype=int)
+        local, world = lowest_points(model, kin, g)  # (T, G, 3)
+        k = np.argmin(world[..., 2], axis=1)
+        z = world[t, k, 2]
+        gk = g[k]
+
+        def at(dst: np.ndarray) -> np.ndarray:  # the material point lowest at t, seen at frame dst
+            return kin.geom_xpos[dst, gk] + np.einsum("tij,tj->ti", kin.geom_xmat[dst, gk], local[t, k])
+
+        v = np.linalg.norm(at(nxt) - at(prv), axis=-1) * fps / np.maximum(nxt - prv, 1)
+        stands = (z - floor < height) & (v < speed)
+        best = np.where(stands, np.minimum(best, z), best)
+    have = np.flatnonzero(np.isfinite(best))
+    if have.size < 2:
+        return floor
+    out = np.interp(t, have, best[have])
+    return gaussian_filter1d(out, sigma=max(1.0, 0.04 * fps), mode="nearest")
 
 
 #: A joint moving faster than this (m/s) between two frames is a glitch, not motion (the fastest

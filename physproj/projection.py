@@ -378,6 +378,7 @@ def prepare_reference(motion: Motion, *, ground: bool = True) -> tuple[Any, Moti
     grounded = ground_reference(
         model, track_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
         root_qpos=int(model.jnt_qposadr[0]), fix_floor=ground, fix_skate=ground,
+        stance_floor=ground and motion.meta.get("format") in _FLOOR_AT_FOOT_JOINTS,
     )
     return hum, motion, ref_qpos, held, grounded
 
