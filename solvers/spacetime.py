@@ -461,8 +461,16 @@ def contact_plan(
     schedule: np.ndarray,
     tol: float = 0.02,
     gap: float = 0.02,
+    prefer: float = 0.005,
 ) -> ContactPlan:
-    """The per-frame constraints of :class:`ContactPlan` for ``ref_qpos (N, nq)`` and ``schedule (N, C)``."""
+    """The per-frame constraints of :class:`ContactPlan` for ``ref_qpos (N, nq)`` and ``schedule (N, C)``.
+
+    A stance column rests on its first box (the sole) unless another of its boxes reaches lower
+    by more than ``prefer`` (m): then on that one. (With a 2 cm margin a CMU foot whose toe box
+    was 1.7 cm below the sole in the reference had to stand on a flat sole the toe joint's range
+    could not fold the toe above: Ipopt reported the window infeasible.) Corners within ``tol``
+    of the support box's lowest corner carry force.
+    """
     N, P, C = len(ref_qpos), len(points.local), len(points.bodies)
     data = mujoco.MjData(model)
     X = np.zeros((N, P, 3))  # reference world positions of the points
@@ -482,7 +490,7 @@ def contact_plan(
                 continue
             boxes = np.nonzero(points.box_group == c)[0]
             lows = np.array([h[k, 4 * i : 4 * i + 4].min() for i in boxes])
-            sup = boxes[0] if lows[0] <= lows.min() + tol else boxes[int(np.argmin(lows))]
+            sup = boxes[0] if lows[0] <= lows.min() + prefer else boxes[int(np.argmin(lows))]
             idx = np.arange(4 * sup, 4 * sup + 4)
             on = h[k, idx] <= h[k, idx].min() + tol
             active[k, idx] = on
