@@ -44,6 +44,7 @@ class CleanOptions:
     force: bool = False
     plot: str | None = None
     progress: bool = False
+    window_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -116,7 +117,8 @@ def plan_jobs(inputs: Sequence[str | Path], output: str | Path, options: CleanOp
 def _project_clip(motion: Any, options: CleanOptions) -> Any:
     from .projection import project
 
-    return project(motion, method=options.method, seed=options.seed, backend=options.backend)
+    extra = {} if options.window_s is None else {"window_s": options.window_s}
+    return project(motion, method=options.method, seed=options.seed, backend=options.backend, **extra)
 
 
 def run_job(job: FileJob, options: CleanOptions) -> FileOutcome:

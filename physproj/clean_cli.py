@@ -39,6 +39,11 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--engine", default="local", choices=("local", "ray"), help="local process pool or a Ray cluster")
     c.add_argument("--address", help="Ray cluster address (default: start a local one)")
     c.add_argument("--force", action="store_true", help="redo clips whose outputs are up to date")
+    c.add_argument(
+        "--window", type=float, default=None, metavar="SECONDS",
+        help="track long clips in windows of this length, one continuous simulation in bounded memory "
+        "(default: 20 s windows for clips over 60 s; 0 disables)",
+    )
     _add_read_options(c)
     c.set_defaults(func=cmd_clean)
 
@@ -56,6 +61,10 @@ def cmd_clean(a: argparse.Namespace) -> int:
 
     if a.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {a.workers}")
+    if a.window is not None:
+        from .windowed import _window_option
+
+        _window_option(a.window)  # a bad --window is refused before any clip is read
     report = Path(a.report) if a.report else None
     if report is not None and not (report.parent if str(report.parent) else Path(".")).is_dir():
         raise UsageError(f"{report}: report folder {report.parent} does not exist")
@@ -72,6 +81,7 @@ def cmd_clean(a: argparse.Namespace) -> int:
         force=a.force,
         plot=a.plot,
         progress=sys.stderr.isatty(),
+        window_s=a.window,
     )
     summary = clean(a.inputs, a.output, opts, log=lambda s: print(s, file=sys.stderr) if sys.stderr.isatty() else None)
     if report is not None:

@@ -131,3 +131,22 @@ def test_demo(tmp_path):
     assert rep["success"] and rep["after"]["unexplained_force"] < 0.01
     for name in ("input.npz", "output.npz", "output.bvh", "diff.png", "diff.html"):
         assert (tmp_path / "demo" / name).stat().st_size > 0
+
+
+def test_clean_window_option(tmp_path, walk_npz, capsys):
+    """``--window`` reaches the projection (a 2 s clip in 1 s windows is one continuous simulation
+    written like any other) and a bad value is one line, exit 2, nothing written."""
+    import json
+
+    out = tmp_path / "w.npz"
+    rep = tmp_path / "r.json"
+    assert main(["clean", str(walk_npz), "-o", str(out), "--window", "1", "--report", str(rep)]) == 0
+    clip = json.loads(rep.read_text())["clips"][0]
+    assert clip["success"] and clip["residual_force_max"] == 0.0
+    # windowed results hold qpos at the input rate
+    assert abs(np.load(out)["qpos_fps"] - 30.0) < 1e-9
+    capsys.readouterr()
+    bad = tmp_path / "bad.npz"
+    assert main(["clean", str(walk_npz), "-o", str(bad), "--window", "0.5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "window" in err[0] and not bad.exists()
