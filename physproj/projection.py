@@ -91,7 +91,7 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
     switches = 0
     cur, base = ref, 0  # the reference from absolute step ``base`` on (re-anchored at hand-overs)
     while True:
-        opts = dict(options)
+        opts = tracker_options("qp", options)
         if init is not None:
             opts.update(init_qpos=init[0], init_qvel=init[1])
         sub = cur if start == base else cur.slice_steps(start - base)
@@ -120,7 +120,7 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
             init = (qp.qpos[0].copy(), qp.qvel[0].copy())
         s1 = start + b
         stop = min(N, s1 + span)
-        opts = dict(options)
+        opts = tracker_options("mpc", options)
         opts.update(init_qpos=init[0], init_qvel=init[1])
         # as re-planning does: the rest of the reference turned and moved on the floor to start
         # where the humanoid is, so the MPC is not asked to win back the QP's drift at once
@@ -175,14 +175,48 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
     )
 
 
+def _tracker_function(method: str) -> Any:
+    from .trackers.mpc import track_mpc
+    from .trackers.pd import track_pd
+    from .trackers.qp import track_qp
+
+    return {"qp": track_qp, "mpc": track_mpc, "pd": track_pd, "pd+residual": track_pd}[method]
+
+
+def tracker_options(method: str, options: dict[str, Any]) -> dict[str, Any]:
+    """The subset of ``options`` that the tracker behind ``method`` (``qp``, ``mpc``, ``pd``,
+    ``pd+residual``) takes: ``auto`` and ``qp+mpc`` pass one set of options to several trackers
+    (QP ``gains=`` must not reach the MPC)."""
+    import inspect
+
+    params = inspect.signature(_tracker_function(method)).parameters
+    return {k: v for k, v in options.items() if k in params}
+
+
+def check_options(methods: tuple[str, ...], options: dict[str, Any]) -> None:
+    """UsageError for an option that none of the trackers behind ``methods`` takes."""
+    import inspect
+
+    names: set[str] = set()
+    for m in methods:
+        for t in (("qp", "mpc") if m == "qp+mpc" else (m,)):
+            if t in ("qp", "mpc", "pd", "pd+residual"):
+                names |= set(inspect.signature(_tracker_function(t)).parameters) - {"model", "reference", "seed"}
+    bad = sorted(set(options) - names)
+    if bad:
+        raise UsageError(f"unknown tracker option(s) {', '.join(bad)} for {'/'.join(methods)}; valid: {', '.join(sorted(names))}")
+
+
 def _track(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any]) -> Any:
     from .trackers import track
 
     if method == "qp+mpc":
         return track_hybrid(model, ref, seed, options)
+    opts = tracker_options(method, options)
     if method == "pd+residual":
-        return track(model, ref, method="pd", residual=True, seed=seed, **options)
-    return track(model, ref, method=method, seed=seed, **options)
+        opts.pop("residual", None)
+        return track(model, ref, method="pd", residual=True, seed=seed, **opts)
+    return track(model, ref, method=method, seed=seed, **opts)
 
 
 #: Failure kinds after which tracking re-plans from the current state (the humanoid is upright
@@ -445,6 +479,8 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     model = hum.model
     ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
     chain = AUTO_CHAIN if method == "auto" else (method,)
+    if backend == "mujoco" and method not in ("trajopt",):
+        check_options(("qp",) if method == "trajopt+track" else chain, options)
     attempts: list[Attempt] = []
     best = None
     best_method = chain[0]

@@ -108,3 +108,17 @@ def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp():
         mujoco.mj_step(model, d)
         err = max(err, float(np.max(np.abs(d.qpos - hy.qpos[i + 1]))))
     assert err < 1e-6
+
+
+def test_tracker_options_reach_only_the_trackers_that_take_them(walk):
+    """``auto`` passes one set of options to several trackers: QP gains must not reach the MPC
+    (a TypeError there once), and an option no tracker takes is a UsageError naming the valid ones."""
+    from physproj.projection import check_options, tracker_options
+    from physproj.trackers import QPGains
+
+    opts = {"gains": QPGains(), "horizon": 0.2}
+    assert set(tracker_options("qp", opts)) == {"gains"}
+    assert set(tracker_options("mpc", opts)) == {"horizon"}
+    check_options(("qp+mpc", "mpc", "pd"), opts)
+    with pytest.raises(UsageError, match="bogus.*valid: .*gains"):
+        project(walk.motion, bogus=1)
