@@ -130,7 +130,10 @@ class QPGains:
     ``early_contact`` (s): a contact body that MuJoCo has touching the floor up to this long
     before its scheduled landing is supported (stance) at once: a foot that lands early (the body
     runs lower than the reference) otherwise stays a swing foot whose floor forces the QP does not
-    model. 0: the schedule alone decides.
+    model. 0: the schedule alone decides. Measured (clips tracked to the end, 0.1 s vs 0): the
+    19-clip projection benchmark 10 vs 8, a 26-clip locomotion set 12 vs 11, 28 more Bandai
+    walks 14 vs 16, 14 procedural walks 3 vs 6: a wash within the noise of single clips; kept on
+    because the QP then models the floor forces that act.
     """
 
     pose: float = 4.0
