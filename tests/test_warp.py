@@ -110,7 +110,7 @@ def test_control_kernel_matches_formula(clips, balance):
 
     mo, hum, ref, _ = clips[0]
     mm = hum.model
-    opts = {k: _pd_default(k) for k in ("freq", "zeta", "support_freq", "root_freq", "ff_every")}
+    opts = {k: _pd_default(k) for k in ("freq", "zeta", "support_freq", "root_freq", "ff_every", "balance_freq", "balance_weights", "balance_cd", "balance_cv")}
     c = _prepare(mm, ref, residual=False, **opts, contact_bodies=None, criteria=FailureCriteria(), balance=balance)
     rng = np.random.default_rng(3)
     W = 4

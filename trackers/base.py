@@ -244,6 +244,17 @@ def track(
     raise UsageError(f"unknown tracking method {method!r}; choose one of: {', '.join(METHODS)}")
 
 
+def check_reference(model: mujoco.MjModel, reference: Reference) -> None:
+    """UsageError unless ``reference`` was resampled at ``model``'s timestep for its ``nq``."""
+    if abs(reference.dt - model.opt.timestep) > 1e-12:
+        raise UsageError(
+            f"reference resampled at dt = {reference.dt:g} s but the model steps at {model.opt.timestep:g} s; "
+            "rebuild the Reference with this model"
+        )
+    if reference.qpos.shape[1] != model.nq:
+        raise UsageError(f"reference has nq = {reference.qpos.shape[1]}, the model {model.nq}")
+
+
 #: A start pose whose lowest point is within this height of the floor (m) is put on it.
 START_TOUCH = 0.05
 
@@ -296,13 +307,7 @@ class _Run:
         from .contacts import contact_groups, contact_schedule
         from .failure import FailureMonitor
 
-        if abs(reference.dt - model.opt.timestep) > 1e-12:
-            raise UsageError(
-                f"reference resampled at dt = {reference.dt:g} s but the model steps at {model.opt.timestep:g} s; "
-                "rebuild the Reference with this model"
-            )
-        if reference.qpos.shape[1] != model.nq:
-            raise UsageError(f"reference has nq = {reference.qpos.shape[1]}, the model {model.nq}")
+        check_reference(model, reference)
         self.model = model
         self.reference = reference
         self.layout = model_layout(model)

@@ -50,7 +50,7 @@ import numpy as np
 
 from physproj.errors import UsageError
 from physproj.motion import Motion
-from physproj.trackers.base import ModelLayout, TrackResult, model_layout
+from physproj.trackers.base import ModelLayout, TrackResult, check_reference, model_layout
 from physproj.trackers.contacts import ContactSchedule, contact_groups, contact_schedule
 from physproj.trackers.failure import FailureCriteria, FailureMonitor
 from physproj.trackers.pd import balance_gains, balance_tables, feedforward, pd_gains
@@ -105,18 +105,16 @@ def _pd_default(name: str) -> Any:
 
 def _start_state(model: mujoco.MjModel, lay: ModelLayout, ref: Reference) -> tuple[np.ndarray, np.ndarray]:
     """``(qpos (nq,), qvel (nv,))``: where the CPU tracker's run starts when no initial state is
-    given -- the reference's first state, its velocity clipped by ``safe_qvel`` and, where the
-    CPU tracker has it, the root lowered by ``start_clearance`` (a start pose hovering just
-    above the floor is put on it). Read from the CPU code so the two backends start alike."""
+    given -- the reference's first state, its velocity clipped by ``safe_qvel``, the root lowered
+    by ``start_clearance`` (a start pose hovering just above the floor is put on it)."""
     from physproj.trackers import base as tb
 
     q = np.array(ref.qpos[0], dtype=float)
-    v = tb.safe_qvel(lay, ref.qvel[0]) if hasattr(tb, "safe_qvel") else np.array(ref.qvel[0], dtype=float)
-    clearance = getattr(tb, "start_clearance", None)
-    if clearance is not None:
-        d = mujoco.MjData(model)
-        d.qpos[:] = q
-        q[lay.root_qpos[2]] -= clearance(model, d)
+    v = tb.safe_qvel(lay, ref.qvel[0])
+    d = mujoco.MjData(model)
+    d.qpos[:] = q
+    # looked up on the module at call time, as trackers.base._Run does
+    q[lay.root_qpos[2]] -= tb.start_clearance(model, d)
     return q, v
 
 
@@ -152,21 +150,16 @@ def _prepare(
     ff_every: int | None,
     contact_bodies: Sequence[str] | None,
     criteria: FailureCriteria,
-    balance: float = 0.0,
-    balance_freq: float = 2.0,
-    balance_weights: Sequence[float] = (0.2, 0.0, 0.5),
-    balance_cd: float = 0.0,
-    balance_cv: float = 0.2,
+    balance: float,
+    balance_freq: float,
+    balance_weights: Sequence[float],
+    balance_cd: float,
+    balance_cv: float,
 ) -> _Clip:
-    """Everything :func:`~physproj.trackers.track_pd` sets up before its loop, for one clip."""
+    """Everything :func:`~physproj.trackers.track_pd` sets up before its loop, for one clip
+    (every gain given: :func:`track_batch_warp` fills the omitted ones with track_pd's defaults)."""
     t0 = time.perf_counter()
-    if abs(ref.dt - model.opt.timestep) > 1e-12:
-        raise UsageError(
-            f"reference resampled at dt = {ref.dt:g} s but the model steps at {model.opt.timestep:g} s; "
-            "rebuild the Reference with this model"
-        )
-    if ref.qpos.shape[1] != model.nq:
-        raise UsageError(f"reference has nq = {ref.qpos.shape[1]}, the model {model.nq}")
+    check_reference(model, ref)
     lay = model_layout(model)
     sched = contact_schedule(model, ref, contact_bodies)
     if len(sched.body_ids) > 30:
