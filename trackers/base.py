@@ -324,6 +324,10 @@ class _Run:
         self.data = d
         N = reference.num_steps
         self.N = N
+        # rows recorded, and the first failure (set by begin_step)
+        self.n = N
+        self.fail_step: int | None = None
+        self.reason: str | None = None
         self.qpos = np.zeros((N, model.nq))
         self.qvel = np.zeros((N, model.nv))
         self.torques = np.zeros((N, model.nu))
@@ -338,6 +342,24 @@ class _Run:
             if model.body_weldid[b] != 0:
                 agg[grp[b], b] = 1.0
         self.agg = agg
+
+    def begin_step(self, i: int, stop_on_failure: bool) -> bool:
+        """Record the state before step ``i`` and, at the monitor's check steps, poll it.
+
+        The first failure sets ``fail_step`` and ``reason``; with ``stop_on_failure`` the run ends
+        there (``n = i + 1`` rows kept) and True is returned, else it goes on to the end.
+        """
+        d = self.data
+        self.qpos[i] = d.qpos
+        self.qvel[i] = d.qvel
+        if i % self.check_every == 0:
+            r = self.monitor.check(d, i)
+            if r is not None and self.reason is None:
+                self.fail_step, self.reason = i, r
+                if stop_on_failure:
+                    self.n = i + 1
+                    return True
+        return False
 
     def store_contacts(self, i: int) -> None:
         """Record step ``i``'s contact forces (call right after ``mj_step``/``mj_step2``): the linear

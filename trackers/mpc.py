@@ -642,15 +642,11 @@ def track_mpc(
 
     m, d = model, run.data
     N = run.N
-    monitor = run.monitor
-    monitor.start(d)
-    every = run.check_every
+    run.monitor.start(d)
     cpf = lay.ctrl_per_force
     plan = np.zeros((H, model.nu))
     plan_t0 = 0
     pred_err = 0.0
-    fail_step, reason = None, None
-    n = N
     # Rollouts of random plans do diverge now and then: MuJoCo would print a warning for each and
     # append it to MUJOCO_LOG.TXT in the working directory. Count them instead while this runs
     # (the simulation's own divergence is still caught: the monitor reads the warning counters of
@@ -667,15 +663,8 @@ def track_mpc(
     try:
         with mujoco.rollout.Rollout(nthread=int(nthread)) as pool:
             for i in range(N):
-                run.qpos[i] = d.qpos
-                run.qvel[i] = d.qvel
-                if i % every == 0:
-                    r = monitor.check(d, i)
-                    if r is not None and reason is None:
-                        fail_step, reason = i, r
-                        if stop_on_failure:
-                            n = i + 1
-                            break
+                if run.begin_step(i, stop_on_failure):
+                    break
                 if S > 1 and i % replan_every == 0:
                     plan = planner(pool, d, i)
                     plan_t0 = i
@@ -705,7 +694,7 @@ def track_mpc(
         "cost_s": P.t_cost,
         "setup_s": t_setup,
         "loop_s": t_loop,
-        "steps_per_s": n / t_loop if t_loop > 0 else float("inf"),
+        "steps_per_s": run.n / t_loop if t_loop > 0 else float("inf"),
         "rollout_steps": (P.replans * P.iterations + P.rescues) * S * H,
         "cost_mean": float(np.mean(P.costs)) if P.costs else float("nan"),
         "horizon_steps": H,
@@ -715,4 +704,4 @@ def track_mpc(
         "kp": sv.kp,
         "kv": sv.kv,
     }
-    return run.result("mpc", n, fail_step, reason, wall_s=time.perf_counter() - t_start, info=info)
+    return run.result("mpc", run.n, run.fail_step, run.reason, wall_s=time.perf_counter() - t_start, info=info)

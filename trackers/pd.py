@@ -487,28 +487,18 @@ def track_pd(
     dq = np.zeros(m.nv)
     dv = np.zeros(m.nv)
     cbuf = np.zeros(m.nu)
-    rec_q, rec_v, rec_c = run.qpos, run.qvel, run.torques
+    rec_c = run.torques
     rootf = np.zeros((N, 6)) if residual else None
-    monitor = run.monitor
-    monitor.start(d)
-    every = run.check_every
+    run.monitor.start(d)
     diff = mujoco.mj_differentiatePos
     step = mujoco.mj_step
     store = run.store_contacts
+    begin = run.begin_step
     rec_contacts = run.record_contacts
-    fail_step, reason = None, None
-    n = N
     t_loop = time.perf_counter()
     for i in range(N):
-        rec_q[i] = qpos
-        rec_v[i] = qvel
-        if i % every == 0:
-            r = monitor.check(d, i)
-            if r is not None and reason is None:
-                fail_step, reason = i, r
-                if stop_on_failure:
-                    n = i + 1
-                    break
+        if begin(i, stop_on_failure):
+            break
         if bal:
             mujoco.mj_step1(m, d)  # kinematics of state i for the balance map (mj_step2 below)
         diff(m, dq, 1.0, qpos, qref[i])
@@ -540,6 +530,7 @@ def track_pd(
         if rec_contacts:
             store(i)
     t_loop = time.perf_counter() - t_loop
+    n = run.n
     # ctrl -> actuator force
     run.torques[:n] /= lay.ctrl_per_force
     rfm = rtm = 0.0
@@ -559,8 +550,8 @@ def track_pd(
     return run.result(
         "pd+residual" if residual else "pd",
         n,
-        fail_step,
-        reason,
+        run.fail_step,
+        run.reason,
         residual_force_max=rfm,
         residual_torque_max=rtm,
         wall_s=wall,

@@ -672,28 +672,17 @@ def track_qp(
     m, d = model, run.data
     lay = run.layout
     N = run.N
-    monitor = run.monitor
-    monitor.start(d)
-    every = run.check_every
+    run.monitor.start(d)
     solve_t, build_t, eom_res = [], [], []
     failures = 0
     sols = [] if keep_solutions else None
     ctrl = d.ctrl
     cpf = lay.ctrl_per_force
     tau = np.zeros(model.nu)
-    fail_step, reason = None, None
-    n = N
     t_loop = time.perf_counter()
     for i in range(N):
-        run.qpos[i] = d.qpos
-        run.qvel[i] = d.qvel
-        if i % every == 0:
-            r = monitor.check(d, i)
-            if r is not None and reason is None:
-                fail_step, reason = i, r
-                if stop_on_failure:
-                    n = i + 1
-                    break
+        if run.begin_step(i, stop_on_failure):
+            break
         if i % ctrl_every == 0:
             mujoco.mj_step1(m, d)
             sol = ctl.solve(d, i)
@@ -723,7 +712,7 @@ def track_qp(
         "solver": solver,
         "setup_s": t_setup,
         "loop_s": t_loop,
-        "steps_per_s": n / t_loop if t_loop > 0 else float("inf"),
+        "steps_per_s": run.n / t_loop if t_loop > 0 else float("inf"),
         "solves": len(solve_t),
         "solve_ms_mean": 1e3 * float(st.mean()),
         "solve_ms_max": 1e3 * float(st.max()),
@@ -733,4 +722,4 @@ def track_qp(
     }
     if sols is not None:
         info["solutions"] = sols
-    return run.result("qp", n, fail_step, reason, wall_s=time.perf_counter() - t_start, info=info)
+    return run.result("qp", run.n, run.fail_step, run.reason, wall_s=time.perf_counter() - t_start, info=info)
