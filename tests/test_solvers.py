@@ -200,7 +200,9 @@ def test_integrate_matches_mj_integratePos_and_free_joint_convention(model):
     assert np.max(np.abs(np.asarray(rbm.integrate(q, v, 0.1)).ravel() - q1)) < 1e-12
 
 
-def test_rne_matches_mujoco_on_built_humanoid():
+@pytest.fixture(scope="module")
+def jump_humanoid():
+    """``(clip, humanoid)``: the shared DeepMimic jump and the humanoid built for it."""
     humanoid = pytest.importorskip("physproj.humanoid")
     path = DATA / "deepmimic" / "humanoid3d_jump.txt"
     if not path.exists():
@@ -208,7 +210,11 @@ def test_rne_matches_mujoco_on_built_humanoid():
     from physproj.io import load
 
     clip = load(path, format="deepmimic")[0]
-    h = humanoid.build_humanoid(clip.skeleton, reference=clip)
+    return clip, humanoid.build_humanoid(clip.skeleton, reference=clip)
+
+
+def test_rne_matches_mujoco_on_built_humanoid(jump_humanoid):
+    clip, h = jump_humanoid
     m = no_constraints(h.model)
     rbm = rigid_body_model(m)
     f = rbm.rne_function()
@@ -415,15 +421,8 @@ def test_window_starts():
         window_starts(28, 16, 15)
 
 
-def test_spacetime_on_built_humanoid():
-    humanoid = pytest.importorskip("physproj.humanoid")
-    path = DATA / "deepmimic" / "humanoid3d_jump.txt"
-    if not path.exists():
-        pytest.skip(f"{path} not found: shared data absent")
-    from physproj.io import load
-
-    clip = load(path, format="deepmimic")[0]
-    h = humanoid.build_humanoid(clip.skeleton, reference=clip)
+def test_spacetime_on_built_humanoid(jump_humanoid):
+    clip, h = jump_humanoid
     m = h.model
     qs = h.qpos_from_motion(clip)[:25]  # 0.4 s of standing before the jump's crouch
     bodies = default_contact_bodies(m)
