@@ -135,6 +135,7 @@ __all__ = [
     "contact_points",
     "ContactPlan",
     "contact_plan",
+    "point_positions",
     "default_contact_bodies",
     "resample_schedule",
     "chart_coordinates",
@@ -454,6 +455,19 @@ def contact_points(
     )
 
 
+def point_positions(model: mujoco.MjModel, points: ContactPoints, qpos: np.ndarray) -> np.ndarray:
+    """``(N, P, 3)`` world positions of the contact points for configurations ``qpos (N, nq)``."""
+    data = mujoco.MjData(model)
+    X = np.zeros((len(qpos), len(points.local), 3))
+    for k in range(len(qpos)):
+        data.qpos[:] = qpos[k]
+        mujoco.mj_kinematics(model, data)
+        for p in range(len(points.local)):
+            b = points.point_body[p]
+            X[k, p] = data.xpos[b] + data.xmat[b].reshape(3, 3) @ points.local[p]
+    return X
+
+
 def contact_plan(
     model: mujoco.MjModel,
     points: ContactPoints,
@@ -462,6 +476,7 @@ def contact_plan(
     tol: float = 0.02,
     gap: float = 0.02,
     prefer: float = 0.005,
+    positions: np.ndarray | None = None,
 ) -> ContactPlan:
     """The per-frame constraints of :class:`ContactPlan` for ``ref_qpos (N, nq)`` and ``schedule (N, C)``.
 
@@ -469,17 +484,11 @@ def contact_plan(
     by more than ``prefer`` (m): then on that one. (With a 2 cm margin a CMU foot whose toe box
     was 1.7 cm below the sole in the reference had to stand on a flat sole the toe joint's range
     could not fold the toe above: Ipopt reported the window infeasible.) Corners within ``tol``
-    of the support box's lowest corner carry force.
+    of the support box's lowest corner carry force. ``positions``: :func:`point_positions` of
+    ``ref_qpos`` when the caller has them.
     """
     N, P, C = len(ref_qpos), len(points.local), len(points.bodies)
-    data = mujoco.MjData(model)
-    X = np.zeros((N, P, 3))  # reference world positions of the points
-    for k in range(N):
-        data.qpos[:] = ref_qpos[k]
-        mujoco.mj_kinematics(model, data)
-        for p in range(P):
-            b = points.point_body[p]
-            X[k, p] = data.xpos[b] + data.xmat[b].reshape(3, 3) @ points.local[p]
+    X = point_positions(model, points, ref_qpos) if positions is None else positions  # reference world positions
     h = X[..., 2]
     active = np.zeros((N, P), bool)
     zeq = np.zeros((N, P), bool)
@@ -968,7 +977,8 @@ class SpacetimeProblem:
         if sched.shape != (N, len(self.points.bodies)):
             raise InputError(None, f"schedule has shape {sched.shape}; expected ({N}, {len(self.points.bodies)})")
         pts = self.points
-        plan = contact_plan(model, pts, ref_q, sched, self.options.contact_tol)
+        ref_pts = point_positions(model, pts, ref_q)
+        plan = contact_plan(model, pts, ref_q, sched, self.options.contact_tol, positions=ref_pts)
         carrying = plan.active  # (N, P) points on the floor that may carry force
         # slip parameters per stage (see the stage function)
         slip_par = np.zeros((N - 1, self.n_slip_par))
@@ -986,15 +996,8 @@ class SpacetimeProblem:
                     slip_par[k, o + 2 * n_c] = 1.0 / float(np.sum((pts.local[ib] - pts.local[ia]) ** 2))
                     slip_on[k, c, 2] = True
 
-        # reference contact points (targets) by MuJoCo FK, heights clipped at the floor
-        data = mujoco.MjData(model)
-        tgt = np.zeros((N, P, 3))
-        for k in range(N):
-            data.qpos[:] = ref_q[k]
-            mujoco.mj_kinematics(model, data)
-            for p in range(P):
-                b = pts.point_body[p]
-                tgt[k, p] = data.xpos[b] + data.xmat[b].reshape(3, 3) @ pts.local[p]
+        # reference contact points (targets), heights clipped at the floor
+        tgt = ref_pts.copy()
         tgt[..., 2] = np.where(carrying, 0.0, np.maximum(tgt[..., 2], 0.0))
 
         # ---- initial guess: reference (or warm rows), forces sharing the weight, tau by inverse dynamics
