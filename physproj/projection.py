@@ -18,6 +18,7 @@ Pipeline:
 
 from __future__ import annotations
 
+import re
 import time
 from typing import Any
 
@@ -57,6 +58,22 @@ AUTO_CHAIN = ("qp+mpc", "mpc", "pd")
 BACKENDS = ("mujoco", "warp")
 #: Methods the Warp backend runs (``auto`` means ``pd`` there).
 WARP_METHODS = ("pd", "pd+residual")
+
+
+_WHERE = re.compile(r"at t = [-0-9.]+ s \(step (\d+)\)")
+
+
+def _globalise(reason: str | None, offset: int, dt: float, note: str = "") -> str | None:
+    """A tracker's failure reason with the time and step of a run that started at step
+    ``offset`` made clip-global (``note`` is appended inside the parentheses)."""
+    if reason is None or (offset == 0 and not note):
+        return reason
+
+    def where(m: re.Match) -> str:
+        step = int(m.group(1)) + offset
+        return f"at t = {step * dt:.3f} s (step {step}{note})"
+
+    return _WHERE.sub(where, reason)
 
 
 #: ``qp+mpc``: how far before a QP failure the MPC takes over (s), and for how long (s).
@@ -146,14 +163,11 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
         return last
     pieces = [p for p in pieces if p[2] > 0]
     cat = lambda name: np.concatenate([getattr(r, name)[:n] for r, _, n in pieces], axis=0)  # noqa: E731
-    steps = sum(n for _, _, n in pieces)
     reason = last.fail_reason
     fail_step = None
     if not last.success:
         fail_step = s_last + int(last.fail_step or 0)
-        import re
-
-        reason = re.sub(r"at t = [0-9.]+ s \(step \d+\)", f"at t = {fail_step * ref.dt:.3f} s (step {fail_step})", reason or "")
+        reason = _globalise(reason, s_last, ref.dt)
     frames = int(ref.num_frames) if last.success else ref.frames_before_step(fail_step)
     used_mpc = any(r.method == "mpc" for r, _, _ in pieces)
     return dataclasses.replace(
@@ -315,13 +329,8 @@ def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options:
     cat = lambda name: np.concatenate([getattr(s, name)[:c] for s, c in zip(segs[:-1], cut)] + [getattr(last, name)], axis=0)  # noqa: E731
     steps = sum(cut) + last.num_steps
     frames = ref.frames_before_step(steps) if not last.success else int(ref.num_frames)
-    reason = last.fail_reason
-    if reason is not None:
-        # the last segment's reason names its own step; say where that is in the clip
-        import re
-
-        g = sum(cut) + (last.fail_step or 0)
-        reason = re.sub(r"at t = [0-9.]+ s \(step \d+\)", f"at t = {g * ref.dt:.3f} s (step {g}, after {replans} re-plan{'s' if replans != 1 else ''})", reason)
+    # the last segment's reason names its own step; say where that is in the clip
+    reason = _globalise(last.fail_reason, sum(cut), ref.dt, note=f", after {replans} re-plan{'s' if replans != 1 else ''}")
     out = dataclasses.replace(
         last,
         qpos=cat("qpos"),

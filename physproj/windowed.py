@@ -58,7 +58,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import re
 import time
 from typing import Any
 
@@ -67,6 +66,7 @@ import numpy as np
 
 from .errors import UsageError
 from .motion import Motion
+from .projection import _globalise
 from .result import Attempt, ProjectionResult
 
 __all__ = [
@@ -309,14 +309,6 @@ def _window_steps(window_s: float, fps: float, dt: float) -> int:
 
 
 # ----------------------------------------------------------------------------- tracking
-_WHERE = re.compile(r"at t = [-0-9.]+ s \(step (\d+)\)")
-
-
-def _globalise(reason: str | None, offset: int, dt: float) -> str | None:
-    """A tracker's failure reason with its window-local time and step made clip-global."""
-    if reason is None or offset == 0:
-        return reason
-    return _WHERE.sub(lambda m: f"at t = {(int(m.group(1)) + offset) * dt:.3f} s (step {int(m.group(1)) + offset})", reason)
 
 
 @dataclasses.dataclass
