@@ -28,7 +28,43 @@ from scipy.ndimage import gaussian_filter1d, minimum_filter1d
 
 from .metrics.geometry import collision_geoms, kinematics, lowest_points
 
-__all__ = ["GroundedReference", "ground_reference", "leading_glitch_frames", "GLITCH_SPEED"]
+__all__ = ["GroundedReference", "ground_reference", "smooth_qpos", "leading_glitch_frames", "GLITCH_SPEED", "SMOOTH_HZ"]
+
+#: Default cut-off (Hz) of :func:`smooth_qpos` for the tracked reference.
+SMOOTH_HZ = 8.0
+
+
+def smooth_qpos(model: mujoco.MjModel, qpos: np.ndarray, fps: float, cutoff_hz: float = SMOOTH_HZ) -> np.ndarray:
+    """``(T, nq)`` ``qpos`` low-passed in time by a zero-phase Gaussian whose -3 dB point is
+    ``cutoff_hz`` (sigma = sqrt(ln 2) / (2 pi f_c) s); quaternions (free and ball joints) are
+    filtered sign-aligned, component-wise, and re-normalised.
+
+    Why: the tracker takes the reference's velocities and accelerations as feed-forward, and
+    differencing amplifies measurement noise by ``fps`` and ``fps**2``: 4 mm of per-frame jitter
+    at 30 fps is ~7 m/s^2 of acceleration noise (more at mocap's 120 fps). Human joint motion is
+    mostly below 6-8 Hz (walking below 6, running below 10), so an 8 Hz low-pass keeps the motion
+    and removes the noise. ``cutoff_hz <= 0`` or a cut-off at or above the Nyquist rate returns a
+    copy.
+    """
+    from .trackers.reference import quaternion_blocks
+
+    q = np.array(qpos, dtype=float, copy=True)
+    T = q.shape[0]
+    if cutoff_hz <= 0 or T < 3 or cutoff_hz >= fps / 2:
+        return q
+    sigma = np.sqrt(np.log(2.0)) / (2 * np.pi * cutoff_hz) * fps  # frames
+    blocks = quaternion_blocks(model)
+    for adr in blocks:
+        blk = q[:, adr : adr + 4]
+        flip = np.ones(T)
+        dots = np.einsum("ti,ti->t", blk[1:], blk[:-1])
+        flip[1:] = np.cumprod(np.where(dots < 0, -1.0, 1.0))
+        q[:, adr : adr + 4] = blk * flip[:, None]
+    q = gaussian_filter1d(q, sigma=sigma, axis=0, mode="nearest")
+    for adr in blocks:
+        blk = q[:, adr : adr + 4]
+        q[:, adr : adr + 4] = blk / np.linalg.norm(blk, axis=1, keepdims=True)
+    return q
 
 
 class GroundedReference(NamedTuple):
@@ -61,12 +97,14 @@ def ground_reference(
     fix_floor: bool = True,
     fix_skate: bool = True,
     stance_floor: bool = False,
+    max_foot_tilt: float = 30.0,
 ) -> GroundedReference:
     """Ground ``qpos (T, nq)`` at ``fps``; ``foot_groups`` lists each foot's geom ids.
 
     ``root_qpos`` is the qpos address of the free joint (position xyz first). ``stance_floor``:
     put every standing foot on the floor (:func:`_stance_floor`), for data whose floor is known
     and whose floating stance feet are an artifact (generated HumanML3D-convention motion).
+    ``max_foot_tilt`` (degrees): see :func:`_support_heights`.
     """
     q = np.array(qpos, dtype=float)
     T = q.shape[0]
@@ -76,7 +114,7 @@ def ground_reference(
     geoms = collision_geoms(model)
     floor = np.zeros(T)
     if fix_floor and geoms.size:
-        low = lowest_points(model, kin, geoms)[1][..., 2].min(axis=1)
+        low = _support_heights(kin, geoms, lowest_points(model, kin, geoms)[1][..., 2], foot_groups, max_foot_tilt)
         w = max(1, int(round(floor_window * fps)))
         env = minimum_filter1d(low, size=w, mode="nearest")
         floor = gaussian_filter1d(env, sigma=max(1.0, w / 6), mode="nearest") if T > 2 else env
@@ -118,6 +156,27 @@ def ground_reference(
             slide = gaussian_filter1d(slide, sigma=smooth_s * fps, axis=0, mode="nearest")
         q[:, root_qpos : root_qpos + 2] += slide
     return GroundedReference(q, floor, slide, planted)
+
+
+def _support_heights(kin, geoms: np.ndarray, low: np.ndarray, foot_groups: list[tuple[int, ...]], max_tilt: float) -> np.ndarray:
+    """``(T,)`` per-frame height of the lowest point that can stand on the floor, from ``low (T, G)``,
+    the lowest points of ``geoms``.
+
+    A foot box tilted more than ``max_tilt`` degrees from flat (sole normal against world z) does
+    not define the floor while another foot box is flatter: the humanoid's foot is longer than the
+    data's (DeepMimic's character has short feet), so a pointed foot's toe tip sinks into the floor
+    that the other, flat foot stands on. Taken as the floor, that toe lifted DeepMimic's stealthy
+    walk by 11.6 cm and left both feet floating; the flat foot is the support. Frames where every
+    foot box is tilted (tiptoes) keep them all.
+    """
+    foot = np.array(sorted({int(g) for grp in foot_groups for g in grp}), dtype=int)
+    if not foot.size:
+        return low.min(axis=1)
+    is_foot = np.isin(geoms, foot)[None, :]
+    tilted = is_foot & (kin.geom_xmat[:, geoms, 2, 2] < np.cos(np.radians(max_tilt)))
+    flat_foot = (is_foot & ~tilted).any(axis=1)
+    use = np.where(flat_foot[:, None], ~tilted, True)
+    return np.where(use, low, np.inf).min(axis=1)
 
 
 def _stance_floor(model, kin, foot_groups, fps, low, floor, height: float = 0.06, speed: float = 0.5):

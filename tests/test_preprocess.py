@@ -63,3 +63,101 @@ def test_a_spliced_rest_pose_is_counted_and_normal_motion_is_not(walk):
     spliced = np.concatenate([t_pose, t_pose, p], axis=0)
     assert 1.2 * motion.fps > GLITCH_SPEED
     assert leading_glitch_frames(spliced, motion.fps) == 2
+
+
+# ----------------------------------------------------------------------------- pointed feet
+DATA = __import__("pathlib").Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+class _Frames:
+    def __init__(self, geom_xmat):
+        self.geom_xmat = geom_xmat
+
+
+def _tilted(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])  # about y
+
+
+def test_a_pointed_foot_does_not_define_the_floor_while_the_other_stands_flat():
+    from physproj.preprocess import _support_heights
+
+    geoms = np.array([3, 5, 7])  # 3: left foot, 5: right foot, 7: a hand
+    xmat = np.zeros((3, 10, 3, 3))
+    low = np.array([[-0.10, 0.00, 0.50], [-0.10, 0.20, 0.50], [0.02, 0.01, -0.01]])
+    xmat[0, [3, 5, 7]] = [_tilted(60), _tilted(5), np.eye(3)]  # left pointed, right flat
+    xmat[1, [3, 5, 7]] = [_tilted(60), _tilted(40), np.eye(3)]  # both feet tilted: keep all
+    xmat[2, [3, 5, 7]] = [_tilted(60), np.eye(3), np.eye(3)]  # the hand is lowest: it counts
+    h = _support_heights(_Frames(xmat), geoms, low, [(3,), (5,)], 30.0)
+    np.testing.assert_allclose(h, [0.00, -0.10, -0.01])
+    # without the rule (90 degrees) the pointed toe is the floor
+    np.testing.assert_allclose(_support_heights(_Frames(xmat), geoms, low, [(3,), (5,)], 90.0), [-0.10, -0.10, -0.01])
+
+
+def test_deepmimic_stealthy_walk_is_not_lifted_by_its_pointed_foot():
+    """DeepMimic's character has shorter feet than the humanoid built for it: in the stealthy walk
+    the pointed back foot's toe sinks 10-12 cm into the floor while the front foot stands flat on
+    it. That toe used to be taken as the floor and lifted the clip 11.6 cm (both feet floated)."""
+    f = DATA / "deepmimic" / "humanoid3d_stealthy_walk.txt"
+    if not f.is_file():
+        pytest.skip(f"{f} not found: shared data absent")
+    from physproj.io import load
+    from physproj.projection import prepare_reference
+
+    hum, motion, ref_qpos, held, g = prepare_reference(load(f)[0])
+    lift = g.qpos[:, 2] - ref_qpos[:, 2]
+    assert lift[:15].max() < 0.03  # was 0.10-0.116
+    feet = [tuple(hum.foot_geoms[s]) for s in ("left", "right")]
+    h = _foot_heights(hum.model, g.qpos, feet)
+    assert np.all(h[:15].min(axis=1) < 0.01)  # a foot on the floor in the first half second
+
+
+# ----------------------------------------------------------------------------- low-pass
+def test_smooth_qpos_is_a_gaussian_with_its_half_power_point_at_the_cutoff(walk):
+    from physproj.preprocess import smooth_qpos
+
+    model, motion, q, feet = walk
+    fps, fc = 120.0, 8.0
+    t = np.arange(1200) / fps
+    adr = 0  # the root's x position
+    qq = np.repeat(q[:1], len(t), axis=0)
+    for f, gain in ((1.0, None), (fc, 1 / np.sqrt(2))):
+        qq[:, adr] = 0.2 * np.sin(2 * np.pi * f * t)
+        out = smooth_qpos(model, qq, fps, fc)[240:-240, adr]  # whole periods (6 s)
+        amp = np.sqrt(2) * out.std()
+        expect = 0.2 * np.exp(-((2 * np.pi * f) ** 2) * (np.log(2) / (2 * np.pi * fc) ** 2) / 2)
+        assert abs(amp - expect) < 2e-3
+        if gain is not None:
+            assert abs(amp / 0.2 - gain) < 0.01
+
+
+def test_smooth_qpos_keeps_unit_quaternions_and_ignores_sign_flips(walk):
+    from physproj.preprocess import smooth_qpos
+    from physproj.trackers.reference import quaternion_blocks
+
+    model, motion, q, feet = walk
+    rng = np.random.default_rng(0)
+    noisy = q + rng.normal(0, 0.01, q.shape)
+    flipped = noisy.copy()
+    for adr in quaternion_blocks(model):
+        flipped[1::2, adr : adr + 4] *= -1
+    a = smooth_qpos(model, noisy, motion.fps, 4.0)
+    b = smooth_qpos(model, flipped, motion.fps, 4.0)
+    for adr in quaternion_blocks(model):
+        np.testing.assert_allclose(np.linalg.norm(a[:, adr : adr + 4], axis=1), 1.0, atol=1e-12)
+        dots = np.abs(np.einsum("ti,ti->t", a[:, adr : adr + 4], b[:, adr : adr + 4]))
+        np.testing.assert_allclose(dots, 1.0, atol=1e-9)
+    # white noise through the Gaussian (sigma ~1 frame here): std x (2 sqrt(pi) sigma)^-1/2 ~ 0.53
+    resid = (a - smooth_qpos(model, q, motion.fps, 4.0))[:, 7:]
+    assert 0.4 * 0.01 < resid[5:-5].std() < 0.65 * 0.01
+    np.testing.assert_array_equal(smooth_qpos(model, noisy, motion.fps, 0.0), noisy)
+
+
+def test_smooth_hz_is_validated():
+    from physproj.errors import UsageError
+    from physproj.projection import project
+
+    clip = generate("stand", duration=0.5, fps=30)
+    for bad in (-1.0, float("nan"), "fast"):
+        with pytest.raises(UsageError, match="smooth_hz"):
+            project(clip.motion, method="pd", smooth_hz=bad, metrics=False)
