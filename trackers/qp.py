@@ -35,9 +35,10 @@ level, ``a* = a_ref + w^2 e + 2 zeta w e_dot`` with ``w = 2 pi f`` from :class:`
   2 mm into the floor (it lands and becomes stance) and a swing foot's is not below it, and
   sideways by the capture-point error while another body stands (foot placement,
   :class:`QPGains`);
-* support anchoring (:class:`QPGains` ``anchor``, default 1): the CoM, root and swing-foot targets
-  are moved horizontally by the low-passed (``anchor_tau``) offset of the stance feet from their
-  reference positions, so the targets stay consistent with where the humanoid actually stands.
+* support anchoring (:class:`QPGains` ``anchor``, default 1): the CoM and root targets are moved
+  horizontally by the low-passed (``anchor_tau``) offset of the stance feet from their reference
+  positions, so the targets stay consistent with where the humanoid actually stands; the
+  swing-foot targets by ``anchor_swing`` (0.8) of it, so each step homes toward the reference.
   Without it a few centimetres of foot-placement error made the world-frame CoM target
   unreachable within a stance and Bandai walks fell backward after 2-3 s;
 * optional stance-foot orientation task (``QPWeights.stance_rot``, off by default);
@@ -126,7 +127,15 @@ class QPGains:
     disables it. Without it the physproj humanoid's 10 s procedural walk fell after 5.5 s.
     ``step_adjust_forward``: the same along the heading (default 0).
     ``anchor``: fraction of the stance feet's horizontal offset from the reference added to the
-    CoM, root and swing targets; ``anchor_tau``: its low-pass time constant (s).
+    CoM, root and swing targets; ``anchor_tau``: its low-pass time constant (s);
+    ``anchor_swing``: the fraction of that offset the swing-foot targets take (the CoM and root
+    take all of it). Below 1 each step lands part of the way back toward the reference's
+    footprint, so foot-placement errors decay instead of accumulating into drift (with 1 the
+    targets follow the feet wherever they land). Measured on a 50-clip 4 s set (Bandai walks,
+    runs, turns, dashes; CMU; MDM; DeepMimic), QP alone, clips tracked to the end / mean tracked
+    fraction / mean deviation of the tracked ones: 1.0: 16-17 / 0.66 / 107 mm; 0.9: 21 / 0.70 /
+    101 mm; 0.8: 20 / 0.70 / 95-97 mm (twice); 0.65: 17 / 0.69 / 84 mm; 0.5: 18 / 0.71 / 96 mm;
+    0: 16 / 0.69 / 74 mm.
     ``early_contact`` (s): a contact body that MuJoCo has touching the floor up to this long
     before its scheduled landing is supported (stance) at once: a foot that lands early (the body
     runs lower than the reference) otherwise stays a swing foot whose floor forces the QP does not
@@ -148,6 +157,7 @@ class QPGains:
     step_adjust_forward: float = 0.0
     anchor: float = 1.0
     anchor_tau: float = 0.1
+    anchor_swing: float = 0.8
     early_contact: float = 0.1
 
     def kp_kd(self, f: float) -> tuple[float, float]:
@@ -481,7 +491,7 @@ class QPController:
             bias = np.r_[jdr @ qvel, jdp @ qvel]
             vel = J @ qvel
             pos_ref = cache.bpos[kc, k].copy()
-            pos_ref[:2] += step_shift + off
+            pos_ref[:2] += step_shift + g.anchor_swing * off
             low = self.ref_low[i, k]
             # ground the target: scheduled feet go down to (2 mm into) the floor, so that they
             # touch and become stance; swing feet not below it
