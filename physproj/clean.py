@@ -45,6 +45,7 @@ class CleanOptions:
     plot: str | None = None
     progress: bool = False
     window_s: float | None = None
+    smooth_hz: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -117,7 +118,9 @@ def plan_jobs(inputs: Sequence[str | Path], output: str | Path, options: CleanOp
 def _project_clip(motion: Any, options: CleanOptions) -> Any:
     from .projection import project
 
-    extra = {} if options.window_s is None else {"window_s": options.window_s}
+    extra: dict[str, Any] = {} if options.window_s is None else {"window_s": options.window_s}
+    if options.smooth_hz:
+        extra["smooth_hz"] = options.smooth_hz
     return project(motion, method=options.method, seed=options.seed, backend=options.backend, **extra)
 
 

@@ -44,6 +44,11 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
         help="track long clips in windows of this length, one continuous simulation in bounded memory "
         "(default: 20 s windows for clips over 60 s; 0 disables)",
     )
+    c.add_argument(
+        "--smooth", type=float, default=0.0, metavar="HZ",
+        help="low-pass the input at this cut-off before tracking, for jittery clips (default 0: off; "
+        "it measured worse on real mocap)",
+    )
     _add_read_options(c)
     c.set_defaults(func=cmd_clean)
 
@@ -65,6 +70,9 @@ def cmd_clean(a: argparse.Namespace) -> int:
         from .windowed import _window_option
 
         _window_option(a.window)  # a bad --window is refused before any clip is read
+    from .projection import smooth_option
+
+    smooth_option(a.smooth)  # likewise --smooth
     report = Path(a.report) if a.report else None
     if report is not None and not (report.parent if str(report.parent) else Path(".")).is_dir():
         raise UsageError(f"{report}: report folder {report.parent} does not exist")
@@ -82,6 +90,7 @@ def cmd_clean(a: argparse.Namespace) -> int:
         plot=a.plot,
         progress=sys.stderr.isatty(),
         window_s=a.window,
+        smooth_hz=a.smooth,
     )
     summary = clean(a.inputs, a.output, opts, log=lambda s: print(s, file=sys.stderr) if sys.stderr.isatty() else None)
     if report is not None:

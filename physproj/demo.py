@@ -13,7 +13,10 @@ from pathlib import Path
 
 from .errors import OutputError
 
-__all__ = ["run_demo"]
+__all__ = ["run_demo", "DEMO_SMOOTH_HZ"]
+
+#: Low-pass cut-off (Hz) the demo applies to its jittery input (``project(smooth_hz=...)``).
+DEMO_SMOOTH_HZ = 6.0
 
 
 def run_demo(folder: Path, *, seed: int = 0, kind: str = "walk", duration: float = 4.0) -> int:
@@ -32,7 +35,10 @@ def run_demo(folder: Path, *, seed: int = 0, kind: str = "walk", duration: float
     clip = generate(kind, duration=duration, fps=30.0, artifacts=art, seed=seed)
     written = save([clip.motion], out / "input.npz", "npz")
     written += save([clip.clean], out / "ground_truth.npz", "npz")
-    res = project(clip.motion, seed=seed)
+    # the input carries 4 mm of per-frame jitter (``art``), so it is low-passed before tracking,
+    # as a user would with ``physproj clean --smooth 6`` (a 4 s procedural walk with the demo's
+    # artifacts tracked to the end for seeds 0-3 with it, seed 0 fell at 3 s without)
+    res = project(clip.motion, seed=seed, smooth_hz=DEMO_SMOOTH_HZ)
     written += save([res.motion], out / "output.npz", "npz")
     try:
         written += save([res.motion.replace(qpos=None, qpos_fps=None, mjcf=None)], out / "output.bvh", "bvh")
@@ -56,6 +62,7 @@ def run_demo(folder: Path, *, seed: int = 0, kind: str = "walk", duration: float
     b, a = res.before, res.after
     lines = [
         f"physproj demo: procedural {kind} ({clip.motion.num_frames} frames at {clip.motion.fps:g} fps) with artifacts skate={art.skate} m/s float={art.float} m jitter={art.jitter} m",
+        f"  input low-passed at {DEMO_SMOOTH_HZ:g} Hz before tracking (its jitter; physproj clean --smooth {DEMO_SMOOTH_HZ:g})",
         f"  method: {res.method}  success: {res.success}  frames tracked: {res.frames_tracked}/{res.frames}  wall: {res.wall_s:.2f} s",
         f"  residual root force (max): {res.residual_force_max:.3g} N   deviation from input: {res.deviation_mm:.1f} mm",
         "  metric                 before      after",

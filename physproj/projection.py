@@ -401,15 +401,27 @@ def retarget_to_humanoid(motion: Motion) -> tuple[Any, Motion, np.ndarray]:
     return hum, motion, qpos
 
 
-def prepare_reference(motion: Motion, *, ground: bool = True) -> tuple[Any, Motion, np.ndarray, int, Any]:
+def smooth_option(value: Any) -> float:
+    """A valid ``smooth_hz`` (finite, >= 0; 0 = off) or :class:`UsageError`."""
+    try:
+        hz = float(value)
+    except (TypeError, ValueError):
+        raise UsageError(f"smooth_hz must be a number of Hz (0 disables), got {value!r}") from None
+    if not np.isfinite(hz) or hz < 0:
+        raise UsageError(f"smooth_hz must be finite and >= 0 Hz (0 disables), got {value!r}")
+    return hz
+
+
+def prepare_reference(motion: Motion, *, ground: bool = True, smooth_hz: float = 0.0) -> tuple[Any, Motion, np.ndarray, int, Any]:
     """``(humanoid, motion, ref_qpos (T, nq), held, grounded)``: what tracking starts from.
 
     :func:`retarget_to_humanoid`, then a rest pose spliced before the take (CMU frame 0,
     :func:`~physproj.preprocess.leading_glitch_frames`: ``held`` frames) is held at the take's
-    first frame instead of being tracked as a jump, then :func:`~physproj.preprocess.ground_reference`
+    first frame instead of being tracked as a jump, then (``smooth_hz > 0``) a low-pass
+    (:func:`~physproj.preprocess.smooth_qpos`), then :func:`~physproj.preprocess.ground_reference`
     (floor and planted-foot slide when ``ground``). ``ref_qpos`` is the untouched retargeted clip.
     """
-    from .preprocess import ground_reference, leading_glitch_frames
+    from .preprocess import ground_reference, leading_glitch_frames, smooth_qpos
 
     hum, motion, ref_qpos = retarget_to_humanoid(motion)
     model = hum.model
@@ -418,6 +430,8 @@ def prepare_reference(motion: Motion, *, ground: bool = True) -> tuple[Any, Moti
     if held:
         track_qpos = ref_qpos.copy()
         track_qpos[:held] = ref_qpos[held]
+    if smooth_hz:
+        track_qpos = smooth_qpos(model, track_qpos, motion.fps, smooth_option(smooth_hz))
     grounded = ground_reference(
         model, track_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
         root_qpos=int(model.jnt_qposadr[0]), fix_floor=ground, fix_skate=ground,
@@ -454,7 +468,7 @@ def _trajopt(model: Any, ref_qpos: np.ndarray, fps: float) -> Any:
     return optimise_clip(model, q, TRAJOPT_FPS, sched, contact_bodies=bodies)
 
 
-def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True, ground: bool = True, **options: Any) -> ProjectionResult:
+def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True, ground: bool = True, smooth_hz: float = 0.0, **options: Any) -> ProjectionResult:
     """Project ``motion`` onto what the simulated humanoid can do.
 
     Args:
@@ -467,6 +481,11 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         metrics: compute the before/after metrics (the feasibility check costs a little time).
         ground: pre-correct the reference's floor offset and planted-foot sliding before tracking
             (:mod:`physproj.preprocess`); the deviation is still measured against ``motion``.
+        smooth_hz: low-pass the tracked reference at this cut-off (Hz; 0, the default, = off;
+            :func:`~physproj.preprocess.smooth_qpos`) for jittery input. Off by default: on real
+            mocap it measured worse (50-clip set: 16/50 tracked at 8 Hz vs 20/50 unsmoothed; sharp
+            heel strikes matter) and on MDM outputs it changed nothing (12 clips, tracked fraction
+            0.37 vs 0.38); on the procedural walk with 4 mm jitter it makes the walk trackable.
         **options: passed to the tracker.
     """
     if method not in METHODS:
@@ -477,14 +496,15 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         raise UsageError(f"the warp backend runs methods: auto, {', '.join(WARP_METHODS)}; got {method!r}")
     from .windowed import windowed_or_none  # long clips (or window_s=): bounded memory, physproj/windowed.py
 
-    windowed = windowed_or_none(motion, method, seed=seed, backend=backend, metrics=metrics, ground=ground, options=options)
+    smooth_hz = smooth_option(smooth_hz)
+    windowed = windowed_or_none(motion, method, seed=seed, backend=backend, metrics=metrics, ground=ground, smooth_hz=smooth_hz, options=options)
     if windowed is not None:
         return windowed
     from .humanoid import build_humanoid
     from .trackers import Reference
 
     t0 = time.perf_counter()
-    hum, motion, ref_qpos, held, grounded = prepare_reference(motion, ground=ground)
+    hum, motion, ref_qpos, held, grounded = prepare_reference(motion, ground=ground, smooth_hz=smooth_hz)
     model = hum.model
     ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
     chain = AUTO_CHAIN if method == "auto" else (method,)

@@ -107,7 +107,7 @@ def _window_option(value: Any) -> float:
 
 
 def windowed_or_none(
-    motion: Motion, method: str, *, seed: int, backend: str, metrics: bool, ground: bool, options: dict[str, Any]
+    motion: Motion, method: str, *, seed: int, backend: str, metrics: bool, ground: bool, options: dict[str, Any], smooth_hz: float = 0.0
 ) -> ProjectionResult | None:
     """The windowed projection when it applies, else None (``project`` goes on one-shot).
 
@@ -129,7 +129,7 @@ def windowed_or_none(
         if motion.num_frames / motion.fps <= THRESHOLD_S:
             return None
         w = WINDOW_S
-    return project_windowed(motion, method, seed=seed, metrics=metrics, ground=ground, window_s=w, keep_steps=keep_steps, **options)
+    return project_windowed(motion, method, seed=seed, metrics=metrics, ground=ground, smooth_hz=smooth_hz, window_s=w, keep_steps=keep_steps, **options)
 
 
 # ----------------------------------------------------------------------------- the reference
@@ -485,6 +485,7 @@ def project_windowed(
     seed: int = 0,
     metrics: bool = True,
     ground: bool = True,
+    smooth_hz: float = 0.0,
     window_s: float = WINDOW_S,
     keep_steps: bool = False,
     **options: Any,
@@ -492,7 +493,7 @@ def project_windowed(
     """:func:`physproj.project` in windows of ``window_s`` seconds (module docstring).
 
     Args:
-        motion, method, seed, metrics, ground, **options: as in :func:`physproj.project`
+        motion, method, seed, metrics, ground, smooth_hz, **options: as in :func:`physproj.project`
             (methods :data:`WINDOWED_METHODS`; the mujoco backend).
         window_s: window length in seconds (>= 1; rounded to the alignment period).
         keep_steps: keep the simulation-rate per-step arrays instead of the input-rate ones.
@@ -512,7 +513,7 @@ def project_windowed(
     max_replans = 25
 
     t0 = time.perf_counter()
-    hum, motion, ref_qpos, held, grounded = prepare_reference(motion, ground=ground)
+    hum, motion, ref_qpos, held, grounded = prepare_reference(motion, ground=ground, smooth_hz=smooth_hz)
     model = hum.model
     fps = float(motion.fps)
     T = motion.num_frames

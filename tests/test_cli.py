@@ -150,3 +150,19 @@ def test_clean_window_option(tmp_path, walk_npz, capsys):
     assert main(["clean", str(walk_npz), "-o", str(bad), "--window", "0.5"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "window" in err[0] and not bad.exists()
+
+
+def test_clean_smooth_option(tmp_path, walk_npz, capsys):
+    """``--smooth HZ`` reaches the projection (the low-passed reference is tracked: the output
+    differs from the unsmoothed one) and a bad value is one line, exit 2, nothing written."""
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    assert main(["clean", str(walk_npz), "-o", str(a)]) == 0
+    assert main(["clean", str(walk_npz), "-o", str(b), "--smooth", "3"]) == 0
+    qa, qb = np.load(a)["qpos"], np.load(b)["qpos"]
+    n = min(len(qa), len(qb))
+    assert np.abs(qa[:n] - qb[:n]).max() > 1e-3
+    capsys.readouterr()
+    bad = tmp_path / "bad.npz"
+    assert main(["clean", str(walk_npz), "-o", str(bad), "--smooth", "-2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "smooth" in err[0] and not bad.exists()
