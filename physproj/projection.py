@@ -510,6 +510,12 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     chain = AUTO_CHAIN if method == "auto" else (method,)
     if backend == "mujoco" and method not in ("trajopt",):
         check_options(("qp",) if method == "trajopt+track" else chain, options)
+    if method != "trajopt" and options.get("contact_bodies") is None:
+        # one set of contact bodies for the whole clip (re-plans and hand-overs re-derive their
+        # schedules from the rest of the reference, on the same columns)
+        from .trackers.contacts import reference_contact_bodies
+
+        options["contact_bodies"] = reference_contact_bodies(model, grounded.qpos, motion.fps)
     attempts: list[Attempt] = []
     best = None
     best_method = chain[0]

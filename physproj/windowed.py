@@ -515,6 +515,10 @@ def project_windowed(
     t0 = time.perf_counter()
     hum, motion, ref_qpos, held, grounded = prepare_reference(motion, ground=ground, smooth_hz=smooth_hz)
     model = hum.model
+    if bodies is None:  # one column set for every window (see physproj.project)
+        from .trackers.contacts import reference_contact_bodies
+
+        bodies = reference_contact_bodies(model, grounded.qpos, float(motion.fps))
     fps = float(motion.fps)
     T = motion.num_frames
     dt = float(model.opt.timestep)

@@ -10,6 +10,7 @@ made by damped-least-squares IK of the legs with the feet held on the floor.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -556,21 +557,26 @@ def test_failure_on_nan_state(model, mujoco_warnings):
 
 
 def test_failure_on_forbidden_floor_contact(model):
-    """A body outside the schedule (the torso) on the floor is a failure on its own."""
+    """A body outside the schedule (the torso) on the floor is a failure on its own, unless the
+    reference itself brings it near the floor (a lying reference: rule 5's ``near_floor``)."""
     q = model.qpos0.copy()
     q[2] = 0.10
     q[3:7] = [np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0]  # lying down, the torso 1 cm into the floor
-    ref = Reference.static(model, q, 0.1)
-    mon = FailureMonitor(model, ref, contact_schedule(model, ref), FailureCriteria(min_height_ratio=0.0), root_body=1)
+    stand = Reference.static(model, model.qpos0, 0.1)
+    crit = FailureCriteria(min_height_ratio=0.0, max_root_drift=10.0, max_pose_error=10.0)
+    mon = FailureMonitor(model, stand, contact_schedule(model, stand), crit, root_body=1)
     d = mujoco.MjData(model)
     d.qpos[:] = q
     mujoco.mj_forward(model, d)
     assert d.ncon > 0
     reason = mon.check(d, 0)
     assert reason is not None and reason.startswith("contact") and "'torso'" in reason
-    crit = FailureCriteria(min_height_ratio=0.0, forbid_floor_contact=False)
-    off = FailureMonitor(model, ref, None, crit, root_body=1)
+    off = FailureMonitor(model, stand, None, FailureCriteria(min_height_ratio=0.0, max_root_drift=10.0, max_pose_error=10.0, forbid_floor_contact=False), root_body=1)
     assert off.check(d, 0) is None
+    lying = Reference.static(model, q, 0.1)
+    assert FailureMonitor(model, lying, contact_schedule(model, lying), crit, root_body=1).check(d, 0) is None
+    # the lying reference's schedule lists the torso among its contact bodies
+    assert "torso" in contact_schedule(model, lying).bodies
 
 
 def test_track_dispatch(model):
@@ -657,3 +663,38 @@ def test_early_contact_flags_match_a_brute_force_window():
     for L in (0, 1, 7, 50):
         want = np.array([[st[i + 1 : i + 1 + L, b].any() for b in range(3)] for i in range(200)])
         np.testing.assert_array_equal(flags_within(st, L), want)
+
+
+def test_reference_contact_bodies_are_the_feet_for_a_walk_and_more_for_a_crawl(model):
+    from physproj.procedural import generate
+    from physproj.projection import prepare_reference
+    from physproj.trackers.contacts import default_contact_bodies, reference_contact_bodies
+
+    hum, motion, _, _, g = prepare_reference(generate("walk", duration=2.0, fps=30).motion)
+    assert reference_contact_bodies(hum.model, g.qpos, motion.fps) == default_contact_bodies(hum.model)
+    f = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "deepmimic" / "humanoid3d_crawl.txt"
+    if not f.is_file():
+        pytest.skip(f"{f} not found: shared data absent")
+    from physproj.io import load
+
+    hum, motion, _, _, g = prepare_reference(load(f)[0])
+    bodies = reference_contact_bodies(hum.model, g.qpos, motion.fps)
+    assert bodies[:2] == default_contact_bodies(hum.model)
+    # the knees (the thigh bodies' capsules end there) and a hand go down in DeepMimic's crawl
+    assert {"right_hip", "left_hip"} <= set(bodies)
+
+
+def test_a_lying_humanoid_a_little_below_a_lying_reference_has_not_fallen(model):
+    """Rule 2 needs the root both below ``min_height_ratio`` x the reference's and more than
+    ``min_fall_drop`` below it: 0.09 m under a lying reference at 0.2 m is no fall, 0.4 m under a
+    standing one at 0.9 m is."""
+    crit = FailureCriteria(max_root_drift=10.0, max_pose_error=10.0, forbid_floor_contact=False)
+    d = mujoco.MjData(model)
+    for ref_z, z, fell in ((0.20, 0.09, False), (0.90, 0.40, True), (0.90, 0.46, False)):
+        q = model.qpos0.copy()
+        q[2] = ref_z
+        mon = FailureMonitor(model, Reference.static(model, q, 0.1), None, crit, root_body=1)
+        d.qpos[:] = q
+        d.qpos[2] = z
+        reason = mon.check(d, 0)
+        assert (reason is not None and reason.startswith("fall")) == fell, (ref_z, z, reason)

@@ -2,8 +2,9 @@
 
 Contact schedule
 ----------------
-For each contact body (by default the feet; hands, knees or the back can be added), a flag per
-reference frame says whether the reference has it on the floor. The evidence is the body's
+For each contact body (by default the feet plus every other body that the reference puts on the
+floor, :func:`reference_contact_bodies`: hands, knees, the back in crawls, rolls and get-ups), a
+flag per reference frame says whether the reference has it on the floor. The evidence is the body's
 **lowest geom point** (over its own geoms and those of descendants that are not contact bodies
 themselves, so a toe body counts for its foot) and the **speed of that material point**
 (central difference of the body-fixed point that is lowest at the frame, so a foot rolling over
@@ -44,6 +45,7 @@ __all__ = [
     "ContactSchedule",
     "contact_schedule",
     "default_contact_bodies",
+    "reference_contact_bodies",
     "contact_groups",
     "lowest_geom_points",
     "SupportGeometry",
@@ -103,6 +105,47 @@ def default_contact_bodies(model: mujoco.MjModel) -> tuple[str, ...]:
     if not chosen:
         raise UsageError("no contact bodies found (no body named foot/toe/ankle/heel, no box geoms); pass bodies=")
     return tuple(_body_name(model, b) for b in chosen)
+
+
+#: A body other than the feet whose own geoms come this close to the floor (m) in the reference ...
+TOUCH_HEIGHT = 0.03
+#: ... for at least this long (s) in all is a contact body (:func:`reference_contact_bodies`).
+TOUCH_MIN_S = 0.05
+
+
+def reference_contact_bodies(
+    model: mujoco.MjModel, qpos_frames: np.ndarray, fps: float, *, height: float = TOUCH_HEIGHT, min_s: float = TOUCH_MIN_S
+) -> tuple[str, ...]:
+    """The feet (:func:`default_contact_bodies`) and, after them in body order, every other body
+    whose own collision geoms come within ``height`` of the floor in at least ``min_s`` seconds of
+    the (grounded) reference frames ``qpos_frames (T, nq)``.
+
+    Crawling puts hands and knees down, rolls and get-ups the back, the pelvis and the arms, a
+    cartwheel the hands: with the feet alone in the schedule those contacts are forbidden (the
+    failure monitor stops the run as soon as the back that the reference lies on touches the
+    floor) and the trackers cannot push on them. Bodies grouped with the feet (toes) are not listed
+    again. For a walk nothing but the feet comes this low, so the schedule stays the feet.
+    """
+    feet = default_contact_bodies(model)
+    foot_ids = _body_ids(model, feet)
+    group = contact_groups(model, foot_ids)
+    q = np.asarray(qpos_frames, dtype=float)
+    if q.ndim != 2 or q.shape[0] == 0:
+        return feet
+    kin = kinematics(model, q)
+    need = min(max(1, int(np.ceil(min_s * fps))), q.shape[0])
+    extra = []
+    coll = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
+    for b in range(1, model.nbody):
+        if group[b] < len(foot_ids):
+            continue
+        geoms = np.nonzero((model.geom_bodyid == b) & coll & (model.geom_type != mujoco.mjtGeom.mjGEOM_PLANE))[0]
+        if not geoms.size:
+            continue
+        low = np.min([lowest_geom_points(model, int(g), kin.geom_xpos[:, g], kin.geom_xmat[:, g])[:, 2] for g in geoms], axis=0)
+        if int(np.count_nonzero(low < height)) >= need:
+            extra.append(_body_name(model, b))
+    return tuple(feet) + tuple(extra)
 
 
 def _body_ids(model: mujoco.MjModel, bodies: Sequence[str]) -> np.ndarray:
@@ -216,7 +259,8 @@ def contact_schedule(
     support_on: float | None = SUPPORT_ON,
     h_support: float = H_SUPPORT,
 ) -> ContactSchedule:
-    """Contact flags of ``reference`` for ``bodies`` (default :func:`default_contact_bodies`).
+    """Contact flags of ``reference`` for ``bodies`` (default :func:`reference_contact_bodies` of
+    its frames).
 
     ``support_on``: frames where the reference's CoM needs a vertical force above ``support_on`` x
     its weight (``m (g + a_z)``, ``a_z`` from the CoM's second differences, smoothed over 40 ms)
@@ -226,7 +270,7 @@ def contact_schedule(
     """
     if not (0 <= h_on <= h_off and 0 <= v_on <= v_off):
         raise UsageError(f"need 0 <= h_on <= h_off and 0 <= v_on <= v_off, got {h_on}, {h_off}, {v_on}, {v_off}")
-    names = tuple(default_contact_bodies(model) if bodies is None else bodies)
+    names = tuple(reference_contact_bodies(model, reference.qpos_frames, reference.fps) if bodies is None else bodies)
     ids = _body_ids(model, names)
     group = contact_groups(model, ids)
     kin = kinematics(model, reference.qpos_frames)

@@ -7,15 +7,20 @@ by a third; at 10 steps a failure is caught within 20 ms). A check fires, in thi
 1. **divergence**: non-finite ``qpos``/``qvel``, any ``|qvel|`` above ``max_qvel``, or a MuJoCo
    bad-qpos/qvel/qacc warning (MuJoCo resets the state when its accelerations blow up, so the
    warning counters are the only trace);
-2. **fall**: root height below ``min_height_ratio`` x the reference root height;
+2. **fall**: root height below ``min_height_ratio`` x the reference root height and more than
+   ``min_fall_drop`` below it (a humanoid lying a few centimetres lower than a lying reference,
+   whose thinner body rests lower than the data's, has not fallen);
 3. **drift**: root position more than ``max_root_drift`` from the reference root;
 4. **pose**: mean root-relative body position error above ``max_pose_error`` (posture, not
    placement: both poses are expressed relative to their root position and heading, so a
    humanoid that walks a little aside of or turned from an unphysical reference is not failed
    for it; a fall still tilts the root and moves every body);
 5. **contact**: a body touching the floor that may not: bodies other than the contact schedule's
-   (and their descendants) always count; schedule bodies not in ``allowed_contact_bodies`` count
-   when their flag is off.
+   (and their descendants) count unless the reference brings them within ``near_floor`` of the
+   floor at some time (a get-up's back, a crawl's shoulders: the humanoid's thinner limbs rest
+   lower than the data's, so the reference holds them a few centimetres up while the simulated
+   body lies on them); schedule bodies not in ``allowed_contact_bodies`` count when their flag
+   is off.
 
 Trackers stop at the first failure and report ``fail_step``, ``frames_tracked`` and the
 reason, so a caller can re-plan from ``TrackResult.final_state`` (recovery hook).
@@ -42,21 +47,26 @@ class FailureCriteria:
     """Thresholds of :class:`FailureMonitor` (SI units).
 
     Attributes:
-        min_height_ratio: fall when root z < ratio x reference root z.
+        min_height_ratio: fall when root z < ratio x reference root z ...
+        min_fall_drop: ... and more than this (m) below it.
         max_root_drift: m, 3-D distance between root and reference root.
         max_pose_error: m, mean over bodies of the root-relative position error.
         max_qvel: any generalized velocity above this (m/s or rad/s) means divergence.
         forbid_floor_contact: check rule 5 at all.
+        near_floor: m; a body whose own geoms come this close to the floor somewhere in the
+            reference may touch it (rule 5).
         allowed_contact_bodies: schedule bodies allowed on the floor even when their flag is
             off (a swing foot scuffing is not a failure). None: all schedule bodies.
         check_every: poll interval in simulation steps.
     """
 
     min_height_ratio: float = 0.5
+    min_fall_drop: float = 0.2
     max_root_drift: float = 0.5
     max_pose_error: float = 0.3
     max_qvel: float = 100.0
     forbid_floor_contact: bool = True
+    near_floor: float = 0.15
     allowed_contact_bodies: tuple[str, ...] | None = None
     check_every: int = 10
 
@@ -102,6 +112,21 @@ def _yaw_frames(R: np.ndarray, axis: int = 0) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     out = np.zeros(R.shape[:1] + (3, 3))
     out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
+    return out
+
+
+def _reference_low(model: mujoco.MjModel, frames: np.ndarray) -> np.ndarray:
+    """``(nbody,)`` lowest height any of a body's own collision geoms reaches over ``frames (T, nq)``
+    (inf for bodies without one)."""
+    from .contacts import lowest_geom_points
+
+    out = np.full(model.nbody, np.inf)
+    kin = kinematics(model, frames)
+    coll = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
+    for g in np.nonzero(coll & (model.geom_type != mujoco.mjtGeom.mjGEOM_PLANE))[0]:
+        b = int(model.geom_bodyid[g])
+        if b:
+            out[b] = min(out[b], float(lowest_geom_points(model, int(g), kin.geom_xpos[:, g], kin.geom_xmat[:, g])[:, 2].min()))
     return out
 
 
@@ -156,6 +181,7 @@ class FailureMonitor:
             for k, n in enumerate(schedule.bodies):
                 if n in allowed:
                     self.always_ok[grp == k] = True
+        self.always_ok |= _reference_low(model, reference.qpos_frames) < self.c.near_floor
         self.warn0 = None
 
     def start(self, data: mujoco.MjData) -> None:
@@ -185,7 +211,7 @@ class FailureMonitor:
         self.worst_deviation = max(self.worst_deviation, dev)
         root = xpos[self.root_body]
         ref_root = self.ref_root[k]
-        if root[2] < self.c.min_height_ratio * ref_root[2]:
+        if root[2] < self.c.min_height_ratio * ref_root[2] and ref_root[2] - root[2] > self.c.min_fall_drop:
             return (
                 f"fall: root height {root[2]:.3f} m < {self.c.min_height_ratio:g} x reference "
                 f"{ref_root[2]:.3f} m {self._where(step)}"

@@ -250,6 +250,7 @@ def _monitor(
     kd_in: wp.array2d(dtype=float),
     check_every: int,
     min_height_ratio: float,
+    min_fall_drop: float,
     max_root_drift: float,
     max_pose_error: float,
     max_qvel: float,
@@ -347,7 +348,7 @@ def _monitor(
             pose = pose / float(nbody - 1)
         worst_out[worldid] = wp.max(worst_out[worldid], dev)
         drift = wp.length(root - ref_root)
-        if root[2] < min_height_ratio * ref_root[2]:
+        if root[2] < min_height_ratio * ref_root[2] and ref_root[2] - root[2] > min_fall_drop:
             code = FAIL_FALL
             val = wp.vec2(root[2], ref_root[2])
         elif drift > max_root_drift:

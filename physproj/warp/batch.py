@@ -392,7 +392,7 @@ def _run_group(
                 dim=nworld,
                 inputs=[
                     root_body, root_q, root_d, dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.overflow, step, nstep, ref_row,
-                    ref_qpos, ref_qvel, ref_ff, ref_xpos, ref_rel, heading_axis, kp, kd, every, float(criteria.min_height_ratio),
+                    ref_qpos, ref_qvel, ref_ff, ref_xpos, ref_rel, heading_axis, kp, kd, every, float(criteria.min_height_ratio), float(criteria.min_fall_drop),
                     float(criteria.max_root_drift), float(criteria.max_pose_error), float(criteria.max_qvel),
                     ovf_mask, int(stop_on_failure), int(residual), balance, bal_cd, bal_cv,
                 ],
