@@ -1,0 +1,110 @@
+"""A/B sweep of tracker settings on many short clips: how many track to the end.
+
+    python benchmarks/bench_tracking_sweep.py --set a                      # defaults
+    python benchmarks/bench_tracking_sweep.py --set a --gains anchor_swing=1.0
+    python benchmarks/bench_tracking_sweep.py --set b --weights pose=0.3 --method qp
+
+Single clips flip both ways under small changes (a tracker on the edge of balance), so a
+tracker change is judged on the count over a set, and confirmed on the second, disjoint set:
+
+* ``a`` (50 clips): Bandai walks (every 2nd, 16), runs (every 2nd, 10), walk-turns (every 2nd,
+  8), dashes (every 3rd, 4); CMU 08_01, 131_01-03; both MDM results; DeepMimic walk, run, jog,
+  jump, roll, kick, punch, stealthy walk, spin, dance_a.
+* ``b`` (34 clips here): the Bandai clips between those of ``a`` (walks, runs, turns, dashes) and
+  DeepMimic walk_to_ready_mirror.
+
+Each clip is trimmed to ``--seconds`` (4) and projected with ``project(method=--method)`` (``qp``
+by default: the QP with re-planning, no MPC hand-over), two worker processes. Prints one line
+per clip and a summary: clips tracked to the end, mean tracked fraction, mean deviation (MPJPE to
+the input) of the tracked clips.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from multiprocessing import Pool
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+
+
+def clips(name: str) -> list[Path]:
+    """The clip files of set ``name`` (``a`` or ``b``)."""
+    bandai = DATA / "bvh" / "bandai"
+    walks = sorted(bandai.glob("dataset-*_walk_*.bvh"))  # not the walk-turns (hyphen)
+    runs = sorted(bandai.glob("dataset-*_run_*.bvh"))
+    turns = sorted(bandai.glob("dataset-*walk-turn*.bvh"))
+    dashes = sorted(bandai.glob("dataset-*_dash_*.bvh"))
+    dm = DATA / "deepmimic"
+    if name == "a":
+        sel = walks[::2][:16] + runs[::2][:10] + turns[::2][:8] + dashes[::3][:4]
+        sel += [DATA / "bvh" / "cmu" / f for f in ("08_01_trimmed.bvh", "131_01.bvh", "131_02.bvh", "131_03.bvh")]
+        sel += sorted((DATA / "mdm" / "results").glob("*.npy"))
+        sel += [dm / f"humanoid3d_{k}.txt" for k in ("walk", "run", "jog", "jump", "roll", "kick", "punch", "stealthy_walk", "spin", "dance_a")]
+    elif name == "b":
+        sel = walks[1::2][:16] + runs[1::2][:10] + turns[1::2][:8] + dashes[1::3][:4]
+        sel += [dm / "humanoid3d_walk_to_ready_mirror.txt"]
+    else:
+        raise SystemExit(f"unknown set {name!r}; choose one of: a, b")
+    return [f for f in sel if f.is_file()]
+
+
+def _parse(items: list[str]) -> dict[str, float]:
+    out = {}
+    for it in items:
+        k, _, v = it.partition("=")
+        out[k] = float(v)
+    return out
+
+
+def _one(args: tuple[Path, dict[str, float], dict[str, float], str, float]) -> tuple[str, bool, float, float, float, str]:
+    f, gains, weights, method, seconds = args
+    from physproj.io import load
+    from physproj.projection import project
+    from physproj.trackers.qp import QPGains, QPWeights
+
+    m = load(f)[0]
+    n = min(m.num_frames, int(seconds * m.fps))
+    m = m.slice(0, n) if n < m.num_frames else m
+    opts: dict[str, Any] = {}
+    if gains:
+        opts["gains"] = QPGains(**gains)
+    if weights:
+        opts["weights"] = QPWeights(**weights)
+    t0 = time.perf_counter()
+    r = project(m, method=method, metrics=False, **opts)
+    return f.name, bool(r.success), r.frames_tracked / r.frames, float(r.deviation_mm), time.perf_counter() - t0, r.fail_reason or ""
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--set", default="a", choices=("a", "b"))
+    ap.add_argument("--method", default="qp")
+    ap.add_argument("--seconds", type=float, default=4.0)
+    ap.add_argument("--gains", nargs="*", default=[], metavar="NAME=VALUE", help="QPGains fields")
+    ap.add_argument("--weights", nargs="*", default=[], metavar="NAME=VALUE", help="QPWeights fields")
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    a = ap.parse_args()
+    if not DATA.is_dir():
+        print(f"{DATA} not found: shared data absent; nothing to run")
+        return 0
+    files = clips(a.set)
+    gains, weights = _parse(a.gains), _parse(a.weights)
+    with Pool(a.workers) as pool:
+        res = pool.map(_one, [(f, gains, weights, a.method, a.seconds) for f in files], chunksize=1)
+    for name, ok, frac, dev, wall, why in res:
+        print(f"{name[:45]:45s} {'ok' if ok else '--'} {frac:.2f} {dev:6.0f} mm {wall:5.1f} s  {'' if ok else why[:80]}")
+    ok = [r for r in res if r[1]]
+    dev = sum(r[3] for r in ok) / max(len(ok), 1)
+    print(f"set {a.set}, method {a.method}, gains {gains or 'default'}, weights {weights or 'default'}: "
+          f"{len(ok)}/{len(res)} tracked to the end, mean tracked fraction {sum(r[2] for r in res) / len(res):.3f}, "
+          f"mean deviation of the tracked {dev:.0f} mm")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
