@@ -77,19 +77,19 @@ def test_unknown_method_lists_choices(walk):
 
 
 def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp():
-    """``qp+mpc``: where the QP falls (a procedural run, at ~1 s), the MPC takes over from the QP's
+    """``qp+mpc``: where the QP falls (a procedural run, at ~1.7 s), the MPC takes over from the QP's
     own state 0.3 s earlier. The stitched result tracks at least as far as the QP alone, and
     replaying its torques from its first state in C MuJoCo reproduces it (no reset, no root force
     at the hand-overs)."""
     from physproj.projection import prepare_reference, track_hybrid
     from physproj.trackers import Reference, model_layout, track
 
-    clip = generate("run", duration=2.0)
+    clip = generate("run", duration=2.5)
     hum, motion, _, _, grounded = prepare_reference(clip.motion)
     model = hum.model
     ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
     qp = track(model, ref, method="qp")
-    assert not qp.success  # the premise: the QP alone falls on this run
+    assert not qp.success  # the premise: the QP alone falls on this run (and the MPC helps: 50 -> 62 frames)
     hy = track_hybrid(model, ref, 0, {})
     assert hy.frames_tracked >= qp.frames_tracked
     segs = hy.info.get("segments", [])

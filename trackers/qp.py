@@ -101,14 +101,24 @@ def flags_within(steps: np.ndarray, L: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class QPWeights:
-    """Objective weights (dimensionless multipliers on squared acceleration errors, m/s^2 or rad/s^2)."""
+    """Objective weights (dimensionless multipliers on squared acceleration errors, m/s^2 or rad/s^2).
+
+    ``stance`` (no slip of the support points) was 300 until session 3: so stiff that it held
+    the stance foot against the push-off (on a Bandai run the QP delivered 0.67 of body weight
+    where the reference's CoM needed 0.89 and 1.37 with ``stance=30``). Measured on the two
+    sweep sets of ``benchmarks/bench_tracking_sweep.py`` (clips tracked to the end, mean tracked
+    fraction, mean deviation of the tracked): 300: 20/50 0.70 97 mm and 13/34 0.71 88 mm;
+    50: 23/50 0.72 90 mm and 16/34 0.77 65 mm; 30: 21/50 0.71 82 mm and 15/34 0.76 66 mm;
+    10: 20/50. A lower pelvis-orientation weight restores the push-off too but loses balance
+    (``root_rot`` 3: 15/50, 1: 18/50).
+    """
 
     pose: float = 1.0
     root_pos: float = 1.0
     root_rot: float = 10.0
     com: float = 100.0
     angmom: float = 0.05
-    stance: float = 300.0
+    stance: float = 50.0
     swing: float = 30.0
     stance_rot: float = 0.0
     torque: float = 1e-4
