@@ -527,6 +527,16 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         if method == "trajopt+track":
             ref = Reference.from_qpos(model, traj.qpos, traj.qpos_fps, duration=motion.num_frames / motion.fps)
             chain = ("qp",)
+
+    def input_frames(tr: Any) -> int:
+        """Frames of the input tracked: ``trajopt+track`` tracks the optimised trajectory at its
+        own rate (30 Hz), so its count is converted to the input's frames before the failure."""
+        if method != "trajopt+track":
+            return int(tr.frames_tracked)
+        if tr.success or tr.fail_step is None:
+            return int(motion.num_frames)
+        return int(min(motion.num_frames, max(0, np.ceil(tr.fail_step * ref.dt * motion.fps - 1e-9))))
+
     if backend == "warp":
         from .warp import track_batch_warp
 
@@ -537,7 +547,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     elif method != "trajopt":
         for m in chain:
             tr, replans = track_with_replanning(m, model, ref, seed, dict(options))
-            attempts.append(Attempt(m if method != "trajopt+track" else "trajopt+track", bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s), replans))
+            attempts.append(Attempt(m if method != "trajopt+track" else "trajopt+track", bool(tr.success), input_frames(tr), tr.fail_reason, float(tr.wall_s), replans))
             if best is None or (tr.success and not best.success) or (not best.success and tr.frames_tracked > best.frames_tracked):
                 best, best_method = tr, (method if method == "trajopt+track" else (tr.method if m == "qp+mpc" else m))
             if tr.success:
@@ -547,7 +557,8 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         best_method = "trajopt"
     assert best is not None
     sim_fps = best.rate if isinstance(best, _TrajAsTrack) else 1.0 / float(model.opt.timestep)
-    n_out = motion.num_frames if best.success else max(1, min(motion.num_frames, int(best.frames_tracked)))
+    tracked = input_frames(best)
+    n_out = motion.num_frames if best.success else max(1, min(motion.num_frames, tracked))
     qpos_frames = resample_qpos(model, best.qpos, sim_fps, motion.fps, n_out=n_out)
     out = hum.motion_from_qpos(qpos_frames, motion.fps, motion.slice(0, n_out) if n_out < motion.num_frames else motion)
     out = out.replace(qpos=best.qpos, qpos_fps=sim_fps, mjcf=hum.mjcf)
@@ -572,7 +583,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         qvel=best.qvel,
         success=bool(best.success),
         frames=motion.num_frames,
-        frames_tracked=int(motion.num_frames if best.success else best.frames_tracked),
+        frames_tracked=int(motion.num_frames if best.success else tracked),
         method=best_method,
         fail_reason=best.fail_reason,
         residual_force_max=float(best.residual_force_max),

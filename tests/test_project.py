@@ -1,5 +1,7 @@
 """physproj.project: the output is a forward simulation driven by joint torques only."""
 
+import re
+
 import mujoco
 import numpy as np
 import pytest
@@ -122,3 +124,23 @@ def test_tracker_options_reach_only_the_trackers_that_take_them(walk):
     check_options(("qp+mpc", "mpc", "pd"), opts)
     with pytest.raises(UsageError, match="bogus.*valid: .*gains"):
         project(walk.motion, bogus=1)
+
+
+def test_trajopt_track_counts_input_frames():
+    """``trajopt+track`` tracks the optimised trajectory at its own rate (30 Hz); what it reports
+    (frames tracked, the attempt's frames, the output's length) is in the input's frames (here
+    20 fps), also when it fails (a 2 cm pose threshold, crossed 0.34 s into a walk)."""
+    from physproj.trackers import FailureCriteria
+
+    clip = generate("stand", duration=0.6, fps=20)
+    ok = project(clip.motion, method="trajopt+track", metrics=False)
+    assert ok.success and ok.frames_tracked == ok.frames == clip.motion.num_frames
+    assert [(a.method, a.frames_tracked) for a in ok.attempts] == [("trajopt", 12), ("trajopt+track", 12)]
+    walk = generate("walk", duration=0.6, fps=20)
+    bad = project(walk.motion, method="trajopt+track", metrics=False, criteria=FailureCriteria(max_pose_error=0.02))
+    assert not bad.success
+    step = int(re.search(r"step (\d+)", bad.fail_reason).group(1))
+    expect = int(np.ceil(step * 0.002 * 20 - 1e-9))
+    assert 0 < bad.frames_tracked == bad.attempts[-1].frames_tracked == expect < bad.frames
+    assert bad.frames_tracked < int(np.ceil(step * 0.002 * 30 - 1e-9))  # not the 30 Hz count
+    assert bad.motion.num_frames == expect
