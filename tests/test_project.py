@@ -85,14 +85,18 @@ def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp():
     at the hand-overs)."""
     from physproj.projection import prepare_reference, track_hybrid
     from physproj.trackers import Reference, model_layout, track
+    from physproj.trackers.qp import QPGains
 
     clip = generate("run", duration=2.5)
     hum, motion, _, _, grounded = prepare_reference(clip.motion)
     model = hum.model
     ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
-    qp = track(model, ref, method="qp")
-    assert not qp.success  # the premise: the QP alone falls on this run (and the MPC helps: 50 -> 62 frames)
-    hy = track_hybrid(model, ref, 0, {})
+    # gains under which the premise holds (the QP falls and the MPC's hand-over carries it
+    # further: 50 -> 62 frames); the stitching is what is tested, not the gains
+    gains = QPGains(step_adjust=0.5, step_adjust_max=0.25)
+    qp = track(model, ref, method="qp", gains=gains)
+    assert not qp.success  # the premise: the QP alone falls on this run
+    hy = track_hybrid(model, ref, 0, {"gains": gains})
     assert hy.frames_tracked >= qp.frames_tracked
     segs = hy.info.get("segments", [])
     assert [s[0] for s in segs][:2] == ["qp", "mpc"] and hy.method == "qp+mpc"

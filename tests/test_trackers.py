@@ -438,10 +438,20 @@ def test_qp_steps_in_place(model):
     r = track_qp(model, ref, schedule=s)
     assert r.success, r.fail_reason
     _assert_residual_free(model, r)
-    # in single support the lifted foot carries nothing, the other the weight
-    single = s.steps[: r.num_steps, 0] ^ s.steps[: r.num_steps, 1]
-    assert np.abs(r.contact_forces[single][:, :2, 2].min(axis=1)).max() < 1e-6
-    assert r.worst_deviation < 0.1
+    # in single support the lifted foot carries nothing, the other the weight, except in the last
+    # QPGains.early_contact (0.1 s) before the lifted foot's scheduled landing, where a foot that
+    # touches down early is supported at once
+    from physproj.trackers.qp import QPGains, flags_within
+
+    st = s.steps[: r.num_steps]
+    single = st[:, 0] ^ st[:, 1]
+    landing = flags_within(st, int(round(QPGains().early_contact / ref.dt)))
+    lifted_landing = np.where(st[:, 0], landing[:, 1], landing[:, 0])
+    assert np.abs(r.contact_forces[single & ~lifted_landing][:, :2, 2].min(axis=1)).max() < 1e-6
+    assert (single & ~lifted_landing).sum() > 0.5 * single.sum()
+    # the capture-point step adjustment (QPGains.step_adjust 1.0, up to 0.4 m) moves the feet
+    # off the spot a little: 0.118 m worst body deviation (0.1 with the session-2 gain 0.5)
+    assert r.worst_deviation < 0.15
 
 
 def test_qp_equations_of_motion_hold(model):

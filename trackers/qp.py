@@ -135,6 +135,11 @@ class QPGains:
     while another foot stands: foot placement, the only way to undo a lateral drift while walking
     (the ankles act only within the width of the foot). Capped at ``step_adjust_max`` metres; 0
     disables it. Without it the physproj humanoid's 10 s procedural walk fell after 5.5 s.
+    Session 3 (``benchmarks/bench_tracking_sweep.py``, sets a / b, tracked to the end, mean
+    fraction, mean deviation of the tracked): 0.5 / 0.25 m: 23/50 0.72 90 mm, 16/34 0.77 65 mm;
+    1.0 / 0.25: 23/50 0.73 105 mm, 17/34 0.77 77 mm; 1.0 / 0.4 (default): 24/50 0.74 110 mm,
+    19/34 0.78 88 mm; 1.5 / 0.25: 20/50, 15/34; 0.3 / 0.25: 20/50, 16/34. Catching more falls
+    costs ~20 mm of deviation.
     ``step_adjust_forward``: the same along the heading (default 0).
     ``anchor``: fraction of the stance feet's horizontal offset from the reference added to the
     CoM, root and swing targets; ``anchor_tau``: its low-pass time constant (s);
@@ -162,8 +167,8 @@ class QPGains:
     zeta: float = 1.0
     stance_damping: float = 20.0
     angmom: float = 5.0
-    step_adjust: float = 0.5
-    step_adjust_max: float = 0.25
+    step_adjust: float = 1.0
+    step_adjust_max: float = 0.4
     step_adjust_forward: float = 0.0
     anchor: float = 1.0
     anchor_tau: float = 0.1
