@@ -197,9 +197,20 @@ def _read_manifest(path: Path | None) -> dict[tuple[str, int], dict[str, Any]]:
     return out
 
 
-def _up_to_date(job: FileJob, old: dict[tuple[str, int], dict[str, Any]]) -> list[dict[str, Any]] | None:
+def _settings(options: CleanOptions) -> dict[str, Any]:
+    """The options that decide a clip's output, kept in the manifest: on resume a clip cleaned
+    with other settings (another ``--method``, ``--seed``, ``--smooth``...) is redone, not skipped."""
+    return {
+        "method": options.method, "seed": options.seed, "backend": options.backend, "to": options.to,
+        "window_s": options.window_s, "smooth_hz": options.smooth_hz, "keep_failed": options.keep_failed,
+    }
+
+
+def _up_to_date(job: FileJob, old: dict[tuple[str, int], dict[str, Any]], settings: dict[str, Any] | None = None) -> list[dict[str, Any]] | None:
     recs = [r for (inp, _), r in sorted(old.items()) if inp == str(job.input)]
     if not recs or any(r.get("status") not in ("ok", "skipped") for r in recs):
+        return None
+    if settings is not None and any(r.get("settings") != settings for r in recs):
         return None
     outs = {r.get("output") for r in recs}
     try:
@@ -212,8 +223,9 @@ def _up_to_date(job: FileJob, old: dict[tuple[str, int], dict[str, Any]]) -> lis
     return [dict(r, status="skipped") for r in recs]
 
 
-def _manifest_line(rec: dict[str, Any]) -> dict[str, Any]:
+def _manifest_line(rec: dict[str, Any], settings: dict[str, Any] | None = None) -> dict[str, Any]:
     return {
+        "settings": settings,
         "input": rec.get("input"),
         "index": rec.get("index", 0),
         "output": rec.get("output"),
@@ -287,7 +299,7 @@ def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOption
     todo: list[FileJob] = []
     records: list[dict[str, Any]] = list(failed)
     for j in jobs:
-        prev = _up_to_date(j, old)
+        prev = _up_to_date(j, old, _settings(options))
         if prev is not None:
             records.extend(prev)
         else:
@@ -319,7 +331,7 @@ def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOption
         _run_local(todo, options, on_done)
     records.sort(key=lambda r: (order.get(Path(r["input"]), -1), str(r["input"]), int(r.get("index", 0))))
     if manifest is not None:
-        lines = "".join(json.dumps(_manifest_line(r), sort_keys=False) + "\n" for r in records)
+        lines = "".join(json.dumps(_manifest_line(r, _settings(options)), sort_keys=False) + "\n" for r in records)
         write_atomic({manifest: lines.encode()})
     bad = [r for r in records if r.get("status") == "failed"]
     return CleanSummary(records, written, 3 if bad else 0)

@@ -58,3 +58,20 @@ def test_resume_after_interruption_leaves_no_partial_files(folder, tmp_path):
     assert again.exit_code == 3 and (out / "walk.npz").is_file()
     forced = clean([folder], out, CleanOptions(force=True))
     assert all(r["status"] != "skipped" for r in forced.records)
+
+
+def test_resume_redoes_clips_cleaned_with_other_settings(folder, tmp_path):
+    """The manifest keeps the settings that decide an output (method, seed, smoothing...): a re-run
+    with the same settings skips the clips done, one with other settings redoes them."""
+    out = tmp_path / "out"
+    clean([folder], out, CleanOptions())
+    lines = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
+    assert all(l["settings"]["method"] == "auto" and l["settings"]["smooth_hz"] == 0.0 for l in lines)
+
+    def status(summary):
+        return {r["input"].split("/")[-1]: r["status"] for r in summary.records}
+
+    assert status(clean([folder], out, CleanOptions()))["stand.npz"] == "skipped"
+    assert status(clean([folder], out, CleanOptions(smooth_hz=4.0)))["stand.npz"] == "ok"
+    assert status(clean([folder], out, CleanOptions(smooth_hz=4.0)))["stand.npz"] == "skipped"
+    assert status(clean([folder], out, CleanOptions(smooth_hz=4.0, seed=1)))["stand.npz"] == "ok"
