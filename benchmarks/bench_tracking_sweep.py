@@ -3,6 +3,7 @@
     python benchmarks/bench_tracking_sweep.py --set a                      # defaults
     python benchmarks/bench_tracking_sweep.py --set a --gains anchor_swing=1.0
     python benchmarks/bench_tracking_sweep.py --set b --weights pose=0.3 --method qp
+    python benchmarks/bench_tracking_sweep.py --set a --options ctrl_every=1 mu_scale=1.0
 
 Single clips flip both ways under small changes (a tracker on the edge of balance), so a
 tracker change is judged on the count over a set, and confirmed on the second, disjoint set:
@@ -53,6 +54,9 @@ def clips(name: str) -> list[Path]:
     return [f for f in sel if f.is_file()]
 
 
+_INT_OPTIONS = ("ctrl_every",)
+
+
 def _parse(items: list[str]) -> dict[str, float]:
     out = {}
     for it in items:
@@ -61,8 +65,8 @@ def _parse(items: list[str]) -> dict[str, float]:
     return out
 
 
-def _one(args: tuple[Path, dict[str, float], dict[str, float], str, float]) -> tuple[str, bool, float, float, float, str]:
-    f, gains, weights, method, seconds = args
+def _one(args: tuple[Path, dict[str, float], dict[str, float], dict[str, float], str, float]) -> tuple[str, bool, float, float, float, str]:
+    f, gains, weights, extra, method, seconds = args
     from physproj.io import load
     from physproj.projection import project
     from physproj.trackers.qp import QPGains, QPWeights
@@ -70,7 +74,7 @@ def _one(args: tuple[Path, dict[str, float], dict[str, float], str, float]) -> t
     m = load(f)[0]
     n = min(m.num_frames, int(seconds * m.fps))
     m = m.slice(0, n) if n < m.num_frames else m
-    opts: dict[str, Any] = {}
+    opts: dict[str, Any] = {k: (int(v) if float(v).is_integer() and k in _INT_OPTIONS else v) for k, v in extra.items()}
     if gains:
         opts["gains"] = QPGains(**gains)
     if weights:
@@ -87,20 +91,21 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--gains", nargs="*", default=[], metavar="NAME=VALUE", help="QPGains fields")
     ap.add_argument("--weights", nargs="*", default=[], metavar="NAME=VALUE", help="QPWeights fields")
+    ap.add_argument("--options", nargs="*", default=[], metavar="NAME=VALUE", help="other tracker keyword arguments (ctrl_every, mu_scale, contact_tol)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     a = ap.parse_args()
     if not DATA.is_dir():
         print(f"{DATA} not found: shared data absent; nothing to run")
         return 0
     files = clips(a.set)
-    gains, weights = _parse(a.gains), _parse(a.weights)
+    gains, weights, extra = _parse(a.gains), _parse(a.weights), _parse(a.options)
     with Pool(a.workers) as pool:
-        res = pool.map(_one, [(f, gains, weights, a.method, a.seconds) for f in files], chunksize=1)
+        res = pool.map(_one, [(f, gains, weights, extra, a.method, a.seconds) for f in files], chunksize=1)
     for name, ok, frac, dev, wall, why in res:
         print(f"{name[:45]:45s} {'ok' if ok else '--'} {frac:.2f} {dev:6.0f} mm {wall:5.1f} s  {'' if ok else why[:80]}")
     ok = [r for r in res if r[1]]
     dev = sum(r[3] for r in ok) / max(len(ok), 1)
-    print(f"set {a.set}, method {a.method}, gains {gains or 'default'}, weights {weights or 'default'}: "
+    print(f"set {a.set}, method {a.method}, gains {gains or 'default'}, weights {weights or 'default'}, options {extra or 'default'}: "
           f"{len(ok)}/{len(res)} tracked to the end, mean tracked fraction {sum(r[2] for r in res) / len(res):.3f}, "
           f"mean deviation of the tracked {dev:.0f} mm")
     return 0
