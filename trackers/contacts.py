@@ -31,7 +31,7 @@ count.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import mujoco
@@ -113,6 +113,21 @@ TOUCH_HEIGHT = 0.03
 TOUCH_MIN_S = 0.05
 
 
+def body_low_heights(model: mujoco.MjModel, qpos: np.ndarray, chunk: int = 1024) -> Iterator[np.ndarray]:
+    """Per chunk of ``chunk`` frames of ``qpos (T, nq)``: ``(T_c, nbody)`` lowest height of each
+    body's own collision geoms (inf for bodies without one). Chunked so that a 10-minute clip
+    does not hold every frame's geom frames at once."""
+    coll = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
+    geoms = np.nonzero(coll & (model.geom_type != mujoco.mjtGeom.mjGEOM_PLANE) & (model.geom_bodyid > 0))[0]
+    for t0 in range(0, qpos.shape[0], chunk):
+        kin = kinematics(model, qpos[t0 : t0 + chunk])
+        out = np.full((kin.geom_xpos.shape[0], model.nbody), np.inf)
+        for g in geoms:
+            b = int(model.geom_bodyid[g])
+            out[:, b] = np.minimum(out[:, b], lowest_geom_points(model, int(g), kin.geom_xpos[:, g], kin.geom_xmat[:, g])[:, 2])
+        yield out
+
+
 def reference_contact_bodies(
     model: mujoco.MjModel, qpos_frames: np.ndarray, fps: float, *, height: float = TOUCH_HEIGHT, min_s: float = TOUCH_MIN_S
 ) -> tuple[str, ...]:
@@ -132,19 +147,11 @@ def reference_contact_bodies(
     q = np.asarray(qpos_frames, dtype=float)
     if q.ndim != 2 or q.shape[0] == 0:
         return feet
-    kin = kinematics(model, q)
     need = min(max(1, int(np.ceil(min_s * fps))), q.shape[0])
-    extra = []
-    coll = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
-    for b in range(1, model.nbody):
-        if group[b] < len(foot_ids):
-            continue
-        geoms = np.nonzero((model.geom_bodyid == b) & coll & (model.geom_type != mujoco.mjtGeom.mjGEOM_PLANE))[0]
-        if not geoms.size:
-            continue
-        low = np.min([lowest_geom_points(model, int(g), kin.geom_xpos[:, g], kin.geom_xmat[:, g])[:, 2] for g in geoms], axis=0)
-        if int(np.count_nonzero(low < height)) >= need:
-            extra.append(_body_name(model, b))
+    counts = np.zeros(model.nbody, dtype=np.int64)
+    for low in body_low_heights(model, q):
+        counts += np.count_nonzero(low < height, axis=0)
+    extra = [_body_name(model, b) for b in range(1, model.nbody) if group[b] >= len(foot_ids) and counts[b] >= need]
     return tuple(feet) + tuple(extra)
 
 

@@ -118,15 +118,11 @@ def _yaw_frames(R: np.ndarray, axis: int = 0) -> np.ndarray:
 def _reference_low(model: mujoco.MjModel, frames: np.ndarray) -> np.ndarray:
     """``(nbody,)`` lowest height any of a body's own collision geoms reaches over ``frames (T, nq)``
     (inf for bodies without one)."""
-    from .contacts import lowest_geom_points
+    from .contacts import body_low_heights
 
     out = np.full(model.nbody, np.inf)
-    kin = kinematics(model, frames)
-    coll = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
-    for g in np.nonzero(coll & (model.geom_type != mujoco.mjtGeom.mjGEOM_PLANE))[0]:
-        b = int(model.geom_bodyid[g])
-        if b:
-            out[b] = min(out[b], float(lowest_geom_points(model, int(g), kin.geom_xpos[:, g], kin.geom_xmat[:, g])[:, 2].min()))
+    for low in body_low_heights(model, np.asarray(frames, dtype=float)):
+        out = np.minimum(out, low.min(axis=0))
     return out
 
 
