@@ -206,11 +206,11 @@ def _settings(options: CleanOptions) -> dict[str, Any]:
     }
 
 
-def _up_to_date(job: FileJob, old: dict[tuple[str, int], dict[str, Any]], settings: dict[str, Any] | None = None) -> list[dict[str, Any]] | None:
+def _up_to_date(job: FileJob, old: dict[tuple[str, int], dict[str, Any]], settings: dict[str, Any]) -> list[dict[str, Any]] | None:
     recs = [r for (inp, _), r in sorted(old.items()) if inp == str(job.input)]
     if not recs or any(r.get("status") not in ("ok", "skipped") for r in recs):
         return None
-    if settings is not None and any(r.get("settings") != settings for r in recs):
+    if any(r.get("settings") != settings for r in recs):
         return None
     outs = {r.get("output") for r in recs}
     try:
@@ -223,7 +223,7 @@ def _up_to_date(job: FileJob, old: dict[tuple[str, int], dict[str, Any]], settin
     return [dict(r, status="skipped") for r in recs]
 
 
-def _manifest_line(rec: dict[str, Any], settings: dict[str, Any] | None = None) -> dict[str, Any]:
+def _manifest_line(rec: dict[str, Any], settings: dict[str, Any]) -> dict[str, Any]:
     return {
         "settings": settings,
         "input": rec.get("input"),
@@ -296,10 +296,11 @@ def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOption
         target = resolve_output(target.path)
     manifest = _manifest_path(target)
     old = {} if options.force else _read_manifest(manifest)
+    settings = _settings(options)
     todo: list[FileJob] = []
     records: list[dict[str, Any]] = list(failed)
     for j in jobs:
-        prev = _up_to_date(j, old, _settings(options))
+        prev = _up_to_date(j, old, settings)
         if prev is not None:
             records.extend(prev)
         else:
@@ -331,7 +332,7 @@ def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOption
         _run_local(todo, options, on_done)
     records.sort(key=lambda r: (order.get(Path(r["input"]), -1), str(r["input"]), int(r.get("index", 0))))
     if manifest is not None:
-        lines = "".join(json.dumps(_manifest_line(r, _settings(options)), sort_keys=False) + "\n" for r in records)
+        lines = "".join(json.dumps(_manifest_line(r, settings), sort_keys=False) + "\n" for r in records)
         write_atomic({manifest: lines.encode()})
     bad = [r for r in records if r.get("status") == "failed"]
     return CleanSummary(records, written, 3 if bad else 0)

@@ -28,13 +28,10 @@ from scipy.ndimage import gaussian_filter1d, minimum_filter1d
 
 from .metrics.geometry import collision_geoms, kinematics, lowest_points
 
-__all__ = ["GroundedReference", "ground_reference", "smooth_qpos", "leading_glitch_frames", "GLITCH_SPEED", "SMOOTH_HZ"]
-
-#: Default cut-off (Hz) of :func:`smooth_qpos` for the tracked reference.
-SMOOTH_HZ = 8.0
+__all__ = ["GroundedReference", "ground_reference", "smooth_qpos", "leading_glitch_frames", "GLITCH_SPEED"]
 
 
-def smooth_qpos(model: mujoco.MjModel, qpos: np.ndarray, fps: float, cutoff_hz: float = SMOOTH_HZ) -> np.ndarray:
+def smooth_qpos(model: mujoco.MjModel, qpos: np.ndarray, fps: float, cutoff_hz: float) -> np.ndarray:
     """``(T, nq)`` ``qpos`` low-passed in time by a zero-phase Gaussian whose -3 dB point is
     ``cutoff_hz`` (sigma = sqrt(ln 2) / (2 pi f_c) s); quaternions (free and ball joints) are
     filtered sign-aligned, component-wise, and re-normalised.
@@ -42,7 +39,7 @@ def smooth_qpos(model: mujoco.MjModel, qpos: np.ndarray, fps: float, cutoff_hz: 
     Why: the tracker takes the reference's velocities and accelerations as feed-forward, and
     differencing amplifies measurement noise by ``fps`` and ``fps**2``: 4 mm of per-frame jitter
     at 30 fps is ~7 m/s^2 of acceleration noise (more at mocap's 120 fps). Human joint motion is
-    mostly below 6-8 Hz (walking below 6, running below 10), so an 8 Hz low-pass keeps the motion
+    mostly below 6-8 Hz (walking below 6, running below 10), so a 6-8 Hz low-pass keeps the motion
     and removes the noise. ``cutoff_hz <= 0`` or a cut-off at or above the Nyquist rate returns a
     copy.
     """

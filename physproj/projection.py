@@ -423,6 +423,7 @@ def prepare_reference(motion: Motion, *, ground: bool = True, smooth_hz: float =
     """
     from .preprocess import ground_reference, leading_glitch_frames, smooth_qpos
 
+    smooth_hz = smooth_option(smooth_hz)  # before the (slow) retargeting
     hum, motion, ref_qpos = retarget_to_humanoid(motion)
     model = hum.model
     held = leading_glitch_frames(motion.positions, motion.fps)
@@ -431,7 +432,7 @@ def prepare_reference(motion: Motion, *, ground: bool = True, smooth_hz: float =
         track_qpos = ref_qpos.copy()
         track_qpos[:held] = ref_qpos[held]
     if smooth_hz:
-        track_qpos = smooth_qpos(model, track_qpos, motion.fps, smooth_option(smooth_hz))
+        track_qpos = smooth_qpos(model, track_qpos, motion.fps, smooth_hz)
     grounded = ground_reference(
         model, track_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
         root_qpos=int(model.jnt_qposadr[0]), fix_floor=ground, fix_skate=ground,
@@ -496,7 +497,6 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         raise UsageError(f"the warp backend runs methods: auto, {', '.join(WARP_METHODS)}; got {method!r}")
     from .windowed import windowed_or_none  # long clips (or window_s=): bounded memory, physproj/windowed.py
 
-    smooth_hz = smooth_option(smooth_hz)
     windowed = windowed_or_none(motion, method, seed=seed, backend=backend, metrics=metrics, ground=ground, smooth_hz=smooth_hz, options=options)
     if windowed is not None:
         return windowed
@@ -529,12 +529,12 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
             chain = ("qp",)
 
     def input_frames(tr: Any) -> int:
-        """Frames of the input tracked: ``trajopt+track`` tracks the optimised trajectory at its
-        own rate (30 Hz), so its count is converted to the input's frames before the failure."""
-        if method != "trajopt+track":
-            return int(tr.frames_tracked)
-        if tr.success or tr.fail_step is None:
+        """Input frames before the failure (all when tracked): counted from the failure step, not
+        on the tracked reference's frames, which ``trajopt+track`` has at the optimum's 30 Hz."""
+        if tr.success:
             return int(motion.num_frames)
+        if tr.fail_step is None:
+            return int(tr.frames_tracked)
         return int(min(motion.num_frames, max(0, np.ceil(tr.fail_step * ref.dt * motion.fps - 1e-9))))
 
     if backend == "warp":
