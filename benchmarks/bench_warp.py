@@ -51,6 +51,8 @@ VARIANTS = {
     "tol1e-4": ("solver tolerance 1e-6 -> 1e-4", {"tolerance": 1e-4}),
     "dt4ms": ("timestep 2 ms -> 4 ms (half the steps)", {"timestep": 0.004}),
     "dt4ms+iter10": ("timestep 4 ms, iterations 10", {"timestep": 0.004, "iterations": 10}),
+    "dt3ms": ("timestep 2 ms -> 3 ms", {"timestep": 0.003}),
+    "euler": ("integrator implicitfast -> Euler", {"integrator": 0}),
     "ls10": ("line-search iterations 50 -> 10", {"ls_iterations": 10}),
     "cg": ("solver Newton -> CG", {"solver": 1}),
     "elliptic": ("friction cone pyramidal -> elliptic", {"cone": 1}),

@@ -22,6 +22,8 @@ in ~30 s.
 
 from __future__ import annotations
 
+import os
+
 import mujoco
 import numpy as np
 import pytest
@@ -38,7 +40,9 @@ from physproj.warp.backend import make_batch_data, put_batched_model, structure_
 from physproj.warp.batch import _pd_default, _prepare  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
-DEV = "cpu"
+#: Warp device of these tests: Warp's CPU device (CI has no GPU); PHYSPROJ_WARP_TEST_DEVICE=cuda:0 runs
+#: them on a GPU with the same tolerances.
+DEV = os.environ.get("PHYSPROJ_WARP_TEST_DEVICE", "cpu")
 
 
 @pytest.fixture(scope="module")
