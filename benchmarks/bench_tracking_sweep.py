@@ -92,12 +92,13 @@ def main() -> int:
     ap.add_argument("--gains", nargs="*", default=[], metavar="NAME=VALUE", help="QPGains fields")
     ap.add_argument("--weights", nargs="*", default=[], metavar="NAME=VALUE", help="QPWeights fields")
     ap.add_argument("--options", nargs="*", default=[], metavar="NAME=VALUE", help="other tracker keyword arguments (ctrl_every, mu_scale, contact_tol)")
+    ap.add_argument("--only", default="", metavar="SUBSTRING", help="only the set's clips whose file name contains this (e.g. _run_)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     a = ap.parse_args()
     if not DATA.is_dir():
         print(f"{DATA} not found: shared data absent; nothing to run")
         return 0
-    files = clips(a.set)
+    files = [f for f in clips(a.set) if a.only in f.name]
     gains, weights, extra = _parse(a.gains), _parse(a.weights), _parse(a.options)
     with Pool(a.workers) as pool:
         res = pool.map(_one, [(f, gains, weights, extra, a.method, a.seconds) for f in files], chunksize=1)

@@ -99,6 +99,17 @@ def flags_within(steps: np.ndarray, L: int) -> np.ndarray:
     return (cs[np.minimum(idx + 1 + L, st.shape[0])] - cs[np.minimum(idx + 1, st.shape[0])]) > 0
 
 
+def flags_before(steps: np.ndarray, L: int) -> np.ndarray:
+    """``(N, B)`` bool: ``out[i] = any(steps[max(0, i - L) : i])`` (a flag was on within ``L``
+    steps before ``i``), through a cumulative count: O(N B)."""
+    st = np.asarray(steps, bool)
+    if L <= 0 or not st.size:
+        return np.zeros_like(st)
+    cs = np.concatenate([np.zeros((1, st.shape[1]), int), np.cumsum(st, axis=0)], axis=0)
+    idx = np.arange(st.shape[0])
+    return (cs[idx] - cs[np.maximum(idx - L, 0)]) > 0
+
+
 @dataclass(frozen=True)
 class QPWeights:
     """Objective weights (dimensionless multipliers on squared acceleration errors, m/s^2 or rad/s^2).
@@ -174,6 +185,9 @@ class QPGains:
     anchor_tau: float = 0.1
     anchor_swing: float = 0.8
     early_contact: float = 0.1
+    late_contact: float = 0.0
+    min_support: float = 0.0
+    flight_adjust: bool = False
 
     def kp_kd(self, f: float) -> tuple[float, float]:
         w = 2 * np.pi * f
@@ -283,6 +297,8 @@ class QPController:
         self.nb = len(schedule.body_ids)
         # flags "landing within early_contact seconds" (see QPGains.early_contact)
         self._soon = flags_within(schedule.steps, int(round(self.g.early_contact / reference.dt)))
+        # flags "lifted within late_contact seconds" (see QPGains.late_contact)
+        self._late = flags_before(schedule.steps, int(round(self.g.late_contact / reference.dt)))
         # which root-body axis is "forward" (skeletons differ: Bandai's pelvis x is vertical)
         kin = kinematics(model, reference.qpos_frames)
         Rr = kin.xmat[:, layout.root_body]
@@ -399,7 +415,7 @@ class QPController:
 
         # support points of the scheduled bodies that MuJoCo has touching the floor (a foot
         # hovering a few millimetres up cannot push: it stays in landing mode until it touches)
-        sched = self.sched.steps[i] | self._soon[i]
+        sched = self.sched.steps[i] | self._soon[i] | self._late[i]
         touching = self._touching(d)
         pts, pbod, pgrp = support_points(m, d, self.geo, sched & touching, self.tol, hull=True)
         P = len(pts)
@@ -462,9 +478,9 @@ class QPController:
 
         # ---- foot placement: swing targets shifted by the capture-point error
         step_shift = np.zeros(2)
-        if g.step_adjust and stance.any() and not stance.all():
+        if g.step_adjust and (stance.any() or g.flight_adjust) and not stance.all():
             com = d.subtree_com[lay.root_body]
-            h = max(float(com[2] - pts[:, 2].mean()), 0.1)
+            h = max(float(com[2] - (pts[:, 2].mean() if P else 0.0)), 0.1)
             w0 = np.sqrt(-lay.gravity[2] / h) if lay.gravity[2] < 0 else 1.0
             dv_com = d.subtree_linvel[lay.root_body, :2] - cache.comvel[kc, :2]
             e_cp = (com[:2] - cache.com[kc, :2] - off) + dv_com / w0
@@ -536,11 +552,13 @@ class QPController:
                 fq -= w.stance * jacp.T @ target
             JcTG = np.einsum("pin,ik->npk", Jp, self.G).reshape(nv, nb4)
 
+        # a supporting contact stays loaded: total normal force >= min_support x body weight
+        fz_min = g.min_support * self.mass * -lay.gravity[2] if P and g.min_support > 0 else 0.0
         t1 = time.perf_counter()
         if self.eliminate_tau:
-            ok, qacc, tau_x, beta_x = self._solve_eliminated(Hq, fq, Hx, fx, M, c, JcTG, nb4)
+            ok, qacc, tau_x, beta_x = self._solve_eliminated(Hq, fq, Hx, fx, M, c, JcTG, nb4, fz_min)
         else:
-            ok, qacc, tau_x, beta_x = self._solve_full(Hq, fq, Hx, fx, M, c, JcTG, nb4)
+            ok, qacc, tau_x, beta_x = self._solve_full(Hq, fq, Hx, fx, M, c, JcTG, nb4, fz_min)
         t2 = time.perf_counter()
         if ok:
             status = "optimal"
@@ -570,7 +588,7 @@ class QPController:
         )
 
 
-    def _solve_full(self, Hq, fq, Hx, fx, M, c, JcTG, nb4):
+    def _solve_full(self, Hq, fq, Hx, fx, M, c, JcTG, nb4, fz_min=0.0):
         """x = [qacc, tau, beta]; all nv rows of the equations of motion as equality constraints."""
         nv = self.nv
         n = nv + Hx.shape[0]
@@ -581,14 +599,19 @@ class QPController:
         Aeq = np.hstack([M, -self.B, -JcTG])
         lb = np.r_[np.full(nv, -np.inf), self.lo, np.zeros(nb4)]
         ub = np.r_[np.full(nv, np.inf), self.hi, np.full(nb4, np.inf)]
-        sol = qpsolvers.solve_problem(qpsolvers.Problem(H, f, None, None, Aeq, -c, lb, ub), solver=self.solver)
+        Gi = hi = None
+        if fz_min > 0:  # -sum f_z <= -fz_min
+            Gi = np.zeros((1, n))
+            Gi[0, nv + self.nu :] = -np.tile(self.G[2], nb4 // 4)
+            hi = np.array([-fz_min])
+        sol = qpsolvers.solve_problem(qpsolvers.Problem(H, f, Gi, hi, Aeq, -c, lb, ub), solver=self.solver)
         ok = bool(sol.found) and sol.x is not None and bool(np.all(np.isfinite(sol.x)))
         if not ok:
             return False, None, None, None
         x = sol.x
         return True, x[:nv], x[nv : nv + self.nu], x[nv + self.nu :]
 
-    def _solve_eliminated(self, Hq, fq, Hx, fx, M, c, JcTG, nb4):
+    def _solve_eliminated(self, Hq, fq, Hx, fx, M, c, JcTG, nb4, fz_min=0.0):
         """z = [beta, qacc]; the joint rows of the equations of motion give tau exactly,
 
             tau = Binv (M_J qacc + c_J - (Jc^T G)_J beta) = T z + t0,
@@ -625,11 +648,23 @@ class QPController:
             bl = np.r_[np.zeros(nb4), self.lo - t0, beq]
             sense = np.zeros(nb4 + nu + len(Rd), dtype=np.intc)
             sense[nb4 + nu :] = 5  # equality
+            if fz_min > 0:  # sum f_z >= fz_min
+                row = np.zeros((1, n))
+                row[0, :nb4] = np.tile(self.G[2], nb4 // 4)
+                A = np.vstack([A, row])
+                bu = np.r_[bu, np.inf]
+                bl = np.r_[bl, fz_min]
+                sense = np.r_[sense, np.zeros(1, dtype=np.intc)]
             z, _, flag, _ = daqp.solve(H, f, A, bu, bl, sense)
             ok = flag > 0 and bool(np.all(np.isfinite(z)))
         else:
             G = np.vstack([T, -T])
             h = np.r_[self.hi - t0, t0 - self.lo]
+            if fz_min > 0:
+                row = np.zeros((1, n))
+                row[0, :nb4] = -np.tile(self.G[2], nb4 // 4)
+                G = np.vstack([G, row])
+                h = np.r_[h, -fz_min]
             fin = np.isfinite(h)
             lb = np.r_[np.zeros(nb4), np.full(nv, -np.inf)]
             ub = np.full(n, np.inf)
