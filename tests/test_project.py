@@ -91,12 +91,12 @@ def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp():
     hum, motion, _, _, grounded = prepare_reference(clip.motion)
     model = hum.model
     ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
-    # gains under which the premise holds (the QP falls and the MPC's hand-over carries it
-    # further: 50 -> 62 frames); the stitching is what is tested, not the gains
-    gains = QPGains(step_adjust=0.5, step_adjust_max=0.25)
-    qp = track(model, ref, method="qp", gains=gains)
+    # session-2 gains, under which the premise holds (the QP falls and the MPC's hand-over
+    # carries it further); the stitching is what is tested, not the gains (the defaults track it)
+    opts = {"gains": QPGains(step_adjust=0.5, step_adjust_max=0.25, step_adjust_forward=0.0, flight_adjust=False)}
+    qp = track(model, ref, method="qp", **opts)
     assert not qp.success  # the premise: the QP alone falls on this run
-    hy = track_hybrid(model, ref, 0, {"gains": gains})
+    hy = track_hybrid(model, ref, 0, opts)
     assert hy.frames_tracked >= qp.frames_tracked
     segs = hy.info.get("segments", [])
     assert [s[0] for s in segs][:2] == ["qp", "mpc"] and hy.method == "qp+mpc"

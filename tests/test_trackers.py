@@ -449,8 +449,8 @@ def test_qp_steps_in_place(model):
     lifted_landing = np.where(st[:, 0], landing[:, 1], landing[:, 0])
     assert np.abs(r.contact_forces[single & ~lifted_landing][:, :2, 2].min(axis=1)).max() < 1e-6
     assert (single & ~lifted_landing).sum() > 0.5 * single.sum()
-    # the capture-point step adjustment (QPGains.step_adjust 1.0, up to 0.4 m) moves the feet
-    # off the spot a little: 0.118 m worst body deviation (0.1 with the session-2 gain 0.5)
+    # the capture-point step adjustment (QPGains.step_adjust 1.0, up to 0.4 m; forward 0.6) moves
+    # the feet off the spot a little: 0.056 m worst body deviation (0.118 with the session-3 gains)
     assert r.worst_deviation < 0.15
 
 

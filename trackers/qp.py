@@ -33,8 +33,8 @@ level, ``a* = a_ref + w^2 e + 2 zeta w e_dot`` with ``w = 2 pi f`` from :class:`
 * contact bodies not in stance (swing, or scheduled but not yet down): 6-D pose toward the
   reference pose, the reference foot moved vertically so that a scheduled foot's lowest point is
   2 mm into the floor (it lands and becomes stance) and a swing foot's is not below it, and
-  sideways by the capture-point error while another body stands (foot placement,
-  :class:`QPGains`);
+  by the capture-point error (sideways and, with a smaller gain, forward; in stance and in
+  flight): foot placement, :class:`QPGains`;
 * support anchoring (:class:`QPGains` ``anchor``, default 1): the CoM and root targets are moved
   horizontally by the low-passed (``anchor_tau``) offset of the stance feet from their reference
   positions, so the targets stay consistent with where the humanoid actually stands; the
@@ -99,17 +99,6 @@ def flags_within(steps: np.ndarray, L: int) -> np.ndarray:
     return (cs[np.minimum(idx + 1 + L, st.shape[0])] - cs[np.minimum(idx + 1, st.shape[0])]) > 0
 
 
-def flags_before(steps: np.ndarray, L: int) -> np.ndarray:
-    """``(N, B)`` bool: ``out[i] = any(steps[max(0, i - L) : i])`` (a flag was on within ``L``
-    steps before ``i``), through a cumulative count: O(N B)."""
-    st = np.asarray(steps, bool)
-    if L <= 0 or not st.size:
-        return np.zeros_like(st)
-    cs = np.concatenate([np.zeros((1, st.shape[1]), int), np.cumsum(st, axis=0)], axis=0)
-    idx = np.arange(st.shape[0])
-    return (cs[idx] - cs[np.maximum(idx - L, 0)]) > 0
-
-
 @dataclass(frozen=True)
 class QPWeights:
     """Objective weights (dimensionless multipliers on squared acceleration errors, m/s^2 or rad/s^2).
@@ -122,12 +111,20 @@ class QPWeights:
     50: 23/50 0.72 90 mm and 16/34 0.77 65 mm; 30: 21/50 0.71 82 mm and 15/34 0.76 66 mm;
     10: 20/50. A lower pelvis-orientation weight restores the push-off too but loses balance
     (``root_rot`` 3: 15/50, 1: 18/50).
+
+    ``com`` 100 -> 300 (session 4, with :class:`QPGains` ``step_adjust_forward`` 0.6 and
+    ``flight_adjust``): on a Bandai run the pose task (all joints at weight 1) outvoted the CoM
+    task: the QP pushed the body forward (-1 to -3 m/s^2) while the CoM task asked +8 to +15 to
+    brake, and each stance added 0.3-0.5 m/s of speed until the root drifted off. Sets a / b of
+    ``benchmarks/bench_tracking_sweep.py`` (tracked to the end, mean fraction): com 100 with the
+    foot-placement changes 27/50 0.78; com 200: 28/50; 300: 28/50 0.78 and 22/34 0.87; 500:
+    26/50; 1000: 20/50 (the pose then falls apart); com 300 without them 19/50.
     """
 
     pose: float = 1.0
     root_pos: float = 1.0
     root_rot: float = 10.0
-    com: float = 100.0
+    com: float = 300.0
     angmom: float = 0.05
     stance: float = 50.0
     swing: float = 30.0
@@ -151,7 +148,14 @@ class QPGains:
     1.0 / 0.25: 23/50 0.73 105 mm, 17/34 0.77 77 mm; 1.0 / 0.4 (default): 24/50 0.74 110 mm,
     19/34 0.78 88 mm; 1.5 / 0.25: 20/50, 15/34; 0.3 / 0.25: 20/50, 16/34. Catching more falls
     costs ~20 mm of deviation.
-    ``step_adjust_forward``: the same along the heading (default 0).
+    ``step_adjust_forward``: the same along the heading. ``flight_adjust``: also adjust while no
+    foot stands (the flight phase of a run, where a runner's next footfall is decided; the
+    support height is then the floor). Session 4, both on, forward 0.6 (sets a / b, tracked to
+    the end, mean fraction): 28/50 0.78 and 22/34 0.87 against 22/50 0.71 and 18/34 0.78 with
+    forward 0 and stance-only adjustment (com 300 in both; forward 0.4: 28/50, 0.8: 28/50; flight
+    alone with forward 0: 1/10 runs, forward 0.6 in stance only: 25/50). A runner that lands its
+    foot behind the CoM cannot brake without pitching forward; stepping further ahead when too
+    fast is the only way back (Raibert's foot placement).
     ``anchor``: fraction of the stance feet's horizontal offset from the reference added to the
     CoM, root and swing targets; ``anchor_tau``: its low-pass time constant (s);
     ``anchor_swing``: the fraction of that offset the swing-foot targets take (the CoM and root
@@ -180,14 +184,12 @@ class QPGains:
     angmom: float = 5.0
     step_adjust: float = 1.0
     step_adjust_max: float = 0.4
-    step_adjust_forward: float = 0.0
+    step_adjust_forward: float = 0.6
     anchor: float = 1.0
     anchor_tau: float = 0.1
     anchor_swing: float = 0.8
     early_contact: float = 0.1
-    late_contact: float = 0.0
-    min_support: float = 0.0
-    flight_adjust: bool = False
+    flight_adjust: bool = True
 
     def kp_kd(self, f: float) -> tuple[float, float]:
         w = 2 * np.pi * f
@@ -297,8 +299,6 @@ class QPController:
         self.nb = len(schedule.body_ids)
         # flags "landing within early_contact seconds" (see QPGains.early_contact)
         self._soon = flags_within(schedule.steps, int(round(self.g.early_contact / reference.dt)))
-        # flags "lifted within late_contact seconds" (see QPGains.late_contact)
-        self._late = flags_before(schedule.steps, int(round(self.g.late_contact / reference.dt)))
         # which root-body axis is "forward" (skeletons differ: Bandai's pelvis x is vertical)
         kin = kinematics(model, reference.qpos_frames)
         Rr = kin.xmat[:, layout.root_body]
@@ -415,7 +415,7 @@ class QPController:
 
         # support points of the scheduled bodies that MuJoCo has touching the floor (a foot
         # hovering a few millimetres up cannot push: it stays in landing mode until it touches)
-        sched = self.sched.steps[i] | self._soon[i] | self._late[i]
+        sched = self.sched.steps[i] | self._soon[i]
         touching = self._touching(d)
         pts, pbod, pgrp = support_points(m, d, self.geo, sched & touching, self.tol, hull=True)
         P = len(pts)
@@ -484,9 +484,9 @@ class QPController:
             w0 = np.sqrt(-lay.gravity[2] / h) if lay.gravity[2] < 0 else 1.0
             dv_com = d.subtree_linvel[lay.root_body, :2] - cache.comvel[kc, :2]
             e_cp = (com[:2] - cache.com[kc, :2] - off) + dv_com / w0
-            # sideways part only (perpendicular to the root's heading): forward errors are
-            # corrected well enough by the stance leg, and shortening or lengthening steps made
-            # slow walks fall
+            # sideways at full gain (perpendicular to the root's heading), forward at
+            # step_adjust_forward: with the stance-only adjustment of session 3 a forward gain made
+            # slow walks fall; with the flight phases adjusted too it keeps runs from speeding up
             fwd = self.fwd_sign * d.xmat[lay.root_body].reshape(3, 3)[:2, self.fwd_axis]
             fwd = fwd / max(float(np.linalg.norm(fwd)), 1e-9)
             side = np.array([-fwd[1], fwd[0]])
@@ -552,13 +552,11 @@ class QPController:
                 fq -= w.stance * jacp.T @ target
             JcTG = np.einsum("pin,ik->npk", Jp, self.G).reshape(nv, nb4)
 
-        # a supporting contact stays loaded: total normal force >= min_support x body weight
-        fz_min = g.min_support * self.mass * -lay.gravity[2] if P and g.min_support > 0 else 0.0
         t1 = time.perf_counter()
         if self.eliminate_tau:
-            ok, qacc, tau_x, beta_x = self._solve_eliminated(Hq, fq, Hx, fx, M, c, JcTG, nb4, fz_min)
+            ok, qacc, tau_x, beta_x = self._solve_eliminated(Hq, fq, Hx, fx, M, c, JcTG, nb4)
         else:
-            ok, qacc, tau_x, beta_x = self._solve_full(Hq, fq, Hx, fx, M, c, JcTG, nb4, fz_min)
+            ok, qacc, tau_x, beta_x = self._solve_full(Hq, fq, Hx, fx, M, c, JcTG, nb4)
         t2 = time.perf_counter()
         if ok:
             status = "optimal"
@@ -588,7 +586,7 @@ class QPController:
         )
 
 
-    def _solve_full(self, Hq, fq, Hx, fx, M, c, JcTG, nb4, fz_min=0.0):
+    def _solve_full(self, Hq, fq, Hx, fx, M, c, JcTG, nb4):
         """x = [qacc, tau, beta]; all nv rows of the equations of motion as equality constraints."""
         nv = self.nv
         n = nv + Hx.shape[0]
@@ -599,19 +597,14 @@ class QPController:
         Aeq = np.hstack([M, -self.B, -JcTG])
         lb = np.r_[np.full(nv, -np.inf), self.lo, np.zeros(nb4)]
         ub = np.r_[np.full(nv, np.inf), self.hi, np.full(nb4, np.inf)]
-        Gi = hi = None
-        if fz_min > 0:  # -sum f_z <= -fz_min
-            Gi = np.zeros((1, n))
-            Gi[0, nv + self.nu :] = -np.tile(self.G[2], nb4 // 4)
-            hi = np.array([-fz_min])
-        sol = qpsolvers.solve_problem(qpsolvers.Problem(H, f, Gi, hi, Aeq, -c, lb, ub), solver=self.solver)
+        sol = qpsolvers.solve_problem(qpsolvers.Problem(H, f, None, None, Aeq, -c, lb, ub), solver=self.solver)
         ok = bool(sol.found) and sol.x is not None and bool(np.all(np.isfinite(sol.x)))
         if not ok:
             return False, None, None, None
         x = sol.x
         return True, x[:nv], x[nv : nv + self.nu], x[nv + self.nu :]
 
-    def _solve_eliminated(self, Hq, fq, Hx, fx, M, c, JcTG, nb4, fz_min=0.0):
+    def _solve_eliminated(self, Hq, fq, Hx, fx, M, c, JcTG, nb4):
         """z = [beta, qacc]; the joint rows of the equations of motion give tau exactly,
 
             tau = Binv (M_J qacc + c_J - (Jc^T G)_J beta) = T z + t0,
@@ -648,23 +641,11 @@ class QPController:
             bl = np.r_[np.zeros(nb4), self.lo - t0, beq]
             sense = np.zeros(nb4 + nu + len(Rd), dtype=np.intc)
             sense[nb4 + nu :] = 5  # equality
-            if fz_min > 0:  # sum f_z >= fz_min
-                row = np.zeros((1, n))
-                row[0, :nb4] = np.tile(self.G[2], nb4 // 4)
-                A = np.vstack([A, row])
-                bu = np.r_[bu, np.inf]
-                bl = np.r_[bl, fz_min]
-                sense = np.r_[sense, np.zeros(1, dtype=np.intc)]
             z, _, flag, _ = daqp.solve(H, f, A, bu, bl, sense)
             ok = flag > 0 and bool(np.all(np.isfinite(z)))
         else:
             G = np.vstack([T, -T])
             h = np.r_[self.hi - t0, t0 - self.lo]
-            if fz_min > 0:
-                row = np.zeros((1, n))
-                row[0, :nb4] = -np.tile(self.G[2], nb4 // 4)
-                G = np.vstack([G, row])
-                h = np.r_[h, -fz_min]
             fin = np.isfinite(h)
             lb = np.r_[np.zeros(nb4), np.full(nv, -np.inf)]
             ub = np.full(n, np.inf)

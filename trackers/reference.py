@@ -8,7 +8,7 @@ A :class:`Reference` holds the kinematic clip as MuJoCo generalized coordinates 
   hemisphere, and normalizing);
 * velocities: central differences of the *frames* with :func:`mujoco.mj_differentiatePos`
   (quaternion-correct: the rotational part is the angular velocity MuJoCo uses, not a
-  difference of quaternion components), second-order one-sided at the ends; then linear interpolation to
+  difference of quaternion components), one-sided at the ends; then linear interpolation to
   the simulation steps;
 * accelerations: second differences of the frames (difference of the forward and backward
   velocities), then linear interpolation.
@@ -156,11 +156,6 @@ class Reference:
                 acc_f[1:-1] = (fwd[1:] - fwd[:-1]) * fps
                 acc_f[0] = acc_f[1]
                 acc_f[-1] = acc_f[-2]
-                # second-order one-sided differences at the ends (exact for a parabola: a clip
-                # that starts in flight starts with its true vertical velocity, which the
-                # interval velocity underestimates by g / (2 fps))
-                vel_f[0] = 1.5 * fwd[0] - 0.5 * fwd[1]
-                vel_f[-1] = 1.5 * fwd[-1] - 0.5 * fwd[-2]
 
         N = int(np.floor(duration / dt + 1e-9)) + 1
         times = np.arange(N) * dt
