@@ -28,7 +28,7 @@ from scipy.ndimage import gaussian_filter1d, minimum_filter1d
 
 from .metrics.geometry import collision_geoms, kinematics, lowest_points
 
-__all__ = ["GroundedReference", "ground_reference", "smooth_qpos", "leading_glitch_frames", "GLITCH_SPEED"]
+__all__ = ["GroundedReference", "ground_reference", "hover_drop", "smooth_qpos", "leading_glitch_frames", "GLITCH_SPEED"]
 
 
 def smooth_qpos(model: mujoco.MjModel, qpos: np.ndarray, fps: float, cutoff_hz: float) -> np.ndarray:
@@ -95,13 +95,17 @@ def ground_reference(
     fix_skate: bool = True,
     stance_floor: bool = False,
     max_foot_tilt: float = 30.0,
+    fix_hover: bool = True,
+    hover_height: float = 0.03,
 ) -> GroundedReference:
     """Ground ``qpos (T, nq)`` at ``fps``; ``foot_groups`` lists each foot's geom ids.
 
     ``root_qpos`` is the qpos address of the free joint (position xyz first). ``stance_floor``:
     put every standing foot on the floor (:func:`_stance_floor`), for data whose floor is known
     and whose floating stance feet are an artifact (generated HumanML3D-convention motion).
-    ``max_foot_tilt`` (degrees): see :func:`_support_heights`.
+    ``max_foot_tilt`` (degrees): see :func:`_support_heights`. ``fix_hover``: put the lowest
+    point on the floor through every airborne stretch that is no flight (:func:`hover_drop`,
+    ``hover_height``).
     """
     q = np.array(qpos, dtype=float)
     T = q.shape[0]
@@ -119,6 +123,10 @@ def ground_reference(
             floor = _stance_floor(model, kin, foot_groups, fps, low, floor)
         # The smoothing must not push any frame below the floor it is meant to fix.
         floor = np.minimum(floor, low)
+        if fix_hover and T > 2:
+            drop = hover_drop(low - floor, _com_height(model, q, root_qpos) - floor, fps, height=hover_height)
+            if drop.any():  # eased in and out (no step in the root height), never below the floor
+                floor = np.minimum(floor + gaussian_filter1d(drop, sigma=max(1.0, 0.05 * fps), mode="nearest"), low)
         q[:, root_qpos + 2] -= floor
     slide = np.zeros((T, 2))
     planted = np.zeros((T, len(foot_groups)), dtype=bool)
@@ -153,6 +161,56 @@ def ground_reference(
             slide = gaussian_filter1d(slide, sigma=smooth_s * fps, axis=0, mode="nearest")
         q[:, root_qpos : root_qpos + 2] += slide
     return GroundedReference(q, floor, slide, planted)
+
+
+def _com_height(model: mujoco.MjModel, qpos: np.ndarray, root_qpos: int) -> np.ndarray:
+    """``(T,)`` height of the centre of mass of the root's subtree (the humanoid)."""
+    d = mujoco.MjData(model)
+    root = int(model.jnt_bodyid[int(np.argmax(model.jnt_qposadr == root_qpos))]) if model.njnt else 0
+    out = np.empty(qpos.shape[0])
+    for t in range(qpos.shape[0]):
+        d.qpos[:] = qpos[t]
+        mujoco.mj_kinematics(model, d)
+        mujoco.mj_comPos(model, d)
+        out[t] = d.subtree_com[root, 2]
+    return out
+
+
+def hover_drop(feet: np.ndarray, com_z: np.ndarray, fps: float, *, height: float = 0.03, min_s: float = 0.2, min_gravity: float = 0.5) -> np.ndarray:
+    """``(T,)`` extra downward shift that puts the lowest point on the floor where the clip hovers.
+
+    ``feet (T,)``: the lowest body point's height above the floor (feet or anything else that
+    supports: a roll's back), ``com_z (T,)`` the CoM height, at ``fps``. In a flight the CoM
+    falls freely: a parabola with curvature ``-g / 2``. An airborne stretch (the whole body above
+    ``height``) of at least ``min_s`` seconds whose least-squares parabola bends with less than
+    ``min_gravity`` x g is a hover, not a flight (generated motion lifts the whole body for a
+    while: a 0.7 s float at 1 m CoM height in a diffusion sample, where a real flight that long
+    rises 0.6 m). Its frames are shifted down by the lowest point's height, so the body stands on
+    the floor and the tracker plans a stance instead of a flight that physics cannot produce.
+    Real flights pass (a retargeted DeepMimic backflip or spin kick bends with 0.8-1.3 g: the
+    humanoid's mass distribution is not the data's), and so does anything shorter than
+    ``min_s``.
+    """
+    feet = np.asarray(feet, dtype=float)
+    T = feet.shape[0]
+    drop = np.zeros(T)
+    air = feet > height
+    n_min = max(3, int(np.ceil(min_s * fps)))
+    t = 0
+    while t < T:
+        if not air[t]:
+            t += 1
+            continue
+        e = t
+        while e < T and air[e]:
+            e += 1
+        if e - t >= n_min:
+            tt = np.arange(e - t) / fps
+            c2 = np.polyfit(tt, com_z[t:e], 2)[0]
+            if -2.0 * c2 < min_gravity * 9.81:
+                drop[t:e] = feet[t:e]
+        t = e
+    return drop
 
 
 def _support_heights(kin, geoms: np.ndarray, low: np.ndarray, foot_groups: list[tuple[int, ...]], max_tilt: float) -> np.ndarray:

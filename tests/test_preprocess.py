@@ -43,8 +43,9 @@ def test_stance_floor_lands_feet_that_float_in_some_stances(walk):
     assert right_low.sum() > 10 and (~right_low).sum() > 10
     bad = q.copy()
     bad[right_low, 2] += 0.03
-    plain = ground_reference(model, bad, motion.fps, feet, fix_skate=False)
-    fixed = ground_reference(model, bad, motion.fps, feet, fix_skate=False, stance_floor=True)
+    # (fix_hover off: 3 cm is also a hover, which it would put down on its own)
+    plain = ground_reference(model, bad, motion.fps, feet, fix_skate=False, fix_hover=False)
+    fixed = ground_reference(model, bad, motion.fps, feet, fix_skate=False, stance_floor=True, fix_hover=False)
     hp = _foot_heights(model, plain.qpos, feet).min(axis=1)
     hf = _foot_heights(model, fixed.qpos, feet).min(axis=1)
     mid = right_low.copy()
@@ -161,3 +162,52 @@ def test_smooth_hz_is_validated():
     for bad in (-1.0, float("nan"), "fast"):
         with pytest.raises(UsageError, match="smooth_hz"):
             project(clip.motion, method="pd", smooth_hz=bad, metrics=False)
+
+
+def test_hover_drop_tells_a_hover_from_a_flight():
+    """The formula: an airborne stretch whose CoM parabola bends with less than half of g is a
+    hover and is dropped by the lowest point's height; free fall (exactly -g/2 curvature) and
+    stretches shorter than ``min_s`` are left alone."""
+    from physproj.preprocess import hover_drop
+
+    fps = 30.0
+    t = np.arange(30) / fps  # 1 s
+    # a 0.5 s flight: lowest point and CoM follow the same parabola
+    flight = np.zeros(30)
+    tt = t[8:23] - t[8]
+    flight[8:23] = 0.035 + 2.45 * tt - 4.905 * tt**2
+    assert flight[8:23].min() > 0.03
+    assert not hover_drop(flight, 0.9 + flight, fps).any()
+    # a 0.5 s float 10 cm up, level: dropped by exactly the lowest point's height there
+    hover = np.zeros(30)
+    hover[8:23] = 0.1
+    d = hover_drop(hover, 0.9 + hover, fps)
+    assert np.array_equal(d, hover)
+    # curvature of 0.4 g (a slow rise and fall) is still a hover; 0.6 g is not
+    for k, dropped in ((0.4, True), (0.6, False)):
+        slow = np.zeros(30)
+        slow[8:23] = 0.04 + 0.5 * 9.81 * k * tt * (tt[-1] - tt)
+        assert hover_drop(slow, 0.9 + slow, fps).any() == dropped
+    # 0.17 s (5 frames) of hover is below min_s = 0.2 s
+    short = np.zeros(30)
+    short[10:15] = 0.1
+    assert not hover_drop(short, 0.9 + short, fps).any()
+
+
+def test_a_clip_that_hovers_for_half_a_second_stands_on_the_floor(walk):
+    """Generated motion lifts the whole body for a while (a diffusion sample floated 0.7 s at
+    1 m CoM height): ground_reference lowers those frames onto the floor and leaves the rest."""
+    model, motion, q, feet = walk
+    bad = q.copy()
+    lift = np.zeros(q.shape[0])
+    lift[30:50] = 0.12  # 0.67 s, 12 cm up
+    bad[:, 2] += lift
+    off = ground_reference(model, bad, motion.fps, feet, fix_skate=False, fix_hover=False)
+    on = ground_reference(model, bad, motion.fps, feet, fix_skate=False)
+    h_off = _foot_heights(model, off.qpos, feet).min(axis=1)
+    h_on = _foot_heights(model, on.qpos, feet).min(axis=1)
+    h0 = _foot_heights(model, q, feet).min(axis=1)
+    assert h_off[34:46].min() > 0.1  # the rolling floor leaves the hover in place
+    assert np.abs(h_on[34:46] - h0[34:46]).max() < 0.01  # the lowest foot is back where it was
+    assert h_on.min() > -1e-9  # nothing below the floor
+    assert np.abs(h_on[:20] - h0[:20]).max() < 1e-3 and np.abs(h_on[60:] - h0[60:]).max() < 1e-3
