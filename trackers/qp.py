@@ -166,6 +166,12 @@ class QPGains:
     fraction / mean deviation of the tracked ones: 1.0: 16-17 / 0.66 / 107 mm; 0.9: 21 / 0.70 /
     101 mm; 0.8: 20 / 0.70 / 95-97 mm (twice); 0.65: 17 / 0.69 / 84 mm; 0.5: 18 / 0.71 / 96 mm;
     0: 16 / 0.69 / 74 mm.
+    ``pose_ff``: scale of the reference joint accelerations in the pose task (1: full
+    feed-forward). Session 4 (sets a / b, tracked to the end; 64 samples of the example diffusion
+    model, ``examples/diffusion_physdiff.py``): 1.0: 27/50, 23/34, 8/64; 0.5: 29/50, 21/34, 10/64;
+    0: 26/50, 19/34, 13/64. Mocap's accelerations are measurements and help; a generated clip's
+    are noise (up to 40 rad/s^2 on a standing sample) and the pose task then outvotes the CoM
+    task: pass ``QPGains(pose_ff=0)`` for generated motion.
     ``early_contact`` (s): a contact body that MuJoCo has touching the floor up to this long
     before its scheduled landing is supported (stance) at once: a foot that lands early (the body
     runs lower than the reference) otherwise stays a swing foot whose floor forces the QP does not
@@ -190,6 +196,7 @@ class QPGains:
     anchor_swing: float = 0.8
     early_contact: float = 0.1
     flight_adjust: bool = True
+    pose_ff: float = 1.0
 
     def kp_kd(self, f: float) -> tuple[float, float]:
         w = 2 * np.pi * f
@@ -448,7 +455,7 @@ class QPController:
             dv = vr - d.qvel
             ar = ref.qacc[i]
         kpv, kdv, wj = self._kp_joint, self._kd_joint, self._w_joint
-        a_star = ar + kpv * dq + kdv * dv
+        a_star = g.pose_ff * ar + kpv * dq + kdv * dv
         di = np.arange(nv)
         Hq[di, di] += wj + w.qacc
         fq -= wj * a_star
