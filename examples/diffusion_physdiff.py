@@ -14,7 +14,7 @@
 4. A markdown table: PhysDiff/GMD joint metrics (:func:`physproj.metrics.pooled_joint_metrics`),
    deviation from the unprojected sample, FID to held-out real windows, diversity, sampling time.
 
-The projection is :func:`physproj.project` (``--method`` / ``--seed`` passed on); a projection that
+The projection is :func:`physproj.project` (``--method`` / ``--seed`` / ``--qp-gains`` passed on); a projection that
 fails keeps the unprojected clip and is counted in the table. Where physproj has no ``project`` the
 projected rows are marked pending. ``--stand-in floor-snap`` replaces the physics by a kinematic
 stand-in (every frame shifted so its lowest joint touches the floor: not physics) to exercise the
@@ -62,6 +62,8 @@ def parse_args(argv=None):
     ap.add_argument("--num-samples", type=int, default=None, help="unprojected samples, for FID (default 256, quick 64)")
     ap.add_argument("--projected-samples", type=int, default=None, help="samples drawn with each projection (default 64, quick 8)")
     ap.add_argument("--method", default=None, help="physproj.project method (default: its own)")
+    ap.add_argument("--qp-gains", nargs="*", default=[], metavar="NAME=VALUE",
+                    help="QP tracker gains (physproj.trackers.QPGains fields), e.g. pose_ff=0 for generated motion")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: on a shared 2-core machine more threads oversubscribe and run slower)")
     ap.add_argument("--stand-in", choices=["floor-snap"], default=None, help="replace the physics projection by a kinematic stand-in (NOT physics), to exercise the plumbing")
@@ -213,11 +215,15 @@ class PhysicsProjector:
     """``project`` on each motion. A projection that fails (the humanoid falls, an error, fewer
     frames back) keeps the input clip, and is counted: the table reports the failures."""
 
-    def __init__(self, project, method, seed):
+    def __init__(self, project, method, seed, gains=None):
         import inspect
 
         self.project = project
         self.kwargs = {"seed": seed} if method is None else {"method": method, "seed": seed}
+        if gains:
+            from physproj.trackers import QPGains
+
+            self.kwargs["gains"] = QPGains(**gains)
         if "metrics" in inspect.signature(project).parameters:
             self.kwargs["metrics"] = False  # before/after scores: not needed here, they cost time
         self.calls = self.failures = 0
@@ -364,8 +370,9 @@ def main(argv=None) -> int:
         motion_projector = floor_snap
         proj_label = "floor-snap stand-in (kinematic, NOT physics)"
     elif project is not None:
-        motion_projector = PhysicsProjector(project, args.method, args.seed)
-        proj_label = f"{project_name}(method={args.method or 'default'}, seed={args.seed})"
+        gains = {k: float(v) for k, v in (g.split("=", 1) for g in args.qp_gains)}
+        motion_projector = PhysicsProjector(project, args.method, args.seed, gains)
+        proj_label = f"{project_name}(method={args.method or 'default'}, seed={args.seed}{', gains=QPGains(' + ', '.join(f'{k}={v:g}' for k, v in gains.items()) + ')' if gains else ''})"
     else:
         motion_projector = None
         proj_label = "pending: physproj.project is not available yet"
