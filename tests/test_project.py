@@ -116,6 +116,26 @@ def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp():
     assert err < 1e-6
 
 
+def test_foot_placement_in_flight_keeps_a_run_on_its_feet():
+    """A runner's next footfall is placed in flight: with the capture-point step adjustment active
+    then, and forward too (QPGains.flight_adjust, step_adjust_forward 0.6), the QP tracks the
+    procedural run to the end; with the adjustment only while a foot stands and sideways only
+    (the session-3 gains) it speeds up stance by stance and falls."""
+    from physproj.projection import prepare_reference
+    from physproj.trackers import Reference, track
+    from physproj.trackers.qp import QPGains
+
+    clip = generate("run", duration=2.5)
+    hum, motion, _, _, grounded = prepare_reference(clip.motion)
+    model = hum.model
+    ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
+    now = track(model, ref, method="qp")
+    assert now.success, now.fail_reason
+    before = track(model, ref, method="qp", gains=QPGains(step_adjust_forward=0.0, flight_adjust=False))
+    assert not before.success and before.frames_tracked < now.frames_tracked
+    assert now.residual_force_max == 0.0
+
+
 def test_tracker_options_reach_only_the_trackers_that_take_them(walk):
     """``auto`` passes one set of options to several trackers: QP gains must not reach the MPC
     (a TypeError there once), and an option no tracker takes is a UsageError naming the valid ones."""
