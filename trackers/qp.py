@@ -1,6 +1,6 @@
 """Contact-aware whole-body QP tracking controller (the default tracker).
 
-Every ``ctrl_every`` simulation steps (default 2, i.e. 250 Hz at dt = 2 ms; the torques are held
+Every ``ctrl_every`` simulation steps (default 3, i.e. 167 Hz at dt = 2 ms; the torques are held
 in between) one QP is solved over
 
     x = [qacc (nv), tau (nu), beta (4 P)]
@@ -267,7 +267,7 @@ class QPController:
         solver: str = "daqp",
         contact_tol: float = 0.005,
         mu_scale: float = 0.8,
-        ctrl_every: int = 2,
+        ctrl_every: int = 3,
         eliminate_tau: bool = True,
     ) -> None:
         if solver not in qpsolvers.available_solvers:
@@ -669,7 +669,7 @@ def track_qp(
     model: mujoco.MjModel,
     reference: Reference,
     *,
-    ctrl_every: int = 2,
+    ctrl_every: int = 3,
     weights: QPWeights | None = None,
     gains: QPGains | None = None,
     solver: str = "daqp",
@@ -689,7 +689,10 @@ def track_qp(
     """Track with the whole-body QP (module docstring); residual-free.
 
     Args:
-        ctrl_every: simulation steps per QP solve (torques held in between).
+        ctrl_every: simulation steps per QP solve (torques held in between). 3 since session 4
+            (sweep sets a / b, tracked to the end and the sets' summed wall time): 2 (250 Hz):
+            27/50 + 23/34, 47.7 + 34.8 s; 3: 27/50 + 24/34, 35.6 + 22.5 s; 4: 26/50 + 22/34,
+            29.3 + 19.4 s.
         weights, gains: objective weights and task PD frequencies.
         solver: qpsolvers solver name.
         contact_tol: support points below this height (m) carry force.
