@@ -691,8 +691,8 @@ def track_qp(
     Args:
         ctrl_every: simulation steps per QP solve (torques held in between). 3 since session 4
             (sweep sets a / b, tracked to the end and the sets' summed wall time): 2 (250 Hz):
-            27/50 + 23/34, 47.7 + 34.8 s; 3: 27/50 + 24/34, 35.6 + 22.5 s; 4: 26/50 + 22/34,
-            29.3 + 19.4 s.
+            27/50 + 23/34, 47.7 + 34.8 s; 3: 27/50 + 24/34, 35.6 + 22.5 s (a second run: 40.7 +
+            24.4 s); 4: 26/50 + 22/34, 29.3 + 19.4 s.
         weights, gains: objective weights and task PD frequencies.
         solver: qpsolvers solver name.
         contact_tol: support points below this height (m) carry force.
