@@ -27,6 +27,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d, minimum_filter1d
 
 from .metrics.geometry import collision_geoms, kinematics, lowest_points
+from .trackers.reference import kinematics as com_kinematics
 
 __all__ = ["GroundedReference", "ground_reference", "hover_drop", "smooth_qpos", "leading_glitch_frames", "GLITCH_SPEED"]
 
@@ -123,8 +124,12 @@ def ground_reference(
             floor = _stance_floor(model, kin, foot_groups, fps, low, floor)
         # The smoothing must not push any frame below the floor it is meant to fix.
         floor = np.minimum(floor, low)
-        if fix_hover and T > 2:
-            drop = hover_drop(low - floor, _com_height(model, q, root_qpos) - floor, fps, height=hover_height)
+        lifted = low - floor > hover_height
+        if fix_hover and T > 2 and lifted.sum() >= 3:
+            # the CoM only where the whole body is off the floor (hover_drop reads nothing else)
+            com_z = np.zeros(T)
+            com_z[lifted] = com_kinematics(model, q[lifted]).com[:, 2] - floor[lifted]
+            drop = hover_drop(low - floor, com_z, fps, height=hover_height)
             if drop.any():  # eased in and out (no step in the root height), never below the floor
                 floor = np.minimum(floor + gaussian_filter1d(drop, sigma=max(1.0, 0.05 * fps), mode="nearest"), low)
         q[:, root_qpos + 2] -= floor
@@ -161,19 +166,6 @@ def ground_reference(
             slide = gaussian_filter1d(slide, sigma=smooth_s * fps, axis=0, mode="nearest")
         q[:, root_qpos : root_qpos + 2] += slide
     return GroundedReference(q, floor, slide, planted)
-
-
-def _com_height(model: mujoco.MjModel, qpos: np.ndarray, root_qpos: int) -> np.ndarray:
-    """``(T,)`` height of the centre of mass of the root's subtree (the humanoid)."""
-    d = mujoco.MjData(model)
-    root = int(model.jnt_bodyid[int(np.argmax(model.jnt_qposadr == root_qpos))]) if model.njnt else 0
-    out = np.empty(qpos.shape[0])
-    for t in range(qpos.shape[0]):
-        d.qpos[:] = qpos[t]
-        mujoco.mj_kinematics(model, d)
-        mujoco.mj_comPos(model, d)
-        out[t] = d.subtree_com[root, 2]
-    return out
 
 
 def hover_drop(feet: np.ndarray, com_z: np.ndarray, fps: float, *, height: float = 0.03, min_s: float = 0.2, min_gravity: float = 0.5) -> np.ndarray:
