@@ -21,6 +21,17 @@ def result(walk):
     return project(walk.motion, seed=0)
 
 
+@pytest.fixture(scope="module")
+def run_reference():
+    """The procedural 2.5 s run on its humanoid: ``(model, reference)`` as ``project`` tracks it."""
+    from physproj.projection import prepare_reference
+    from physproj.trackers import Reference
+
+    clip = generate("run", duration=2.5)
+    hum, motion, _, _, grounded = prepare_reference(clip.motion)
+    return hum.model, Reference.from_qpos(hum.model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
+
+
 def test_default_method_succeeds_without_residual(result):
     assert result.success and result.frames_tracked == result.frames
     assert result.method in ("qp", "qp+mpc", "pd", "mpc")
@@ -78,19 +89,16 @@ def test_unknown_method_lists_choices(walk):
         project(walk.motion, method="magic")
 
 
-def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp():
+def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp(run_reference):
     """``qp+mpc``: where the QP falls (a procedural run, at ~1.7 s), the MPC takes over from the QP's
     own state 0.3 s earlier. The stitched result tracks at least as far as the QP alone, and
     replaying its torques from its first state in C MuJoCo reproduces it (no reset, no root force
     at the hand-overs)."""
-    from physproj.projection import prepare_reference, track_hybrid
-    from physproj.trackers import Reference, model_layout, track
+    from physproj.projection import track_hybrid
+    from physproj.trackers import model_layout, track
     from physproj.trackers.qp import QPGains
 
-    clip = generate("run", duration=2.5)
-    hum, motion, _, _, grounded = prepare_reference(clip.motion)
-    model = hum.model
-    ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
+    model, ref = run_reference
     # session-2 gains, under which the premise holds (the QP falls and the MPC's hand-over
     # carries it further); the stitching is what is tested, not the gains (the defaults track it)
     opts = {"gains": QPGains(step_adjust=0.5, step_adjust_max=0.25, step_adjust_forward=0.0, flight_adjust=False)}
@@ -116,19 +124,15 @@ def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp():
     assert err < 1e-6
 
 
-def test_foot_placement_in_flight_keeps_a_run_on_its_feet():
+def test_foot_placement_in_flight_keeps_a_run_on_its_feet(run_reference):
     """A runner's next footfall is placed in flight: with the capture-point step adjustment active
     then, and forward too (QPGains.flight_adjust, step_adjust_forward 0.6), the QP tracks the
     procedural run to the end; with the adjustment only while a foot stands and sideways only
     (the session-3 gains) it speeds up stance by stance and falls."""
-    from physproj.projection import prepare_reference
-    from physproj.trackers import Reference, track
+    from physproj.trackers import track
     from physproj.trackers.qp import QPGains
 
-    clip = generate("run", duration=2.5)
-    hum, motion, _, _, grounded = prepare_reference(clip.motion)
-    model = hum.model
-    ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
+    model, ref = run_reference
     now = track(model, ref, method="qp")
     assert now.success, now.fail_reason
     before = track(model, ref, method="qp", gains=QPGains(step_adjust_forward=0.0, flight_adjust=False))
