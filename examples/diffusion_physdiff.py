@@ -372,7 +372,8 @@ def main(argv=None) -> int:
     elif project is not None:
         gains = {k: float(v) for k, v in (g.split("=", 1) for g in args.qp_gains)}
         motion_projector = PhysicsProjector(project, args.method, args.seed, gains)
-        proj_label = f"{project_name}(method={args.method or 'default'}, seed={args.seed}{', gains=QPGains(' + ', '.join(f'{k}={v:g}' for k, v in gains.items()) + ')' if gains else ''})"
+        extra = f", gains=QPGains({', '.join(f'{k}={v:g}' for k, v in gains.items())})" if gains else ""
+        proj_label = f"{project_name}(method={args.method or 'default'}, seed={args.seed}{extra})"
     else:
         motion_projector = None
         proj_label = "pending: physproj.project is not available yet"
