@@ -57,11 +57,13 @@ from physproj.trackers.pd import balance_gains, balance_tables, feedforward, pd_
 from physproj.trackers.reference import Reference
 
 from . import _kernels as K
+from .qp import DeviceQP, QPOptions, QPTables, qp_tables
 
 __all__ = ["METHODS", "project_batch_warp", "track_batch_warp"]
 
-#: methods of the Warp backend (the QP and MPC trackers are CPU only)
-METHODS = ("pd", "pd+residual")
+#: methods of the Warp backend (``qp``: the reduced whole-body QP of :mod:`._qp_kernels`; the MPC
+#: tracker is CPU only)
+METHODS = ("pd", "pd+residual", "qp")
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,6 +94,7 @@ class _Clip:
     bal_bits: np.ndarray  # (nv,) balance chains (BalanceTables.bits; zeros without balance)
     bal_hip: np.ndarray  # (nv,) 1 / leg length on the hip dofs
     bal_w: np.ndarray  # (N,) stance weight per step
+    qp: QPTables | None = None  # method "qp": the QP's tables (physproj.warp.qp)
 
 
 def _pd_default(name: str) -> Any:
@@ -155,6 +158,7 @@ def _prepare(
     balance_weights: Sequence[float],
     balance_cd: float,
     balance_cv: float,
+    qp: QPOptions | None = None,
 ) -> _Clip:
     """Everything :func:`~physproj.trackers.track_pd` sets up before its loop, for one clip
     (every gain given: :func:`track_batch_warp` fills the omitted ones with track_pd's defaults)."""
@@ -184,10 +188,14 @@ def _prepare(
         )
         bt = balance_tables(model, lay, sched, ref.qpos[0])
         bal_bits, bal_hip, bal_w = bt.bits, bt.hip_inv_len, bt.weight
-    ffr = feedforward(model, lay, ref, sched, every=ff_every)
-    ff = ffr.tau.copy()
-    if not residual:
-        ff[:, rd] = 0.0
+    if qp is None:
+        ffr = feedforward(model, lay, ref, sched, every=ff_every)
+        ff = ffr.tau.copy()
+        ff_res = float(np.max(np.linalg.norm(ffr.tau[:, rd[:3]], axis=1)))
+        if not residual:
+            ff[:, rd] = 0.0
+    else:  # the QP computes its torques itself
+        ff, ff_res = np.zeros((N, model.nv)), 0.0
     cpf = lay.ctrl_per_force
     lo = np.minimum(lay.force_lo * cpf, lay.force_hi * cpf)
     hi = np.maximum(lay.force_lo * cpf, lay.force_hi * cpf)
@@ -218,11 +226,12 @@ def _prepare(
         start_qpos=q0,
         start_qvel=v0,
         sched_bits=bits,
-        ff_residual_max=float(np.max(np.linalg.norm(ffr.tau[:, rd[:3]], axis=1))),
+        ff_residual_max=ff_res,
         setup_s=time.perf_counter() - t0,
         bal_bits=bal_bits,
         bal_hip=bal_hip,
         bal_w=bal_w,
+        qp=None if qp is None else qp_tables(model, lay, ref, sched, qp),
     )
 
 
@@ -283,6 +292,7 @@ def _run_group(
     chunk: int,
     bal_cd: float = 0.0,
     bal_cv: float = 0.0,
+    qp: QPOptions | None = None,
 ) -> _GroupOut:
     """Track the clips of one structure group: world ``w`` follows ``clips[world_rows[w]]``."""
     import mujoco_warp as mjw
@@ -331,6 +341,7 @@ def _run_group(
         bal_hip = wp.array(np.stack([c.bal_hip for c in clips]).astype(f32), dtype=float)
         bal_w = wp.array(_pad([c.bal_w for c in clips], T, True).astype(f32), dtype=float)
         bal_wrench = wp.zeros((nworld, 3), dtype=wp.vec3)
+        dqp = None if qp is None else DeviceQP([c.qp for c in clips], nworld, T, qp)
         # ---- per-world state and recordings
         ref_row = wp.array(world_rows.astype(np.int32), dtype=int)
         nstep = wp.array(np.array([clips[r].reference.num_steps for r in world_rows], np.int32), dtype=int)
@@ -369,6 +380,8 @@ def _run_group(
                 a.zero_()
             for a in (rec_qpos, rec_qvel, rec_force, rec_cforce, bal_wrench):
                 a.zero_()
+            if dqp is not None:
+                dqp.reset()
             bad_body.fill_(K.NO_BODY)
 
         def body() -> None:
@@ -401,16 +414,19 @@ def _run_group(
                     stop_step, stop_val, bal_wrench,
                 ],
             )
-            wp.launch(
-                K._pd_control,
-                dim=(nworld, nu),
-                inputs=[
-                    dm.jnt_type, dm.jnt_qposadr, dm.jnt_dofadr, dm.actuator_trnid, dd.qpos, dd.qvel, step, nstep, done,
-                    ref_row, ref_qpos, ref_qvel, ref_ff, kp, kd, act_coef, ctrl_lo, ctrl_hi, fpc, balance, root_q,
-                    dd.xanchor, dd.cdof, sched_bits, bal_bits, bal_hip, bal_w, bal_wrench,
-                ],
-                outputs=[dd.ctrl, rec_force],
-            )
+            if dqp is not None:
+                dqp.launch(dm, dd, mjm, root_body, root_d, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, fpc, rec_force)
+            else:
+                wp.launch(
+                    K._pd_control,
+                    dim=(nworld, nu),
+                    inputs=[
+                        dm.jnt_type, dm.jnt_qposadr, dm.jnt_dofadr, dm.actuator_trnid, dd.qpos, dd.qvel, step, nstep, done,
+                        ref_row, ref_qpos, ref_qvel, ref_ff, kp, kd, act_coef, ctrl_lo, ctrl_hi, fpc, balance, root_q,
+                        dd.xanchor, dd.cdof, sched_bits, bal_bits, bal_hip, bal_w, bal_wrench,
+                    ],
+                    outputs=[dd.ctrl, rec_force],
+                )
             mjw.step2(dm, dd)
             wp.launch(
                 K._post,
@@ -517,6 +533,7 @@ def track_batch_warp(
     graph: bool | None = None,
     chunk: int = 20,
     workers: int = 1,
+    qp_options: QPOptions | None = None,
 ) -> list[TrackResult]:
     """Track ``references[k]`` with ``models[k]`` for every ``k`` at once on a Warp device.
 
@@ -528,7 +545,8 @@ def track_batch_warp(
     (:mod:`physproj.warp.backend`).
 
     Args:
-        method: ``"pd"`` (no root actuation) or ``"pd+residual"`` (root residual wrench).
+        method: ``"pd"`` (no root actuation), ``"pd+residual"`` (root residual wrench) or ``"qp"``
+            (the reduced whole-body QP, no root actuation: :mod:`physproj.warp._qp_kernels`).
         seed: accepted for the common interface; the method is deterministic up to float32
             reduction order on the GPU.
         device: Warp device (``None``: ``cuda:0`` if present, else ``cpu``).
@@ -542,6 +560,9 @@ def track_batch_warp(
         graph: replay the step loop as a CUDA graph (default: on CUDA devices).
         chunk: steps per captured graph.
         workers: processes for the per-clip host setup (1: in this process).
+        qp_options: :class:`~physproj.warp.qp.QPOptions` of method ``"qp"`` (default: its
+            defaults, the CPU QP's gains and weights); the PD options then only set the failure
+            criteria and contact bodies.
 
     Returns:
         One :class:`~physproj.trackers.TrackResult` per input, in order, with ``info["backend"]
@@ -558,6 +579,11 @@ def track_batch_warp(
     if not len(models):
         return []
     residual = method == "pd+residual"
+    if qp_options is not None and method != "qp":
+        raise UsageError(f"qp_options apply to method 'qp' only, not {method!r}")
+    qp = (qp_options or QPOptions()) if method == "qp" else None
+    if qp is not None and balance:
+        raise UsageError("balance is a feedback of the PD methods; method 'qp' balances through its CoM task")
     crit = criteria or FailureCriteria()
     given = {
         "freq": freq, "zeta": zeta, "support_freq": support_freq, "root_freq": root_freq, "ff_every": ff_every,
@@ -565,6 +591,8 @@ def track_batch_warp(
         "balance_cd": balance_cd, "balance_cv": balance_cv,
     }
     gains = {k: (_pd_default(k) if v is None else v) for k, v in given.items()}
+    if qp is not None:
+        gains["balance"] = 0.0  # the QP's CoM task balances
     dev = resolve_device(device)
     # distinct (model, reference) pairs -> rows
     row_of: dict[tuple[int, int], int] = {}
@@ -576,7 +604,7 @@ def track_batch_warp(
             row_of[key] = len(pairs)
             pairs.append((m, r))
         world_row[k] = row_of[key]
-    kw = dict(residual=residual, **gains, contact_bodies=contact_bodies, criteria=crit)
+    kw = dict(residual=residual, **gains, contact_bodies=contact_bodies, criteria=crit, qp=qp)
     if workers > 1 and len(pairs) > 1:
         # host setup (gains, feed-forward NNLS, monitor tables) is C MuJoCo + numpy per clip: in
         # processes; the clips come back pickled (their models are copies of equal content)
@@ -598,7 +626,7 @@ def track_batch_warp(
         out = _run_group(
             gclips, np.array([local[int(world_row[w])] for w in worlds]), dev, residual=residual, criteria=crit,
             stop_on_failure=stop_on_failure, record_contacts=record_contacts, nconmax=nconmax, njmax=njmax,
-            graph=graph, chunk=chunk, bal_cd=float(gains["balance_cd"]), bal_cv=float(gains["balance_cv"]),
+            graph=graph, chunk=chunk, bal_cd=float(gains["balance_cd"]), bal_cv=float(gains["balance_cv"]), qp=qp,
         )
         gouts.append((g, worlds, gclips, [local[int(world_row[w])] for w in worlds], out))
     wall = time.perf_counter() - t_start

@@ -1,0 +1,222 @@
+"""Host side of the Warp backend's whole-body QP (``method="qp"``): per-clip tables and options.
+
+The formulation and its solve are in :mod:`._qp_kernels` (a reduced form of the CPU default
+:mod:`physproj.trackers.qp`: same tasks for pose, root, centre of mass and no-slip, the same
+weights and gains, the same friction pyramids at the same box corners; no torque-limit
+constraints, swing-foot targets, step adjustment or anchoring). Tables per clip (one row of the
+device tables each)::
+
+    ref_qacc (N, nv)          reference accelerations (zero where the reference velocity is wild,
+                              as the CPU QP; its velocities are clipped to SAFE_QVEL)
+    ref_com (N, 3, 3)         reference CoM position, velocity, acceleration per step
+    w_dof, kp_dof, kd_dof (nv,)   pose-task weight and PD gains per dof (root rows: root task)
+    pts_body (P,), pts_local (P, 3), pts_col (P,)   candidate support points: the corners of the
+                              contact bodies' box geoms below the box centre in the body frame
+    mu, mass, body_mass (nbody,)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from physproj.errors import UsageError
+from physproj.trackers.base import SAFE_QVEL, ModelLayout
+from physproj.trackers.contacts import ContactSchedule, support_geometry
+from physproj.trackers.pd import floor_friction
+from physproj.trackers.qp import QPGains, QPWeights
+from physproj.trackers.reference import Reference
+
+__all__ = ["QPOptions", "QPTables", "qp_tables", "DeviceQP"]
+
+
+@dataclass(frozen=True)
+class QPOptions:
+    """Options of the Warp QP. ``gains`` / ``weights``: as the CPU QP's (its defaults);
+    ``ctrl_every``: simulation steps per QP solve (3: 167 Hz at 2 ms, the CPU default);
+    ``iters``: projected Gauss-Seidel sweeps over the force coefficients per solve (warm-started);
+    ``contact_tol``: support points below this height (m) carry force; ``mu_scale``: fraction of
+    MuJoCo's friction coefficient the pyramids use (both the CPU QP's)."""
+
+    gains: QPGains = QPGains()
+    weights: QPWeights = QPWeights()
+    ctrl_every: int = 3
+    iters: int = 30
+    contact_tol: float = 0.005
+    mu_scale: float = 0.8
+
+    def __post_init__(self) -> None:
+        if int(self.ctrl_every) < 1:
+            raise UsageError(f"ctrl_every must be >= 1, got {self.ctrl_every}")
+        if int(self.iters) < 1:
+            raise UsageError(f"iters must be >= 1, got {self.iters}")
+
+
+@dataclass(frozen=True, eq=False)
+class QPTables:
+    """One clip's QP tables (module docstring for the shapes)."""
+
+    ref_qvel: np.ndarray
+    ref_qacc: np.ndarray
+    ref_com: np.ndarray
+    w_dof: np.ndarray
+    kp_dof: np.ndarray
+    kd_dof: np.ndarray
+    pts_body: np.ndarray
+    pts_local: np.ndarray
+    pts_col: np.ndarray
+    mu: float
+    mass: float
+    body_mass: np.ndarray
+
+
+def _reference_com(model: mujoco.MjModel, lay: ModelLayout, ref: Reference) -> np.ndarray:
+    """``(N, 3, 3)``: the reference CoM, its velocity (``subtree_linvel``) and acceleration
+    (central differences of the velocity) at every simulation step, as the CPU QP's cache."""
+    d = mujoco.MjData(model)
+    N = ref.num_steps
+    out = np.zeros((N, 3, 3))
+    rb = lay.root_body
+    for i in range(N):
+        d.qpos[:] = ref.qpos[i]
+        d.qvel[:] = ref.qvel[i]
+        mujoco.mj_kinematics(model, d)
+        mujoco.mj_comPos(model, d)
+        mujoco.mj_comVel(model, d)
+        mujoco.mj_subtreeVel(model, d)
+        out[i, 0] = d.subtree_com[rb]
+        out[i, 1] = d.subtree_linvel[rb]
+    if N > 1:
+        out[:, 2] = np.gradient(out[:, 1], ref.dt, axis=0)
+    return out
+
+
+def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: ContactSchedule, opts: QPOptions) -> QPTables:
+    """The tables of one clip (module docstring)."""
+    g, w = opts.gains, opts.weights
+    nv = model.nv
+    rd = np.asarray(lay.root_dofs)
+    kp, kd = g.kp_kd(g.pose)
+    krp, krd = g.kp_kd(g.root)
+    kp_dof, kd_dof = np.full(nv, kp), np.full(nv, kd)
+    kp_dof[rd], kd_dof[rd] = krp, krd
+    w_dof = np.full(nv, w.pose)
+    w_dof[rd[:3]] = w.root_pos
+    w_dof[rd[3:]] = w.root_rot
+    vr = np.asarray(ref.qvel, float)
+    wild = np.abs(vr) > SAFE_QVEL[1]
+    qvel = np.clip(vr, -SAFE_QVEL[1], SAFE_QVEL[1])
+    qacc = np.where(wild, 0.0, np.asarray(ref.qacc, float))
+    geo = support_geometry(model, sched.body_ids)
+    keep = []
+    for k in range(len(geo.corner_body)):
+        # corners of one box come in blocks of 8; the lower half in the body frame are the sole's
+        blk = (k // 8) * 8
+        zc = geo.corner_local[blk : blk + 8, 2].mean()
+        if geo.corner_local[k, 2] < zc:
+            keep.append(k)
+    keep = np.asarray(keep, np.int64)
+    if len(geo.round_geoms):
+        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(gg)) or f"#{gg}" for gg in geo.round_geoms]
+        raise UsageError(
+            "the Warp QP supports contact bodies with box geoms only; these are not boxes: " + ", ".join(names)
+        )
+    return QPTables(
+        ref_qvel=qvel,
+        ref_qacc=qacc,
+        ref_com=_reference_com(model, lay, ref),
+        w_dof=w_dof,
+        kp_dof=kp_dof,
+        kd_dof=kd_dof,
+        pts_body=geo.corner_body[keep],
+        pts_local=geo.corner_local[keep],
+        pts_col=geo.corner_group[keep],
+        mu=float(opts.mu_scale) * floor_friction(model, sched.body_ids),
+        mass=float(model.body_subtreemass[lay.root_body]),
+        body_mass=np.asarray(model.body_mass, float).copy(),
+    )
+
+
+def _pad_rows(rows: list[np.ndarray], T: int, hold: bool) -> np.ndarray:
+    """``(len(rows), T, ...)``: each row padded to ``T`` by repeating its last entry (``hold``) or zeros."""
+    out = np.zeros((len(rows), T) + rows[0].shape[1:])
+    for r, a in enumerate(rows):
+        out[r, : len(a)] = a
+        if hold and len(a) < T:
+            out[r, len(a) :] = a[-1]
+    return out
+
+
+class DeviceQP:
+    """The QP's device tables (one row per clip), scratch and warm-start state for ``nworld``
+    worlds; :meth:`launch` runs :func:`._qp_control` for all worlds (under the device's scope)."""
+
+    def __init__(self, tables: list[QPTables], nworld: int, T: int, opts: QPOptions) -> None:
+        import warp as wp
+
+        f32 = np.float32
+        self.opts = opts
+        P = max(max(len(t.pts_body) for t in tables), 1)
+        NB = 4 * P
+        nv = tables[0].w_dof.shape[0]
+
+        def padp(a: np.ndarray, fill: float) -> np.ndarray:
+            out = np.full((P,) + a.shape[1:], fill, dtype=a.dtype)
+            out[: len(a)] = a
+            return out
+
+        self.ref_qvel = wp.array(_pad_rows([t.ref_qvel for t in tables], T, True).astype(f32), dtype=float)
+        self.ref_qacc = wp.array(_pad_rows([t.ref_qacc for t in tables], T, False).astype(f32), dtype=float)
+        self.ref_com = wp.array(_pad_rows([t.ref_com for t in tables], T, True).astype(f32), dtype=wp.vec3)
+        self.w_dof = wp.array(np.stack([t.w_dof for t in tables]).astype(f32), dtype=float)
+        self.kp_dof = wp.array(np.stack([t.kp_dof for t in tables]).astype(f32), dtype=float)
+        self.kd_dof = wp.array(np.stack([t.kd_dof for t in tables]).astype(f32), dtype=float)
+        self.pts_body = wp.array(np.stack([padp(t.pts_body, -1) for t in tables]).astype(np.int32), dtype=int)
+        self.pts_local = wp.array(np.stack([padp(t.pts_local, 0.0) for t in tables]).astype(f32), dtype=wp.vec3)
+        self.pts_col = wp.array(np.stack([padp(t.pts_col, 0) for t in tables]).astype(np.int32), dtype=int)
+        self.mu = wp.array(np.array([t.mu for t in tables], f32), dtype=float)
+        self.mass = wp.array(np.array([t.mass for t in tables], f32), dtype=float)
+        self.body_mass = wp.array(np.stack([t.body_mass for t in tables]).astype(f32), dtype=float)
+        self.H = wp.zeros((nworld, nv, nv), dtype=float)
+        self.Jp = wp.zeros((nworld, 3 * P, nv), dtype=float)
+        self.Yu = wp.zeros((nworld, 7, nv), dtype=float)
+        self.Mr = wp.zeros((nworld, 6, nv), dtype=float)
+        self.Dz = wp.zeros((nworld, 12, NB), dtype=float)
+        self.R = wp.zeros((nworld, NB, NB), dtype=float)
+        self.rl = wp.zeros((nworld, NB), dtype=float)
+        self.act = wp.zeros((nworld, P), dtype=int)
+        self.beta = wp.zeros((nworld, NB), dtype=float)
+        self.qacc = wp.zeros((nworld, nv), dtype=float)
+        g = opts.gains
+        self.com_kp, self.com_kd = g.kp_kd(g.com)
+
+    def reset(self) -> None:
+        """Forget the warm start (a new run)."""
+        self.beta.zero_()
+
+    def launch(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force) -> None:  # noqa: ANN001
+        """One :func:`._qp_control` launch (one thread per world) on MuJoCo Warp model ``dm`` /
+        data ``dd`` after ``step1``; the other arguments are the batch tracker's tables."""
+        import warp as wp
+
+        from . import _qp_kernels as QK
+
+        o, g, w = self.opts, self.opts.gains, self.opts.weights
+        wp.launch(
+            QK._qp_control,
+            dim=dd.nworld,
+            inputs=[
+                dm.jnt_type, dm.jnt_qposadr, dm.jnt_dofadr, dm.body_rootid, dm.body_isdofancestor, dm.actuator_trnid,
+                dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, int(mjm.njnt), int(root_body), int(root_dofadr),
+                dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.xipos, dd.subtree_com, dd.cdof, dd.cvel, dd.M, dd.qfrc_bias,
+                dd.qfrc_passive, step, nstep, done, ref_row, ref_qpos, self.ref_qvel, self.ref_qacc, self.ref_com,
+                sched_bits, self.w_dof, self.kp_dof, self.kd_dof, self.pts_body, self.pts_local, self.pts_col, self.mu,
+                self.mass, self.body_mass, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, float(self.com_kp),
+                float(self.com_kd), float(w.com), float(w.stance), float(g.stance_damping), float(w.force),
+                float(w.qacc), float(g.pose_ff), float(o.contact_tol), int(o.ctrl_every), int(o.iters), self.H,
+                self.Jp, self.Yu, self.Mr, self.Dz, self.R, self.rl, self.act,
+            ],
+            outputs=[dd.ctrl, self.beta, self.qacc, rec_force],
+        )
