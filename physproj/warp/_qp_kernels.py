@@ -17,20 +17,35 @@ corners of the contact bodies that the schedule puts on the floor and that are w
 ``contact_tol`` of it). The joint torques then follow from the joint rows,
 ``tau = (M qacc + c - sum_p J_p^T f_p)_joints``, and are clipped to the actuator limits.
 
-Solve, exactly for the qacc part: with ``H = diag(w) + w_q I + w_st sum J_p^T J_p`` (Cholesky),
-``u = H^-1 h``, ``Y = H^-1 M_r^T``, ``S = M_r Y`` (6 x 6, Cholesky), ``e = c_r + M_r u``, the best
-``qacc`` for given forces is ``u - Y S^-1 (e - D beta)`` (``D = [J_p,r^T G]``, 6 x 4P) and the
-problem reduces to ``min 1/2 beta^T R beta - r^T beta, beta >= 0`` with ``R = H_beta + D^T S^-1 D``,
-``r = h_beta + D^T S^-1 e``, solved by projected Gauss-Seidel (``iters`` sweeps, warm-started from
-the previous control step). Not modelled, unlike the CPU QP: torque limits as constraints (the
-torques are clipped instead), swing-foot targets with capture-point step adjustment, support
-anchoring, angular momentum; ``Jdot qvel`` of the no-slip rows is left out.
+Solve, exactly for the qacc part: with ``H = diag(w) + w_q I + w_st sum J_p^T J_p`` (Cholesky) and
+the equality rows ``A qacc - D beta = -c`` (first the 6 root rows: ``A = M_r``, ``D = [J_p,r^T G]``,
+``c = c_r``), ``u = H^-1 h``, ``Y = H^-1 A^T``, ``S = A Y`` (Cholesky), ``e = c + A u``, the best
+``qacc`` for given forces is ``u - Y S^-1 (e - D beta)`` and the problem reduces to
+``min 1/2 beta^T R beta - r^T beta, beta >= 0`` with ``R = H_beta + D^T S^-1 D``,
+``r = h_beta + D^T S^-1 e``, solved exactly by a primal active-set method (:func:`_nnqp`, at most
+``iters`` iterations, warm-started from the previous control step's forces). Projected
+Gauss-Seidel was tried first: ``R`` couples the points through the root rows and 400 sweeps
+still left qacc 3e-3 off DAQP's optimum (100 sweeps: 3e-2).
 
-Scratch (per world, global memory): ``H (nworld, nv, nv)`` (its Cholesky factor in place), ``Jp
-(nworld, 3 P, nv)``, ``Yu (nworld, 7, nv)`` (rows 0-5: ``Y^T``, row 6: ``u``), ``Mr (nworld, 6,
-nv)``, ``Dz (nworld, 12, 4 P)`` (rows 0-5: ``D``, 6-11: ``S^-1 D``), ``R (nworld, 4 P, 4 P)``,
-``rl (nworld, 4 P)``; state: ``beta (nworld, 4 P)``; outputs: ``qp_qacc (nworld, nv)`` (the
-solution of the last control step), ``qp_beta`` is ``beta``.
+Torque limits: after a solve, the actuator that exceeds its limit most becomes one more equality
+row (its torque at the limit: ``A_i = coef M_j``, ``D_i = coef (J^T G)_j``, ``c_i = coef c_j -
+limit``) and the problem is solved again, up to ``NE - 6`` such rows (``NE = Ae.shape[1]``); a row
+whose multiplier says the limit holds the torque back from the optimum is released again (an
+active-set method on the limits, at most ``3 NE`` re-solves); what still exceeds is clipped. Clipping alone, without the rows, breaks the root balance the QP
+planned: the same formulation in float64 on C MuJoCo lost a 3 s procedural walk at 2.2 s with
+clipping and tracked it with the limits as constraints (DAQP), as the CPU QP does. Not
+modelled, unlike the CPU QP: swing-foot targets with capture-point step adjustment, support
+anchoring, angular momentum, ``Jdot qvel`` of the no-slip rows (neither changed that walk's
+outcome on the CPU).
+
+Scratch (per world, global memory): ``H (nworld, nv, nv)`` (its Cholesky factor in place), ``U
+(nworld, 1, nv)`` (``h``, then ``u``), ``Jp (nworld, 3 P, nv)``, ``Ae, Yt (nworld, NE, nv)``, ``De
+(nworld, NE, 4 P)``, ``Zt (nworld, 4 P, NE)``, ``Ls (nworld, NE, NE)``, ``ev (nworld, 3, NE)`` (``c``,
+``e``, ``lambda``), ``tq (nworld, 1, nv)`` (joint torques), ``erow (nworld, NE)`` (actuator of each
+limit row), ``R (nworld, 4 P, 4 P)``, ``rl (nworld, 4 P)``, ``free, idx (nworld, 4 P)``, ``Lf (nworld,
+4 P, 4 P)``, ``z (nworld, 1, 4 P)`` (active-set work); state: ``beta (nworld, 4 P)``; outputs:
+``qp_qacc (nworld, nv)`` (the last solution), ``qp_iters`` (active-set iterations), ``qp_nsat``
+(limit rows added).
 """
 
 from __future__ import annotations
@@ -38,10 +53,6 @@ from __future__ import annotations
 import warp as wp
 
 from ._kernels import JNT_BALL, JNT_FREE, JNT_HINGE, JNT_SLIDE, _qpos_quat, _quat_err, _ref_quat
-
-mat66 = wp.types.matrix(shape=(6, 6), dtype=float)
-vec6 = wp.types.vector(length=6, dtype=float)
-
 
 @wp.func
 def _cholesky(A: wp.array3d(dtype=float), w: int, n: int):
@@ -76,38 +87,84 @@ def _chol_solve(L: wp.array3d(dtype=float), w: int, n: int, X: wp.array3d(dtype=
 
 
 @wp.func
-def _chol6(S: mat66) -> mat66:
-    """Lower Cholesky factor of a symmetric positive definite 6 x 6 matrix."""
-    L = mat66()
-    for j in range(6):
-        s = S[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        s = wp.sqrt(wp.max(s, 1.0e-20))
-        L[j, j] = s
-        for i in range(j + 1, 6):
-            a = S[i, j]
-            for k in range(j):
-                a -= L[i, k] * L[j, k]
-            L[i, j] = a / s
-    return L
-
-
-@wp.func
-def _solve6(L: mat66, b: vec6) -> vec6:
-    x = vec6()
-    for i in range(6):
-        s = b[i]
-        for k in range(i):
-            s -= L[i, k] * x[k]
-        x[i] = s / L[i, i]
-    for ii in range(6):
-        i = 5 - ii
-        s = x[i]
-        for k in range(i + 1, 6):
-            s -= L[k, i] * x[k]
-        x[i] = s / L[i, i]
-    return x
+def _nnqp(
+    w: int,
+    NB: int,
+    R: wp.array3d(dtype=float),
+    rl: wp.array2d(dtype=float),
+    act: wp.array2d(dtype=int),
+    max_iter: int,
+    beta: wp.array2d(dtype=float),
+    free: wp.array2d(dtype=int),
+    idx: wp.array2d(dtype=int),
+    Lf: wp.array3d(dtype=float),
+    z: wp.array3d(dtype=float),
+) -> int:
+    """``min 1/2 b^T R b - r^T b`` s.t. ``b >= 0`` (variables of inactive points fixed at 0) by a
+    primal active-set method (Lawson-Hanson), warm-started from ``beta``: solve the free
+    variables' system (Cholesky); if a variable would turn negative, step to the bound and fix
+    it there; otherwise free the bound variable whose gradient most wants it to grow. Returns the
+    number of iterations (``max_iter`` if the KKT conditions were not met)."""
+    scale = float(0.0)
+    for a in range(NB):
+        if act[w, a // 4] == 0:
+            beta[w, a] = 0.0
+            free[w, a] = 0
+        else:
+            beta[w, a] = wp.max(beta[w, a], 0.0)
+            free[w, a] = int(beta[w, a] > 0.0)
+            scale = wp.max(scale, wp.abs(rl[w, a]))
+    tol = 1.0e-6 * scale
+    it = int(0)
+    while it < max_iter:
+        it += 1
+        nf = int(0)
+        for a in range(NB):
+            if free[w, a] != 0:
+                idx[w, nf] = a
+                nf += 1
+        if nf > 0:
+            for i in range(nf):
+                for j in range(i + 1):
+                    Lf[w, i, j] = R[w, idx[w, i], idx[w, j]]
+                z[w, 0, i] = rl[w, idx[w, i]]
+            _cholesky(Lf, w, nf)
+            _chol_solve(Lf, w, nf, z, 0)
+            alpha = float(1.0)
+            blocked = int(-1)
+            for i in range(nf):
+                zi = z[w, 0, i]
+                if zi <= 0.0:
+                    bi = beta[w, idx[w, i]]
+                    ratio = bi / (bi - zi)
+                    if ratio < alpha or blocked < 0:
+                        alpha = wp.min(ratio, alpha)
+                        blocked = i
+            if blocked >= 0:
+                for i in range(nf):
+                    a = idx[w, i]
+                    nb = beta[w, a] + alpha * (z[w, 0, i] - beta[w, a])
+                    if i == blocked or nb <= 0.0:
+                        nb = 0.0
+                        free[w, a] = 0
+                    beta[w, a] = nb
+                continue
+            for i in range(nf):
+                beta[w, idx[w, i]] = z[w, 0, i]
+        best = tol
+        add = int(-1)
+        for a in range(NB):
+            if act[w, a // 4] != 0 and free[w, a] == 0:
+                g = rl[w, a]
+                for b in range(NB):
+                    g -= R[w, a, b] * beta[w, b]
+                if g > best:
+                    best = g
+                    add = a
+        if add < 0:
+            return it
+        free[w, add] = 1
+    return it
 
 
 @wp.func
@@ -120,6 +177,60 @@ def _gen(mu: float, j: int) -> wp.vec3:
     if j == 2:
         return wp.vec3(0.0, mu, 1.0)
     return wp.vec3(0.0, -mu, 1.0)
+
+
+@wp.func
+def _row_m(
+    w: int,
+    d: int,
+    scale: float,
+    M_mulm_rowadr: wp.array(dtype=int),
+    M_mulm_col: wp.array(dtype=int),
+    M_mulm_madr: wp.array(dtype=int),
+    M_in: wp.array2d(dtype=float),
+    out: wp.array3d(dtype=float),
+    r: int,
+    clear: bool,
+):
+    """``out[w, r, :] (+)= scale * M[d, :]`` from MuJoCo Warp's gather table of the sparse ``M``."""
+    if clear:
+        for c in range(out.shape[2]):
+            out[w, r, c] = 0.0
+    for kk in range(M_mulm_rowadr[d], M_mulm_rowadr[d + 1]):
+        out[w, r, M_mulm_col[kk]] += scale * M_in[w, M_mulm_madr[kk]]
+
+
+@wp.func
+def _jg(w: int, k: int, d: int, mu: float, j: int, act: wp.array2d(dtype=int), Jp: wp.array3d(dtype=float)) -> float:
+    """``(J_k^T g_j)[d]``: dof ``d``'s share of pyramid generator ``j`` at support point ``k``."""
+    if act[w, k] == 0:
+        return 0.0
+    g = _gen(mu, j)
+    return Jp[w, 3 * k, d] * g[0] + Jp[w, 3 * k + 1, d] * g[1] + Jp[w, 3 * k + 2, d] * g[2]
+
+
+@wp.func
+def _act_ctrl(
+    a: int,
+    row: int,
+    actuator_trnid: wp.array(dtype=wp.vec2i),
+    jnt_type: wp.array(dtype=int),
+    jnt_dofadr: wp.array(dtype=int),
+    act_coef: wp.array2d(dtype=wp.vec3),
+    tq: wp.array3d(dtype=float),
+    w: int,
+) -> float:
+    """Actuator ``a``'s control for the joint torques ``tq[w, 0]`` (its own joint's dofs)."""
+    jn = actuator_trnid[a][0]
+    da = jnt_dofadr[jn]
+    nd = 1
+    if jnt_type[jn] == JNT_BALL:
+        nd = 3
+    coef = act_coef[row, a]
+    out = float(0.0)
+    for k in range(nd):
+        out += coef[k] * tq[w, 0, da + k]
+    return out
 
 
 @wp.kernel
@@ -186,17 +297,29 @@ def _qp_control(
     # Scratch:
     H: wp.array3d(dtype=float),
     Jp: wp.array3d(dtype=float),
-    Yu: wp.array3d(dtype=float),
-    Mr: wp.array3d(dtype=float),
-    Dz: wp.array3d(dtype=float),
+    U: wp.array3d(dtype=float),
+    Ae: wp.array3d(dtype=float),
+    Yt: wp.array3d(dtype=float),
+    De: wp.array3d(dtype=float),
+    Zt: wp.array3d(dtype=float),
+    Ls: wp.array3d(dtype=float),
+    ev: wp.array3d(dtype=float),
+    tq: wp.array3d(dtype=float),
+    erow: wp.array2d(dtype=int),
     R: wp.array3d(dtype=float),
     rl: wp.array2d(dtype=float),
     act: wp.array2d(dtype=int),
+    free: wp.array2d(dtype=int),
+    idx: wp.array2d(dtype=int),
+    Lf: wp.array3d(dtype=float),
+    z: wp.array3d(dtype=float),
     # Data out:
     ctrl_out: wp.array2d(dtype=float),
     # Out:
     beta_out: wp.array2d(dtype=float),
     qp_qacc_out: wp.array2d(dtype=float),
+    qp_iters_out: wp.array(dtype=int),
+    qp_nsat_out: wp.array(dtype=int),
     rec_force_out: wp.array3d(dtype=float),
 ):
     """The module docstring's QP for world ``wp.tid()``; torques to ``ctrl`` (held between control
@@ -218,7 +341,7 @@ def _qp_control(
     nv = qvel_in.shape[1]
     P = pts_body_in.shape[1]
     NB = 4 * P
-    # ---- pose / root tasks: H diagonal, h (in Yu row 6)
+    # ---- pose / root tasks: H diagonal, h (in U)
     for i in range(nv):
         for j in range(nv):
             H[w, i, j] = 0.0
@@ -228,25 +351,25 @@ def _qp_control(
         da = jnt_dofadr[jn]
         if jt == JNT_FREE:
             for k in range(3):
-                Yu[w, 6, da + k] = ref_qpos_in[row, t, qa + k] - qpos_in[w, qa + k]
+                U[w, 0, da + k] = ref_qpos_in[row, t, qa + k] - qpos_in[w, qa + k]
             er = _quat_err(_ref_quat(ref_qpos_in, row, t, qa + 3), _qpos_quat(qpos_in, w, qa + 3))
             for k in range(3):
-                Yu[w, 6, da + 3 + k] = er[k]
+                U[w, 0, da + 3 + k] = er[k]
         elif jt == JNT_BALL:
             er = _quat_err(_ref_quat(ref_qpos_in, row, t, qa), _qpos_quat(qpos_in, w, qa))
             for k in range(3):
-                Yu[w, 6, da + k] = er[k]
+                U[w, 0, da + k] = er[k]
         else:
-            Yu[w, 6, da] = ref_qpos_in[row, t, qa] - qpos_in[w, qa]
+            U[w, 0, da] = ref_qpos_in[row, t, qa] - qpos_in[w, qa]
     for d in range(nv):
         a_star = (
             pose_ff * ref_qacc_in[row, t, d]
-            + kp_dof_in[row, d] * Yu[w, 6, d]
+            + kp_dof_in[row, d] * U[w, 0, d]
             + kd_dof_in[row, d] * (ref_qvel_in[row, t, d] - qvel_in[w, d])
         )
         wd = w_dof_in[row, d]
         H[w, d, d] = wd + w_qacc
-        Yu[w, 6, d] = wd * a_star
+        U[w, 0, d] = wd * a_star
     # ---- support points: Jacobians, no-slip rows
     bits = sched_bits_in[row, t]
     for k in range(P):
@@ -274,50 +397,25 @@ def _qp_control(
             for d in range(nv):
                 jd = Jp[w, 3 * k + i, d]
                 if jd != 0.0:
-                    Yu[w, 6, d] += w_stance * jd * (-k_stance * vp[i])
+                    U[w, 0, d] += w_stance * jd * (-k_stance * vp[i])
                     for c2 in range(d + 1):
                         H[w, d, c2] += w_stance * jd * Jp[w, 3 * k + i, c2]
     # ---- exact elimination of qacc
     _cholesky(H, w, nv)
+    _chol_solve(H, w, nv, U, 0)
     rd = root_dofadr
-    for r in range(6):
-        for d in range(nv):
-            Mr[w, r, d] = 0.0
-        for kk in range(M_mulm_rowadr[rd + r], M_mulm_rowadr[rd + r + 1]):
-            Mr[w, r, M_mulm_col[kk]] = M_in[w, M_mulm_madr[kk]]
-        for d in range(nv):
-            Yu[w, r, d] = Mr[w, r, d]
-        _chol_solve(H, w, nv, Yu, r)
-    _chol_solve(H, w, nv, Yu, 6)
-    S = mat66()
-    e = vec6()
-    for r in range(6):
-        s = qfrc_bias_in[w, rd + r] - qfrc_passive_in[w, rd + r]
-        for d in range(nv):
-            s += Mr[w, r, d] * Yu[w, 6, d]
-        e[r] = s
-        for c in range(6):
-            sc = float(0.0)
-            for d in range(nv):
-                sc += Mr[w, r, d] * Yu[w, c, d]
-            S[r, c] = sc
-    Ls = _chol6(S)
     mu = mu_in[row]
-    for k in range(P):
-        for j in range(4):
-            col = 4 * k + j
-            dcol = vec6()
-            if act[w, k] != 0:
-                gj = _gen(mu, j)
-                for r in range(6):
-                    dcol[r] = (
-                        Jp[w, 3 * k, rd + r] * gj[0] + Jp[w, 3 * k + 1, rd + r] * gj[1] + Jp[w, 3 * k + 2, rd + r] * gj[2]
-                    )
-            z = _solve6(Ls, dcol)
-            for r in range(6):
-                Dz[w, r, col] = dcol[r]
-                Dz[w, 6 + r, col] = z[r]
-    # ---- centre of mass and the reduced problem over beta
+    for r in range(6):
+        _row_m(w, rd + r, 1.0, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, Ae, r, True)
+        for k in range(P):
+            for j in range(4):
+                De[w, r, 4 * k + j] = _jg(w, k, rd + r, mu, j, act, Jp)
+        ev[w, 0, r] = qfrc_bias_in[w, rd + r] - qfrc_passive_in[w, rd + r]
+        for d in range(nv):
+            Yt[w, r, d] = Ae[w, r, d]
+        _chol_solve(H, w, nv, Yt, r)
+    NE = Ae.shape[1]
+    ne = int(6)
     m = mass_in[row]
     com = subtree_com_in[w, root_body]
     cv = wp.vec3(0.0)
@@ -329,60 +427,59 @@ def _qp_control(
     cv = cv / m
     a_com = ref_com_in[row, t, 2] + com_kp * (ref_com_in[row, t, 0] - com) + com_kd * (ref_com_in[row, t, 1] - cv)
     need = (a_com - wp.vec3(0.0, 0.0, -9.81)) * m  # total contact force the CoM task asks for
-    for a in range(NB):
-        ka = a // 4
-        ga = _gen(mu, a % 4)
-        ra = float(0.0)
-        if act[w, ka] != 0:
-            ra = w_com / (m * m) * wp.dot(ga, need)
-            for r in range(6):
-                ra += Dz[w, 6 + r, a] * e[r]
-        rl[w, a] = ra
-        for bb in range(NB):
-            kb = bb // 4
-            v = float(0.0)
-            if act[w, ka] != 0 and act[w, kb] != 0:
-                v = w_com / (m * m) * wp.dot(ga, _gen(mu, bb % 4))
-                for r in range(6):
-                    v += Dz[w, r, a] * Dz[w, 6 + r, bb]
-            if a == bb:
-                v += w_force
-            R[w, a, bb] = v
-    # projected Gauss-Seidel, warm start
-    for a in range(NB):
-        if act[w, a // 4] == 0:
-            beta_out[w, a] = 0.0
-    for it in range(iters):
+    nit = int(0)
+    outer = int(0)
+    while True:
+        # S = A H^-1 A^T (Cholesky), e = c + A u, Z = S^-1 D
+        for i in range(ne):
+            for j in range(i + 1):
+                sij = float(0.0)
+                for d in range(nv):
+                    sij += Ae[w, i, d] * Yt[w, j, d]
+                Ls[w, i, j] = sij
+            ei = ev[w, 0, i]
+            for d in range(nv):
+                ei += Ae[w, i, d] * U[w, 0, d]
+            ev[w, 1, i] = ei
+        _cholesky(Ls, w, ne)
         for a in range(NB):
+            for i in range(ne):
+                Zt[w, a, i] = De[w, i, a]
             if act[w, a // 4] != 0:
-                grad = rl[w, a]
-                for bb in range(NB):
-                    grad -= R[w, a, bb] * beta_out[w, bb]
-                beta_out[w, a] = wp.max(0.0, beta_out[w, a] + grad / R[w, a, a])
-    # ---- back-substitution: lambda, qacc, joint torques
-    res = vec6()
-    for r in range(6):
-        s = e[r]
+                _chol_solve(Ls, w, ne, Zt, a)
+        # the reduced problem over beta
         for a in range(NB):
-            s -= Dz[w, r, a] * beta_out[w, a]
-        res[r] = s
-    lam = _solve6(Ls, res)
-    for d in range(nv):
-        q = Yu[w, 6, d]
-        for r in range(6):
-            q -= Yu[w, r, d] * lam[r]
-        qp_qacc_out[w, d] = q
-    for a in range(nu):
-        jn = actuator_trnid[a][0]
-        jt = jnt_type[jn]
-        da = jnt_dofadr[jn]
-        nd = 1
-        if jt == JNT_BALL:
-            nd = 3
-        coef = act_coef_in[row, a]
-        force = float(0.0)
-        for k in range(nd):
-            d = da + k
+            ka = a // 4
+            ga = _gen(mu, a % 4)
+            ra = float(0.0)
+            if act[w, ka] != 0:
+                ra = w_com / (m * m) * wp.dot(ga, need)
+                for i in range(ne):
+                    ra += Zt[w, a, i] * ev[w, 1, i]
+            rl[w, a] = ra
+            for bb in range(NB):
+                v = float(0.0)
+                if act[w, ka] != 0 and act[w, bb // 4] != 0:
+                    v = w_com / (m * m) * wp.dot(ga, _gen(mu, bb % 4))
+                    for i in range(ne):
+                        v += De[w, i, a] * Zt[w, bb, i]
+                if a == bb:
+                    v += w_force
+                R[w, a, bb] = v
+        nit += _nnqp(w, NB, R, rl, act, iters, beta_out, free, idx, Lf, z)
+        # back-substitution: lambda = S^-1 (e - D beta), qacc = u - Y lambda, torques
+        for i in range(ne):
+            sl = ev[w, 1, i]
+            for a in range(NB):
+                sl -= De[w, i, a] * beta_out[w, a]
+            ev[w, 2, i] = sl
+        _chol_solve(Ls, w, ne, ev, 2)
+        for d in range(nv):
+            q = U[w, 0, d]
+            for i in range(ne):
+                q -= Yt[w, i, d] * ev[w, 2, i]
+            qp_qacc_out[w, d] = q
+        for d in range(nv):
             tau = qfrc_bias_in[w, d] - qfrc_passive_in[w, d]
             for kk in range(M_mulm_rowadr[d], M_mulm_rowadr[d + 1]):
                 tau += M_in[w, M_mulm_madr[kk]] * qp_qacc_out[w, M_mulm_col[kk]]
@@ -392,8 +489,91 @@ def _qp_control(
                     for j in range(4):
                         f += _gen(mu, j) * beta_out[w, 4 * kp + j]
                     tau -= Jp[w, 3 * kp, d] * f[0] + Jp[w, 3 * kp + 1, d] * f[1] + Jp[w, 3 * kp + 2, d] * f[2]
-            force += coef[k] * tau
-        ctrl = wp.clamp(force, ctrl_lo_in[row, a], ctrl_hi_in[row, a])
+            tq[w, 0, d] = tau
+        outer += 1
+        if outer > 3 * NE:
+            break
+        # a limit row whose multiplier has the wrong sign holds the torque against the optimum:
+        # release it (lambda > 0 keeps an upper limit, < 0 a lower one; erow: a or -(a + 1))
+        rel = int(-1)
+        wrong = float(0.0)
+        for i in range(6, ne):
+            li = ev[w, 2, i]
+            if erow[w, i] < 0:
+                li = -li
+            if li < wrong:
+                wrong = li
+                rel = i
+        if rel >= 0:
+            ne -= 1
+            if rel != ne:
+                erow[w, rel] = erow[w, ne]
+                ev[w, 0, rel] = ev[w, 0, ne]
+                for d in range(nv):
+                    Ae[w, rel, d] = Ae[w, ne, d]
+                    Yt[w, rel, d] = Yt[w, ne, d]
+                for a in range(NB):
+                    De[w, rel, a] = De[w, ne, a]
+            continue
+        if ne >= NE:
+            break
+        # torque limits: the most violated actuator becomes an equality row at its limit
+        worst = float(0.0)
+        wa = int(-1)
+        bound = float(0.0)
+        code = int(0)
+        for a in range(nu):
+            taken = int(0)
+            for i in range(6, ne):
+                if erow[w, i] == a or erow[w, i] == -(a + 1):
+                    taken = 1
+            if taken != 0:
+                continue
+            ctrl = _act_ctrl(a, row, actuator_trnid, jnt_type, jnt_dofadr, act_coef_in, tq, w)
+            lo = ctrl_lo_in[row, a]
+            hi = ctrl_hi_in[row, a]
+            tol = 1.0e-3 * (hi - lo)
+            if ctrl - hi > tol and ctrl - hi > worst:
+                worst = ctrl - hi
+                wa = a
+                bound = hi
+                code = a
+            if lo - ctrl > tol and lo - ctrl > worst:
+                worst = lo - ctrl
+                wa = a
+                bound = lo
+                code = -(a + 1)
+        if wa < 0:
+            break
+        jn = actuator_trnid[wa][0]
+        da = jnt_dofadr[jn]
+        nd = 1
+        if jnt_type[jn] == JNT_BALL:
+            nd = 3
+        coef = act_coef_in[row, wa]
+        for d in range(nv):
+            Ae[w, ne, d] = 0.0
+        for a in range(NB):
+            De[w, ne, a] = 0.0
+        cc = -bound
+        for k in range(nd):
+            _row_m(w, da + k, coef[k], M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, Ae, ne, False)
+            for kp in range(P):
+                for j in range(4):
+                    De[w, ne, 4 * kp + j] += coef[k] * _jg(w, kp, da + k, mu, j, act, Jp)
+            cc += coef[k] * (qfrc_bias_in[w, da + k] - qfrc_passive_in[w, da + k])
+        ev[w, 0, ne] = cc
+        erow[w, ne] = code
+        for d in range(nv):
+            Yt[w, ne, d] = Ae[w, ne, d]
+        _chol_solve(H, w, nv, Yt, ne)
+        ne += 1
+    qp_iters_out[w] = nit
+    qp_nsat_out[w] = ne - 6
+    for a in range(nu):
+        ctrl = wp.clamp(
+            _act_ctrl(a, row, actuator_trnid, jnt_type, jnt_dofadr, act_coef_in, tq, w), ctrl_lo_in[row, a], ctrl_hi_in[row, a]
+        )
         ctrl_out[w, a] = ctrl
         if step < nstep_in[w]:
             rec_force_out[w, step, a] = ctrl * force_per_ctrl_in[row, a]

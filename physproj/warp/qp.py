@@ -36,22 +36,27 @@ __all__ = ["QPOptions", "QPTables", "qp_tables", "DeviceQP"]
 class QPOptions:
     """Options of the Warp QP. ``gains`` / ``weights``: as the CPU QP's (its defaults);
     ``ctrl_every``: simulation steps per QP solve (3: 167 Hz at 2 ms, the CPU default);
-    ``iters``: projected Gauss-Seidel sweeps over the force coefficients per solve (warm-started);
+    ``iters``: most active-set iterations over the force coefficients per solve (warm-started;
+    an iteration frees or bounds one coefficient);
     ``contact_tol``: support points below this height (m) carry force; ``mu_scale``: fraction of
-    MuJoCo's friction coefficient the pyramids use (both the CPU QP's)."""
+    MuJoCo's friction coefficient the pyramids use (both the CPU QP's); ``max_saturated``: most
+    actuators held at their torque limit as equality rows per solve (the rest are clipped)."""
 
     gains: QPGains = QPGains()
     weights: QPWeights = QPWeights()
     ctrl_every: int = 3
-    iters: int = 30
+    iters: int = 64
     contact_tol: float = 0.005
     mu_scale: float = 0.8
+    max_saturated: int = 12
 
     def __post_init__(self) -> None:
         if int(self.ctrl_every) < 1:
             raise UsageError(f"ctrl_every must be >= 1, got {self.ctrl_every}")
         if int(self.iters) < 1:
             raise UsageError(f"iters must be >= 1, got {self.iters}")
+        if int(self.max_saturated) < 0:
+            raise UsageError(f"max_saturated must be >= 0, got {self.max_saturated}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -181,14 +186,27 @@ class DeviceQP:
         self.body_mass = wp.array(np.stack([t.body_mass for t in tables]).astype(f32), dtype=float)
         self.H = wp.zeros((nworld, nv, nv), dtype=float)
         self.Jp = wp.zeros((nworld, 3 * P, nv), dtype=float)
-        self.Yu = wp.zeros((nworld, 7, nv), dtype=float)
-        self.Mr = wp.zeros((nworld, 6, nv), dtype=float)
-        self.Dz = wp.zeros((nworld, 12, NB), dtype=float)
+        NE = 6 + int(opts.max_saturated)
+        self.U = wp.zeros((nworld, 1, nv), dtype=float)
+        self.Ae = wp.zeros((nworld, NE, nv), dtype=float)
+        self.Yt = wp.zeros((nworld, NE, nv), dtype=float)
+        self.De = wp.zeros((nworld, NE, NB), dtype=float)
+        self.Zt = wp.zeros((nworld, NB, NE), dtype=float)
+        self.Ls = wp.zeros((nworld, NE, NE), dtype=float)
+        self.ev = wp.zeros((nworld, 3, NE), dtype=float)
+        self.tq = wp.zeros((nworld, 1, nv), dtype=float)
+        self.erow = wp.zeros((nworld, NE), dtype=int)
+        self.nsat = wp.zeros(nworld, dtype=int)
         self.R = wp.zeros((nworld, NB, NB), dtype=float)
         self.rl = wp.zeros((nworld, NB), dtype=float)
         self.act = wp.zeros((nworld, P), dtype=int)
         self.beta = wp.zeros((nworld, NB), dtype=float)
         self.qacc = wp.zeros((nworld, nv), dtype=float)
+        self.iters = wp.zeros(nworld, dtype=int)
+        self.free = wp.zeros((nworld, NB), dtype=int)
+        self.idx = wp.zeros((nworld, NB), dtype=int)
+        self.Lf = wp.zeros((nworld, NB, NB), dtype=float)
+        self.z = wp.zeros((nworld, 1, NB), dtype=float)
         g = opts.gains
         self.com_kp, self.com_kd = g.kp_kd(g.com)
 
@@ -216,7 +234,8 @@ class DeviceQP:
                 self.mass, self.body_mass, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, float(self.com_kp),
                 float(self.com_kd), float(w.com), float(w.stance), float(g.stance_damping), float(w.force),
                 float(w.qacc), float(g.pose_ff), float(o.contact_tol), int(o.ctrl_every), int(o.iters), self.H,
-                self.Jp, self.Yu, self.Mr, self.Dz, self.R, self.rl, self.act,
+                self.Jp, self.U, self.Ae, self.Yt, self.De, self.Zt, self.Ls, self.ev, self.tq, self.erow, self.R,
+                self.rl, self.act, self.free, self.idx, self.Lf, self.z,
             ],
-            outputs=[dd.ctrl, self.beta, self.qacc, rec_force],
+            outputs=[dd.ctrl, self.beta, self.qacc, self.iters, self.nsat, rec_force],
         )

@@ -1,0 +1,206 @@
+"""The Warp backend's whole-body QP (method "qp", physproj.warp._qp_kernels) on Warp's CPU device.
+
+* The kernel's solve against the same QP built from C MuJoCo (float64 ``mj_fullM``, ``mj_jac``,
+  ``subtree_linvel``) and solved by DAQP: joint accelerations within 2e-3 relative, contact
+  forces within 1 % of body weight, actuator forces within 1e-2 relative (float32 and a finite
+  number of Gauss-Seidel sweeps); the root rows of the equations of motion hold in float64
+  (no root actuation) to 1e-3 of body weight.
+* Tracking: a standing clip tracked to the end with zero residual; a procedural walk tracked
+  longer than by the Warp PD tracker (the reduced QP has no swing-foot placement; docs/warp.md).
+"""
+
+from __future__ import annotations
+
+import os
+
+import mujoco
+import numpy as np
+import pytest
+
+wp = pytest.importorskip("warp")
+mjw = pytest.importorskip("mujoco_warp")
+
+from physproj.humanoid import build_humanoid  # noqa: E402
+from physproj.procedural import generate  # noqa: E402
+from physproj.trackers import FailureCriteria, Reference  # noqa: E402
+from physproj.warp import track_batch_warp  # noqa: E402
+from physproj.warp.backend import make_batch_data, put_batched_model  # noqa: E402
+from physproj.warp.batch import _pd_default, _prepare  # noqa: E402
+from physproj.warp.qp import DeviceQP, QPOptions  # noqa: E402
+
+wp.config.log_level = wp.LOG_WARNING
+DEV = os.environ.get("PHYSPROJ_WARP_TEST_DEVICE", "cpu")
+_PD_OPTS = ("freq", "zeta", "support_freq", "root_freq", "ff_every", "balance_freq", "balance_weights", "balance_cd", "balance_cv")
+
+
+def _clip(kind: str, duration: float):
+    mo = generate(kind, duration=duration).motion
+    hum = build_humanoid(mo.skeleton, reference=mo)
+    ref = Reference.from_qpos(hum.model, hum.qpos_from_motion(mo), mo.fps, duration=mo.num_frames / mo.fps)
+    return hum, ref
+
+
+def _reference_solution(m, c, q, v, t, opts, lo, hi):
+    """The module docstring's QP at state ``(q, v)``, step ``t``, from C MuJoCo, solved by DAQP,
+    with the actuator forces within ``[lo, hi]`` as inequality constraints.
+    Returns ``(qacc (nv,), forces (P, 3), points active (P,) bool, tau (nv,), objective, beta)``
+    where ``objective(qacc, beta)`` is the QP's cost of any candidate."""
+    import qpsolvers
+
+    qt = c.qp
+    g, w = opts.gains, opts.weights
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = q, v
+    mujoco.mj_forward(m, d)
+    mujoco.mj_subtreeVel(m, d)
+    nv = m.nv
+    dq = np.zeros(nv)
+    mujoco.mj_differentiatePos(m, dq, 1.0, q, c.reference.qpos[t])
+    a_star = g.pose_ff * qt.ref_qacc[t] + qt.kp_dof * dq + qt.kd_dof * (qt.ref_qvel[t] - v)
+    Hq = np.diag(qt.w_dof + w.qacc)
+    h = qt.w_dof * a_star
+    bits = int(c.sched_bits[t])
+    J, act = [], np.zeros(len(qt.pts_body), bool)
+    for k, (b, loc, col) in enumerate(zip(qt.pts_body, qt.pts_local, qt.pts_col)):
+        p = d.xpos[b] + d.xmat[b].reshape(3, 3) @ loc
+        if not (bits >> int(col)) & 1 or p[2] > opts.contact_tol:
+            continue
+        act[k] = True
+        jp = np.zeros((3, nv))
+        mujoco.mj_jac(m, d, jp, None, p, int(b))
+        J.append(jp)
+        Hq += w.stance * jp.T @ jp
+        h -= w.stance * jp.T @ (g.stance_damping * (jp @ v))
+    P = len(J)
+    mu = qt.mu
+    G = np.array([[mu, -mu, 0, 0], [0, 0, mu, -mu], [1, 1, 1, 1]], float)
+    Mf = np.zeros((nv, nv))
+    mujoco.mj_fullM(m, d, Mf)
+    cbias = d.qfrc_bias - d.qfrc_passive
+    rb = c.layout.root_body
+    kp, kd = g.kp_kd(g.com)
+    a_com = qt.ref_com[t, 2] + kp * (qt.ref_com[t, 0] - d.subtree_com[rb]) + kd * (qt.ref_com[t, 1] - d.subtree_linvel[rb])
+    A = np.tile(G, P) / qt.mass
+    Hb = w.com * A.T @ A + w.force * np.eye(4 * P)
+    hb = w.com * A.T @ (a_com - np.array([0.0, 0.0, -9.81]))
+    rd = np.asarray(c.layout.root_dofs)
+    JG = [jp.T @ G for jp in J]  # (nv, 4) each
+    D = np.concatenate(JG, axis=1)[rd] if P else np.zeros((6, 0))
+    Pm = np.block([[Hq, np.zeros((nv, 4 * P))], [np.zeros((4 * P, nv)), Hb]])
+    qv = -np.concatenate([h, hb])
+    Aeq = np.concatenate([Mf[rd], -D], axis=1)
+    beq = -cbias[rd]
+    lb = np.concatenate([np.full(nv, -np.inf), np.zeros(4 * P)])
+    JGall = np.concatenate(JG, axis=1) if P else np.zeros((nv, 0))
+    T = c.layout.force_to_dof @ np.concatenate([Mf, -JGall], axis=1)  # actuator forces = T x + t0
+    t0 = c.layout.force_to_dof @ cbias
+    x = qpsolvers.solve_qp(
+        Pm, qv, G=np.concatenate([T, -T]), h=np.concatenate([hi - t0, t0 - lo]), A=Aeq, b=beq, lb=lb, solver="daqp"
+    )
+    assert x is not None
+    qacc, beta = x[:nv], x[nv:]
+    f = beta.reshape(P, 4) @ G.T
+    tau = Mf @ qacc + cbias - sum(jp.T @ fk for jp, fk in zip(J, f))
+
+    def objective(qa, be):
+        xx = np.concatenate([qa, be])
+        return 0.5 * xx @ Pm @ xx + qv @ xx
+
+    return qacc, f, act, tau, objective, beta
+
+
+@pytest.mark.parametrize("kind,frac,limit", [("stand", 0.5, 1.0), ("walk", 0.3, 1.0), ("walk", 0.3, 0.15)])
+def test_qp_kernel_solves_the_qp(kind, frac, limit):
+    """One _qp_control launch on 3 worlds (the reference state at one step, with random joint
+    velocities) against DAQP on the same QP from C MuJoCo (tolerances: module docstring); with
+    ``limit`` < 1 the actuator limits are scaled down so that several bind (torque-limit rows)."""
+    hum, ref = _clip(kind, 1.0)
+    m = hum.model
+    opts = QPOptions()
+    pd = {k: _pd_default(k) for k in _PD_OPTS}
+    c = _prepare(m, ref, residual=False, **pd, contact_bodies=None, criteria=FailureCriteria(), balance=0.0, qp=opts)
+    t = (int(frac * ref.num_steps) // opts.ctrl_every) * opts.ctrl_every
+    W = 3
+    rng = np.random.default_rng(5)
+    q = np.repeat(ref.qpos[t][None], W, 0).astype(np.float32).astype(np.float64)
+    v = (ref.qvel[t][None] + rng.normal(0.0, 0.3, (W, m.nv))).astype(np.float32).astype(np.float64)
+    f32 = np.float32
+    lay = c.layout
+    with wp.ScopedDevice(DEV):
+        M, _ = put_batched_model([m])
+        D = make_batch_data(m, W)
+        D.qpos.assign(q.astype(f32))
+        D.qvel.assign(v.astype(f32))
+        mjw.step1(M, D)
+        dqp = DeviceQP([c.qp], W, ref.num_steps, opts)
+        rec = wp.zeros((W, ref.num_steps, m.nu), dtype=float)
+        A1 = lambda x, dt=float: wp.array(np.asarray(x, dtype=f32)[None], dtype=dt)  # noqa: E731
+        dqp.launch(
+            M, D, m, lay.root_body, lay.root_dofs[0], wp.full(W, t, dtype=int), wp.full(W, ref.num_steps, dtype=int),
+            wp.zeros(W, dtype=int), wp.zeros(W, dtype=int), A1(ref.qpos), A1(c.sched_bits, int), A1(c.act_coef, wp.vec3),
+            A1(limit * c.ctrl_lo), A1(limit * c.ctrl_hi), A1(c.force_per_ctrl), rec,
+        )
+        qacc_w, beta_w, act_w, force_w = dqp.qacc.numpy(), dqp.beta.numpy(), dqp.act.numpy(), rec.numpy()[:, t]
+        nsat = dqp.nsat.numpy()
+    mg = c.qp.mass * 9.81
+    Pmap = lay.force_to_dof
+    lo, hi = limit * np.minimum(lay.force_lo, lay.force_hi), limit * np.maximum(lay.force_lo, lay.force_hi)
+    if limit < 1.0:
+        assert np.all(nsat >= 2), nsat  # the limit rows took part
+    else:
+        assert np.all(nsat <= 1), nsat
+    mu = c.qp.mu
+    G = np.array([[mu, -mu, 0, 0], [0, 0, mu, -mu], [1, 1, 1, 1]], float)
+    for k in range(W):
+        qacc, f, act, tau, objective, beta = _reference_solution(m, c, q[k], v[k], t, opts, lo, hi)
+        assert act.sum() >= 4, "no support points: the test would not exercise the forces"
+        np.testing.assert_array_equal(act_w[k].astype(bool)[: len(act)], act)
+        bw = beta_w[k].reshape(-1, 4)[: len(act)][act]
+        fw = bw @ G.T
+        assert np.max(np.abs(qacc_w[k] - qacc)) < 5e-4 * max(1.0, np.max(np.abs(qacc))), np.max(np.abs(qacc_w[k] - qacc))
+        # the forces at the corners of one foot are nearly interchangeable (regularised by 1e-7
+        # only): compare their sum and the cost, individual forces loosely
+        assert np.max(np.abs(fw.sum(0) - f.sum(0))) < 0.002 * mg, (fw.sum(0), f.sum(0))
+        assert np.max(np.abs(fw - f)) < 0.05 * mg, np.max(np.abs(fw - f))
+        jw, jr = objective(qacc_w[k], bw.ravel()), objective(qacc, beta)
+        assert jw <= jr + 1e-5 * abs(jr), (jw, jr)
+        want = np.clip(Pmap @ tau, lo, hi)
+        assert np.max(np.abs(force_w[k] - want)) < 1e-2 * max(1.0, np.max(np.abs(want))), np.max(np.abs(force_w[k] - want))
+        # no root actuation: the kernel's own qacc and forces satisfy the root rows (float64 check)
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:] = q[k], v[k]
+        mujoco.mj_forward(m, d)
+        Mf = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, Mf)
+        res = Mf @ qacc_w[k] + d.qfrc_bias - d.qfrc_passive
+        for kk, b, loc in zip(np.nonzero(act)[0], c.qp.pts_body[act], c.qp.pts_local[act]):
+            p = d.xpos[b] + d.xmat[b].reshape(3, 3) @ loc
+            jp = np.zeros((3, m.nv))
+            mujoco.mj_jac(m, d, jp, None, p, int(b))
+            res -= jp.T @ (beta_w[k].reshape(-1, 4)[kk] @ G.T)
+        assert np.max(np.abs(res[lay.root_dofs])) < 1e-3 * mg, res[lay.root_dofs]
+
+
+def test_qp_tracks_stand_and_walks_longer_than_pd():
+    """Whole tracker: a 1 s stand to the end, with no root actuation and torques within limits;
+    a 3 s procedural walk tracked further than by the Warp PD tracker (1.36 s when measured)."""
+    hum, ref = _clip("stand", 1.0)
+    r = track_batch_warp([hum.model], [ref], method="qp", device=DEV)[0]
+    assert r.success and r.frames_tracked == ref.num_frames
+    assert r.residual_force_max == 0.0 and r.residual_torque_max == 0.0
+    assert np.all(np.abs(r.torques) <= hum.torque_limit * (1 + 1e-6))
+    e = np.linalg.norm(hum.body_positions(r.qpos) - hum.body_positions(ref.qpos[: r.num_steps]), axis=-1)
+    assert e.mean() < 0.01, e.mean()
+    hw, rw = _clip("walk", 3.0)
+    qp, pd = track_batch_warp([hw.model], [rw], method="qp", device=DEV)[0], track_batch_warp([hw.model], [rw], method="pd", device=DEV)[0]
+    assert qp.frames_tracked > pd.frames_tracked + 15, (qp.frames_tracked, pd.frames_tracked)
+
+
+def test_qp_options_are_checked():
+    from physproj.errors import UsageError
+
+    hum, ref = _clip("stand", 0.2)
+    with pytest.raises(UsageError, match="method 'qp' only"):
+        track_batch_warp([hum.model], [ref], method="pd", qp_options=QPOptions(), device=DEV)
+    with pytest.raises(UsageError, match="iters"):
+        QPOptions(iters=0)
