@@ -260,6 +260,7 @@ def _qp_control(
     M_in: wp.array2d(dtype=float),
     qfrc_bias_in: wp.array2d(dtype=float),
     qfrc_passive_in: wp.array2d(dtype=float),
+    xquat_in: wp.array2d(dtype=wp.quat),
     # In:
     step_in: wp.array(dtype=int),
     nstep_in: wp.array(dtype=int),
@@ -269,6 +270,13 @@ def _qp_control(
     ref_qvel_in: wp.array3d(dtype=float),
     ref_qacc_in: wp.array3d(dtype=float),
     ref_com_in: wp.array3d(dtype=wp.vec3),
+    ref_body_in: wp.array4d(dtype=wp.vec3),
+    ref_quat_in: wp.array3d(dtype=wp.vec4),
+    ref_low_in: wp.array3d(dtype=float),
+    sup_bits_in: wp.array2d(dtype=int),
+    cb_body_in: wp.array2d(dtype=int),
+    fwd_axis_in: wp.array(dtype=int),
+    fwd_sign_in: wp.array(dtype=float),
     sched_bits_in: wp.array2d(dtype=int),
     w_dof_in: wp.array2d(dtype=float),
     kp_dof_in: wp.array2d(dtype=float),
@@ -294,6 +302,16 @@ def _qp_control(
     contact_tol: float,
     ctrl_every: int,
     iters: int,
+    w_swing: float,
+    sw_kp: float,
+    sw_kd: float,
+    step_adjust: float,
+    step_forward: float,
+    step_max: float,
+    flight_adjust: int,
+    anchor_gain: float,
+    anchor_alpha: float,
+    anchor_swing: float,
     # Scratch:
     H: wp.array3d(dtype=float),
     Jp: wp.array3d(dtype=float),
@@ -313,6 +331,7 @@ def _qp_control(
     idx: wp.array2d(dtype=int),
     Lf: wp.array3d(dtype=float),
     z: wp.array3d(dtype=float),
+    Jb: wp.array3d(dtype=float),
     # Data out:
     ctrl_out: wp.array2d(dtype=float),
     # Out:
@@ -320,6 +339,7 @@ def _qp_control(
     qp_qacc_out: wp.array2d(dtype=float),
     qp_iters_out: wp.array(dtype=int),
     qp_nsat_out: wp.array(dtype=int),
+    anchor_out: wp.array(dtype=wp.vec3),
     rec_force_out: wp.array3d(dtype=float),
 ):
     """The module docstring's QP for world ``wp.tid()``; torques to ``ctrl`` (held between control
@@ -341,6 +361,99 @@ def _qp_control(
     nv = qvel_in.shape[1]
     P = pts_body_in.shape[1]
     NB = 4 * P
+    kc = wp.min(step // ctrl_every, ref_com_in.shape[1] - 1)
+    NBODY = cb_body_in.shape[1]
+    # ---- support points in contact (scheduled or landing soon, within contact_tol of the floor)
+    sbits = sup_bits_in[row, t]
+    stance = int(0)
+    zsum = float(0.0)
+    nact = int(0)
+    for k in range(P):
+        act[w, k] = 0
+        b = pts_body_in[row, k]
+        if b < 0:
+            continue
+        col = pts_col_in[row, k]
+        if (sbits >> col) & 1 == 0:
+            continue
+        p = xpos_in[w, b] + xmat_in[w, b] * pts_local_in[row, k]
+        if p[2] > contact_tol:
+            continue
+        act[w, k] = 1
+        stance = stance | (1 << col)
+        zsum += p[2]
+        nact += 1
+    # ---- support anchoring: low-passed offset of the scheduled stance feet from the reference
+    ab = stance & sched_bits_in[row, t]
+    meas = wp.vec3(0.0)
+    nm = int(0)
+    nvalid = int(0)
+    for k in range(NBODY):
+        b = cb_body_in[row, k]
+        if b < 0:
+            continue
+        nvalid += 1
+        if (ab >> k) & 1 != 0:
+            meas += xpos_in[w, b] - ref_body_in[row, kc, k, 0]
+            nm += 1
+    an = anchor_out[w]
+    if nm > 0:
+        mm = meas / float(nm)
+        if an[2] == 0.0:
+            an = wp.vec3(mm[0], mm[1], 1.0)
+        else:
+            an = wp.vec3(an[0] + anchor_alpha * (mm[0] - an[0]), an[1] + anchor_alpha * (mm[1] - an[1]), 1.0)
+        anchor_out[w] = an
+    offx = float(0.0)
+    offy = float(0.0)
+    if an[2] != 0.0:
+        offx = anchor_gain * an[0]
+        offy = anchor_gain * an[1]
+    # ---- centre of mass
+    m = mass_in[row]
+    com = subtree_com_in[w, root_body]
+    cv = wp.vec3(0.0)
+    for b in range(1, xipos_in.shape[1]):
+        sv = cvel_in[w, b]
+        cv += body_mass_in[row, b] * (
+            wp.spatial_bottom(sv) + wp.cross(wp.spatial_top(sv), xipos_in[w, b] - subtree_com_in[w, body_rootid[b]])
+        )
+    cv = cv / m
+    com_ref = ref_com_in[row, kc, 0] + wp.vec3(offx, offy, 0.0)
+    a_com = ref_com_in[row, kc, 2] + com_kp * (com_ref - com) + com_kd * (ref_com_in[row, kc, 1] - cv)
+    need = (a_com - wp.vec3(0.0, 0.0, -9.81)) * m  # total contact force the CoM task asks for
+    # ---- foot placement: the capture-point error shifts the swing-foot targets
+    shx = float(0.0)
+    shy = float(0.0)
+    all_down = int(1)
+    for k in range(NBODY):
+        if cb_body_in[row, k] >= 0 and (stance >> k) & 1 == 0:
+            all_down = 0
+    if step_adjust != 0.0 and (stance != 0 or flight_adjust != 0) and all_down == 0:
+        zs = float(0.0)
+        if nact > 0:
+            zs = zsum / float(nact)
+        hh = wp.max(com[2] - zs, 0.1)
+        w0 = wp.sqrt(9.81 / hh)
+        ex = (com[0] - ref_com_in[row, kc, 0][0] - offx) + (cv[0] - ref_com_in[row, kc, 1][0]) / w0
+        ey = (com[1] - ref_com_in[row, kc, 0][1] - offy) + (cv[1] - ref_com_in[row, kc, 1][1]) / w0
+        rm = xmat_in[w, root_body]
+        ax = fwd_axis_in[row]
+        fx = fwd_sign_in[row] * rm[0, ax]
+        fy = fwd_sign_in[row] * rm[1, ax]
+        fn = wp.max(wp.sqrt(fx * fx + fy * fy), 1.0e-9)
+        fx = fx / fn
+        fy = fy / fn
+        sx = -fy
+        sy = fx
+        es = sx * ex + sy * ey
+        ef = fx * ex + fy * ey
+        shx = step_adjust * sx * es + step_forward * fx * ef
+        shy = step_adjust * sy * es + step_forward * fy * ef
+        nrm = wp.sqrt(shx * shx + shy * shy)
+        if nrm > step_max:
+            shx = shx * step_max / nrm
+            shy = shy * step_max / nrm
     # ---- pose / root tasks: H diagonal, h (in U)
     for i in range(nv):
         for j in range(nv):
@@ -352,6 +465,8 @@ def _qp_control(
         if jt == JNT_FREE:
             for k in range(3):
                 U[w, 0, da + k] = ref_qpos_in[row, t, qa + k] - qpos_in[w, qa + k]
+            U[w, 0, da] += offx
+            U[w, 0, da + 1] += offy
             er = _quat_err(_ref_quat(ref_qpos_in, row, t, qa + 3), _qpos_quat(qpos_in, w, qa + 3))
             for k in range(3):
                 U[w, 0, da + 3 + k] = er[k]
@@ -370,19 +485,12 @@ def _qp_control(
         wd = w_dof_in[row, d]
         H[w, d, d] = wd + w_qacc
         U[w, 0, d] = wd * a_star
-    # ---- support points: Jacobians, no-slip rows
-    bits = sched_bits_in[row, t]
+    # ---- no slip of the support points in contact
     for k in range(P):
-        act[w, k] = 0
+        if act[w, k] == 0:
+            continue
         b = pts_body_in[row, k]
-        if b < 0:
-            continue
-        if (bits >> pts_col_in[row, k]) & 1 == 0:
-            continue
         p = xpos_in[w, b] + xmat_in[w, b] * pts_local_in[row, k]
-        if p[2] > contact_tol:
-            continue
-        act[w, k] = 1
         off = p - subtree_com_in[w, body_rootid[b]]
         vp = wp.vec3(0.0)
         for d in range(nv):
@@ -400,6 +508,49 @@ def _qp_control(
                     U[w, 0, d] += w_stance * jd * (-k_stance * vp[i])
                     for c2 in range(d + 1):
                         H[w, d, c2] += w_stance * jd * Jp[w, 3 * k + i, c2]
+    # ---- swing bodies: 6-D pose toward the grounded, shifted reference pose
+    for k in range(NBODY):
+        b = cb_body_in[row, k]
+        if b < 0 or (stance >> k) & 1 != 0 or w_swing == 0.0:
+            continue
+        x = xpos_in[w, b]
+        off = x - subtree_com_in[w, body_rootid[b]]
+        va = wp.vec3(0.0)
+        vl = wp.vec3(0.0)
+        for d in range(nv):
+            ja = wp.vec3(0.0)
+            jl = wp.vec3(0.0)
+            if body_isdofancestor[b, d] != 0:
+                cd = cdof_in[w, d]
+                ja = wp.spatial_top(cd)
+                jl = wp.spatial_bottom(cd) + wp.cross(ja, off)
+            for i in range(3):
+                Jb[w, i, d] = ja[i]
+                Jb[w, 3 + i, d] = jl[i]
+            va += ja * qvel_in[w, d]
+            vl += jl * qvel_in[w, d]
+        pr = ref_body_in[row, kc, k, 0]
+        low = ref_low_in[row, t, k]
+        dz = wp.min(low, 0.0)
+        if (sbits >> k) & 1 != 0:
+            dz = low + 0.002  # a scheduled foot goes 2 mm into the floor, so that it lands
+        pr = wp.vec3(pr[0] + shx + anchor_swing * offx, pr[1] + shy + anchor_swing * offy, pr[2] - dz)
+        qb = xquat_in[w, b]
+        e_rot = xmat_in[w, b] * _quat_err(ref_quat_in[row, kc, k], wp.vec4(qb[0], qb[1], qb[2], qb[3]))
+        t_ang = ref_body_in[row, kc, k, 3] + sw_kp * e_rot + sw_kd * (ref_body_in[row, kc, k, 1] - va)
+        t_lin = ref_body_in[row, kc, k, 4] + sw_kp * (pr - x) + sw_kd * (ref_body_in[row, kc, k, 2] - vl)
+        for i in range(6):
+            ti = float(0.0)
+            if i < 3:
+                ti = t_ang[i]
+            else:
+                ti = t_lin[i - 3]
+            for d in range(nv):
+                jd = Jb[w, i, d]
+                if jd != 0.0:
+                    U[w, 0, d] += w_swing * jd * ti
+                    for c2 in range(d + 1):
+                        H[w, d, c2] += w_swing * jd * Jb[w, i, c2]
     # ---- exact elimination of qacc
     _cholesky(H, w, nv)
     _chol_solve(H, w, nv, U, 0)
@@ -416,17 +567,6 @@ def _qp_control(
         _chol_solve(H, w, nv, Yt, r)
     NE = Ae.shape[1]
     ne = int(6)
-    m = mass_in[row]
-    com = subtree_com_in[w, root_body]
-    cv = wp.vec3(0.0)
-    for b in range(1, xipos_in.shape[1]):
-        sv = cvel_in[w, b]
-        cv += body_mass_in[row, b] * (
-            wp.spatial_bottom(sv) + wp.cross(wp.spatial_top(sv), xipos_in[w, b] - subtree_com_in[w, body_rootid[b]])
-        )
-    cv = cv / m
-    a_com = ref_com_in[row, t, 2] + com_kp * (ref_com_in[row, t, 0] - com) + com_kd * (ref_com_in[row, t, 1] - cv)
-    need = (a_com - wp.vec3(0.0, 0.0, -9.81)) * m  # total contact force the CoM task asks for
     nit = int(0)
     outer = int(0)
     while True:

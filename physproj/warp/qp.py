@@ -1,18 +1,26 @@
 """Host side of the Warp backend's whole-body QP (``method="qp"``): per-clip tables and options.
 
-The formulation and its solve are in :mod:`._qp_kernels` (a reduced form of the CPU default
-:mod:`physproj.trackers.qp`: same tasks for pose, root, centre of mass and no-slip, the same
-weights and gains, the same friction pyramids at the same box corners; no torque-limit
-constraints, swing-foot targets, step adjustment or anchoring). Tables per clip (one row of the
-device tables each)::
+The formulation and its solve are in :mod:`._qp_kernels` (the CPU default
+:mod:`physproj.trackers.qp` in a form a GPU thread solves in a bounded number of operations: the
+same pose, root, centre-of-mass, no-slip and swing-foot tasks with the same weights and gains,
+capture-point foot placement and support anchoring, the same friction pyramids at the same box
+corners, torque limits; not modelled: angular momentum, the ``Jdot qvel`` terms). The reference
+quantities come from the CPU controller itself (:class:`~physproj.trackers.qp.QPController`'s
+reference cache at the control steps), so the two cannot drift apart. Tables per clip (one row of
+the device tables each; ``K`` control steps, ``B`` contact bodies)::
 
-    ref_qacc (N, nv)          reference accelerations (zero where the reference velocity is wild,
-                              as the CPU QP; its velocities are clipped to SAFE_QVEL)
-    ref_com (N, 3, 3)         reference CoM position, velocity, acceleration per step
-    w_dof, kp_dof, kd_dof (nv,)   pose-task weight and PD gains per dof (root rows: root task)
+    ref_qvel, ref_qacc (N, nv)     reference velocities clipped to SAFE_QVEL, accelerations (zero where
+                                   the velocity is wild), as the CPU QP
+    ref_com (K, 3, 3)              reference CoM position, velocity, acceleration
+    ref_body (K, B, 5, 3)          contact bodies' reference position, angular and linear velocity and
+                                   acceleration (world); ref_quat (K, B, 4) their orientation
+    ref_low (N, B)                 their lowest geom point in the reference (grounding of swing targets)
+    sup_bits (N,)                  bit k: body k scheduled down or landing within early_contact
+    cb_body (B,)                   their body ids
+    w_dof, kp_dof, kd_dof (nv,)    pose-task weight and PD gains per dof (root rows: root task)
     pts_body (P,), pts_local (P, 3), pts_col (P,)   candidate support points: the corners of the
-                              contact bodies' box geoms below the box centre in the body frame
-    mu, mass, body_mass (nbody,)
+                                   contact bodies' box geoms below the box centre in the body frame
+    mu, mass, body_mass (nbody,), fwd_axis, fwd_sign (the root axis that points forward), dt
 """
 
 from __future__ import annotations
@@ -24,9 +32,9 @@ import numpy as np
 
 from physproj.errors import UsageError
 from physproj.trackers.base import SAFE_QVEL, ModelLayout
-from physproj.trackers.contacts import ContactSchedule, support_geometry
+from physproj.trackers.contacts import ContactSchedule
 from physproj.trackers.pd import floor_friction
-from physproj.trackers.qp import QPGains, QPWeights
+from physproj.trackers.qp import QPController, QPGains, QPWeights, flags_within
 from physproj.trackers.reference import Reference
 
 __all__ = ["QPOptions", "QPTables", "qp_tables", "DeviceQP"]
@@ -66,6 +74,11 @@ class QPTables:
     ref_qvel: np.ndarray
     ref_qacc: np.ndarray
     ref_com: np.ndarray
+    ref_body: np.ndarray
+    ref_quat: np.ndarray
+    ref_low: np.ndarray
+    sup_bits: np.ndarray
+    cb_body: np.ndarray
     w_dof: np.ndarray
     kp_dof: np.ndarray
     kd_dof: np.ndarray
@@ -75,31 +88,22 @@ class QPTables:
     mu: float
     mass: float
     body_mass: np.ndarray
-
-
-def _reference_com(model: mujoco.MjModel, lay: ModelLayout, ref: Reference) -> np.ndarray:
-    """``(N, 3, 3)``: the reference CoM, its velocity (``subtree_linvel``) and acceleration
-    (central differences of the velocity) at every simulation step, as the CPU QP's cache."""
-    d = mujoco.MjData(model)
-    N = ref.num_steps
-    out = np.zeros((N, 3, 3))
-    rb = lay.root_body
-    for i in range(N):
-        d.qpos[:] = ref.qpos[i]
-        d.qvel[:] = ref.qvel[i]
-        mujoco.mj_kinematics(model, d)
-        mujoco.mj_comPos(model, d)
-        mujoco.mj_comVel(model, d)
-        mujoco.mj_subtreeVel(model, d)
-        out[i, 0] = d.subtree_com[rb]
-        out[i, 1] = d.subtree_linvel[rb]
-    if N > 1:
-        out[:, 2] = np.gradient(out[:, 1], ref.dt, axis=0)
-    return out
+    fwd_axis: int
+    fwd_sign: float
+    dt: float
 
 
 def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: ContactSchedule, opts: QPOptions) -> QPTables:
-    """The tables of one clip (module docstring)."""
+    """The tables of one clip (module docstring), from the CPU controller's own setup."""
+    if len(sched.body_ids) > 30:
+        raise UsageError(f"the Warp QP takes at most 30 contact bodies, got {len(sched.body_ids)}")
+    ctl = QPController(
+        model, lay, ref, sched, weights=opts.weights, gains=opts.gains, contact_tol=opts.contact_tol,
+        mu_scale=opts.mu_scale, ctrl_every=opts.ctrl_every,
+    )
+    if len(ctl.geo.round_geoms):
+        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(gg)) or f"#{gg}" for gg in ctl.geo.round_geoms]
+        raise UsageError("the Warp QP supports contact bodies with box geoms only; these are not boxes: " + ", ".join(names))
     g, w = opts.gains, opts.weights
     nv = model.nv
     rd = np.asarray(lay.root_dofs)
@@ -112,26 +116,23 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
     w_dof[rd[3:]] = w.root_rot
     vr = np.asarray(ref.qvel, float)
     wild = np.abs(vr) > SAFE_QVEL[1]
-    qvel = np.clip(vr, -SAFE_QVEL[1], SAFE_QVEL[1])
-    qacc = np.where(wild, 0.0, np.asarray(ref.qacc, float))
-    geo = support_geometry(model, sched.body_ids)
-    keep = []
-    for k in range(len(geo.corner_body)):
-        # corners of one box come in blocks of 8; the lower half in the body frame are the sole's
-        blk = (k // 8) * 8
-        zc = geo.corner_local[blk : blk + 8, 2].mean()
-        if geo.corner_local[k, 2] < zc:
-            keep.append(k)
-    keep = np.asarray(keep, np.int64)
-    if len(geo.round_geoms):
-        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(gg)) or f"#{gg}" for gg in geo.round_geoms]
-        raise UsageError(
-            "the Warp QP supports contact bodies with box geoms only; these are not boxes: " + ", ".join(names)
-        )
+    geo = ctl.geo
+    # corners of one box come in blocks of 8; the lower half in the body frame are the sole's
+    zc = np.repeat(geo.corner_local[:, 2].reshape(-1, 8).mean(axis=1), 8) if len(geo.corner_body) else np.zeros(0)
+    keep = np.nonzero(geo.corner_local[:, 2] < zc)[0]
+    c = ctl.cache
+    steps = np.asarray(sched.steps, bool)
+    sup = steps | flags_within(steps, int(round(g.early_contact / ref.dt)))
+    bit = np.int64(1) << np.arange(steps.shape[1], dtype=np.int64)
     return QPTables(
-        ref_qvel=qvel,
-        ref_qacc=qacc,
-        ref_com=_reference_com(model, lay, ref),
+        ref_qvel=np.clip(vr, -SAFE_QVEL[1], SAFE_QVEL[1]),
+        ref_qacc=np.where(wild, 0.0, np.asarray(ref.qacc, float)),
+        ref_com=np.stack([c.com, c.comvel, c.comacc], axis=1),
+        ref_body=np.stack([c.bpos, c.bvel[..., :3], c.bvel[..., 3:], c.bacc[..., :3], c.bacc[..., 3:]], axis=2),
+        ref_quat=np.asarray(c.bquat, float),
+        ref_low=np.asarray(ctl.ref_low, float),
+        sup_bits=(sup.astype(np.int64) * bit).sum(axis=1),
+        cb_body=np.asarray(sched.body_ids, np.int64),
         w_dof=w_dof,
         kp_dof=kp_dof,
         kd_dof=kd_dof,
@@ -141,6 +142,9 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
         mu=float(opts.mu_scale) * floor_friction(model, sched.body_ids),
         mass=float(model.body_subtreemass[lay.root_body]),
         body_mass=np.asarray(model.body_mass, float).copy(),
+        fwd_axis=int(ctl.fwd_axis),
+        fwd_sign=float(ctl.fwd_sign),
+        dt=float(ref.dt),
     )
 
 
@@ -174,7 +178,24 @@ class DeviceQP:
 
         self.ref_qvel = wp.array(_pad_rows([t.ref_qvel for t in tables], T, True).astype(f32), dtype=float)
         self.ref_qacc = wp.array(_pad_rows([t.ref_qacc for t in tables], T, False).astype(f32), dtype=float)
-        self.ref_com = wp.array(_pad_rows([t.ref_com for t in tables], T, True).astype(f32), dtype=wp.vec3)
+        K = max(len(t.ref_com) for t in tables)
+        B = max(max(len(t.cb_body) for t in tables), 1)
+
+        def padb(a: np.ndarray, axis: int, fill: float) -> np.ndarray:
+            width = [(0, 0)] * a.ndim
+            width[axis] = (0, B - a.shape[axis])
+            return np.pad(a, width, constant_values=fill)
+
+        self.ref_com = wp.array(_pad_rows([t.ref_com for t in tables], K, True).astype(f32), dtype=wp.vec3)
+        self.ref_body = wp.array(_pad_rows([padb(t.ref_body, 1, 0.0) for t in tables], K, True).astype(f32), dtype=wp.vec3)
+        self.ref_quat = wp.array(_pad_rows([padb(t.ref_quat, 1, 1.0) for t in tables], K, True).astype(f32), dtype=wp.vec4)
+        self.ref_low = wp.array(_pad_rows([padb(t.ref_low, 1, 0.0) for t in tables], T, True).astype(f32), dtype=float)
+        self.sup_bits = wp.array(_pad_rows([t.sup_bits for t in tables], T, True).astype(np.int32), dtype=int)
+        self.cb_body = wp.array(np.stack([padb(t.cb_body, 0, -1) for t in tables]).astype(np.int32), dtype=int)
+        self.fwd_axis = wp.array(np.array([t.fwd_axis for t in tables], np.int32), dtype=int)
+        self.fwd_sign = wp.array(np.array([t.fwd_sign for t in tables], f32), dtype=float)
+        self.anchor = wp.zeros(nworld, dtype=wp.vec3)
+        self.Jb = wp.zeros((nworld, 6, nv), dtype=float)
         self.w_dof = wp.array(np.stack([t.w_dof for t in tables]).astype(f32), dtype=float)
         self.kp_dof = wp.array(np.stack([t.kp_dof for t in tables]).astype(f32), dtype=float)
         self.kd_dof = wp.array(np.stack([t.kd_dof for t in tables]).astype(f32), dtype=float)
@@ -209,10 +230,13 @@ class DeviceQP:
         self.z = wp.zeros((nworld, 1, NB), dtype=float)
         g = opts.gains
         self.com_kp, self.com_kd = g.kp_kd(g.com)
+        dt = float(tables[0].dt)
+        self.anchor_alpha = min(1.0, opts.ctrl_every * dt / max(g.anchor_tau, 1e-9))
 
     def reset(self) -> None:
-        """Forget the warm start (a new run)."""
+        """Forget the warm start and the anchor (a new run)."""
         self.beta.zero_()
+        self.anchor.zero_()
 
     def launch(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force) -> None:  # noqa: ANN001
         """One :func:`._qp_control` launch (one thread per world) on MuJoCo Warp model ``dm`` /
@@ -222,6 +246,7 @@ class DeviceQP:
         from . import _qp_kernels as QK
 
         o, g, w = self.opts, self.opts.gains, self.opts.weights
+        ksp, ksd = g.kp_kd(g.swing)
         wp.launch(
             QK._qp_control,
             dim=dd.nworld,
@@ -229,13 +254,17 @@ class DeviceQP:
                 dm.jnt_type, dm.jnt_qposadr, dm.jnt_dofadr, dm.body_rootid, dm.body_isdofancestor, dm.actuator_trnid,
                 dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, int(mjm.njnt), int(root_body), int(root_dofadr),
                 dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.xipos, dd.subtree_com, dd.cdof, dd.cvel, dd.M, dd.qfrc_bias,
-                dd.qfrc_passive, step, nstep, done, ref_row, ref_qpos, self.ref_qvel, self.ref_qacc, self.ref_com,
+                dd.qfrc_passive, dd.xquat, step, nstep, done, ref_row, ref_qpos, self.ref_qvel, self.ref_qacc, self.ref_com,
+                self.ref_body, self.ref_quat, self.ref_low, self.sup_bits, self.cb_body, self.fwd_axis, self.fwd_sign,
                 sched_bits, self.w_dof, self.kp_dof, self.kd_dof, self.pts_body, self.pts_local, self.pts_col, self.mu,
                 self.mass, self.body_mass, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, float(self.com_kp),
                 float(self.com_kd), float(w.com), float(w.stance), float(g.stance_damping), float(w.force),
-                float(w.qacc), float(g.pose_ff), float(o.contact_tol), int(o.ctrl_every), int(o.iters), self.H,
+                float(w.qacc), float(g.pose_ff), float(o.contact_tol), int(o.ctrl_every), int(o.iters),
+                float(w.swing), float(ksp), float(ksd), float(g.step_adjust), float(g.step_adjust_forward),
+                float(g.step_adjust_max), int(bool(g.flight_adjust)), float(g.anchor), float(self.anchor_alpha),
+                float(g.anchor_swing), self.H,
                 self.Jp, self.U, self.Ae, self.Yt, self.De, self.Zt, self.Ls, self.ev, self.tq, self.erow, self.R,
-                self.rl, self.act, self.free, self.idx, self.Lf, self.z,
+                self.rl, self.act, self.free, self.idx, self.Lf, self.z, self.Jb,
             ],
-            outputs=[dd.ctrl, self.beta, self.qacc, self.iters, self.nsat, rec_force],
+            outputs=[dd.ctrl, self.beta, self.qacc, self.iters, self.nsat, self.anchor, rec_force],
         )
