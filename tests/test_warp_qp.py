@@ -1,16 +1,20 @@
 """The Warp backend's whole-body QP (method "qp", physproj.warp._qp_kernels) on Warp's CPU device.
 
 * The kernel's solve against the same QP built from C MuJoCo (float64 ``mj_fullM``, ``mj_jac``,
-  ``subtree_linvel``) and solved by DAQP: joint accelerations within 2e-3 relative, contact
-  forces within 1 % of body weight, actuator forces within 1e-2 relative (float32 and a finite
-  number of Gauss-Seidel sweeps); the root rows of the equations of motion hold in float64
-  (no root actuation) to 1e-3 of body weight.
-* Tracking: a standing clip tracked to the end with zero residual; a procedural walk tracked
-  longer than by the Warp PD tracker (the reduced QP has no swing-foot placement; docs/warp.md).
+  ``subtree_linvel``) and solved by DAQP, on a stand and a single-stance walk state (pose, root,
+  CoM, no-slip and swing-foot tasks; the stateful anchor and capture-point shift off), with the
+  actuator limits as they are and scaled to 0.15 so that several bind: joint accelerations within
+  5e-4 relative, net contact force within 0.2 % of body weight (the corners of one foot are
+  nearly interchangeable, so single corner forces only within 5 %), actuator forces within 1e-2
+  relative, cost no higher than DAQP's; the root rows of the equations of motion hold in
+  float64 (no root actuation) to 1e-3 of body weight.
+* Tracking: a standing clip tracked to the end with zero residual and torques within limits; a
+  procedural walk tracked further than by the Warp PD tracker.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import mujoco
@@ -23,6 +27,7 @@ mjw = pytest.importorskip("mujoco_warp")
 from physproj.humanoid import build_humanoid  # noqa: E402
 from physproj.procedural import generate  # noqa: E402
 from physproj.trackers import FailureCriteria, Reference  # noqa: E402
+from physproj.trackers.qp import QPGains  # noqa: E402
 from physproj.warp import track_batch_warp  # noqa: E402
 from physproj.warp.backend import make_batch_data, put_batched_model  # noqa: E402
 from physproj.warp.batch import _pd_default, _prepare  # noqa: E402
@@ -43,8 +48,8 @@ def _clip(kind: str, duration: float):
 def _reference_solution(m, c, q, v, t, opts, lo, hi):
     """The module docstring's QP at state ``(q, v)``, step ``t``, from C MuJoCo, solved by DAQP,
     with the actuator forces within ``[lo, hi]`` as inequality constraints.
-    Returns ``(qacc (nv,), forces (P, 3), points active (P,) bool, tau (nv,), objective, beta)``
-    where ``objective(qacc, beta)`` is the QP's cost of any candidate."""
+    Returns ``(qacc (nv,), forces (P, 3), points active (P,) bool, tau (nv,), objective, beta,
+    swing bodies)`` where ``objective(qacc, beta)`` is the QP's cost of any candidate."""
     import qpsolvers
 
     qt = c.qp
@@ -59,18 +64,42 @@ def _reference_solution(m, c, q, v, t, opts, lo, hi):
     a_star = g.pose_ff * qt.ref_qacc[t] + qt.kp_dof * dq + qt.kd_dof * (qt.ref_qvel[t] - v)
     Hq = np.diag(qt.w_dof + w.qacc)
     h = qt.w_dof * a_star
-    bits = int(c.sched_bits[t])
+    bits = int(qt.sup_bits[t])
+    kc = t // opts.ctrl_every
     J, act = [], np.zeros(len(qt.pts_body), bool)
+    stance = 0
     for k, (b, loc, col) in enumerate(zip(qt.pts_body, qt.pts_local, qt.pts_col)):
         p = d.xpos[b] + d.xmat[b].reshape(3, 3) @ loc
         if not (bits >> int(col)) & 1 or p[2] > opts.contact_tol:
             continue
         act[k] = True
+        stance |= 1 << int(col)
         jp = np.zeros((3, nv))
         mujoco.mj_jac(m, d, jp, None, p, int(b))
         J.append(jp)
         Hq += w.stance * jp.T @ jp
         h -= w.stance * jp.T @ (g.stance_damping * (jp @ v))
+    # swing bodies (anchor and step adjustment off in this test): 6-D pose toward the grounded reference
+    ksp, ksd = g.kp_kd(g.swing)
+    nswing = 0
+    for k, b in enumerate(qt.cb_body):
+        if (stance >> k) & 1:
+            continue
+        nswing += 1
+        b = int(b)
+        jr, jpp = np.zeros((3, nv)), np.zeros((3, nv))
+        mujoco.mj_jac(m, d, jpp, jr, d.xpos[b], b)
+        Jb = np.vstack([jr, jpp])
+        low = qt.ref_low[t, k]
+        pr = qt.ref_body[kc, k, 0].copy()
+        pr[2] -= (low + 0.002) if (bits >> k) & 1 else min(low, 0.0)
+        er = np.zeros(3)
+        mujoco.mju_subQuat(er, qt.ref_quat[kc, k], d.xquat[b])
+        er = d.xmat[b].reshape(3, 3) @ er
+        vel = Jb @ v
+        tgt = np.r_[qt.ref_body[kc, k, 3], qt.ref_body[kc, k, 4]] + ksp * np.r_[er, pr - d.xpos[b]] + ksd * (np.r_[qt.ref_body[kc, k, 1], qt.ref_body[kc, k, 2]] - vel)
+        Hq += w.swing * Jb.T @ Jb
+        h += w.swing * Jb.T @ tgt
     P = len(J)
     mu = qt.mu
     G = np.array([[mu, -mu, 0, 0], [0, 0, mu, -mu], [1, 1, 1, 1]], float)
@@ -79,7 +108,7 @@ def _reference_solution(m, c, q, v, t, opts, lo, hi):
     cbias = d.qfrc_bias - d.qfrc_passive
     rb = c.layout.root_body
     kp, kd = g.kp_kd(g.com)
-    a_com = qt.ref_com[t, 2] + kp * (qt.ref_com[t, 0] - d.subtree_com[rb]) + kd * (qt.ref_com[t, 1] - d.subtree_linvel[rb])
+    a_com = qt.ref_com[kc, 2] + kp * (qt.ref_com[kc, 0] - d.subtree_com[rb]) + kd * (qt.ref_com[kc, 1] - d.subtree_linvel[rb])
     A = np.tile(G, P) / qt.mass
     Hb = w.com * A.T @ A + w.force * np.eye(4 * P)
     hb = w.com * A.T @ (a_com - np.array([0.0, 0.0, -9.81]))
@@ -106,7 +135,7 @@ def _reference_solution(m, c, q, v, t, opts, lo, hi):
         xx = np.concatenate([qa, be])
         return 0.5 * xx @ Pm @ xx + qv @ xx
 
-    return qacc, f, act, tau, objective, beta
+    return qacc, f, act, tau, objective, beta, nswing
 
 
 @pytest.mark.parametrize("kind,frac,limit", [("stand", 0.5, 1.0), ("walk", 0.3, 1.0), ("walk", 0.3, 0.15)])
@@ -116,7 +145,8 @@ def test_qp_kernel_solves_the_qp(kind, frac, limit):
     ``limit`` < 1 the actuator limits are scaled down so that several bind (torque-limit rows)."""
     hum, ref = _clip(kind, 1.0)
     m = hum.model
-    opts = QPOptions()
+    # the stateful parts (anchor low-pass, capture-point shift) are off here; tracking tests cover them
+    opts = QPOptions(gains=dataclasses.replace(QPGains(), anchor=0.0, step_adjust=0.0, step_adjust_forward=0.0))
     pd = {k: _pd_default(k) for k in _PD_OPTS}
     c = _prepare(m, ref, residual=False, **pd, contact_bodies=None, criteria=FailureCriteria(), balance=0.0, qp=opts)
     t = (int(frac * ref.num_steps) // opts.ctrl_every) * opts.ctrl_every
@@ -152,7 +182,8 @@ def test_qp_kernel_solves_the_qp(kind, frac, limit):
     mu = c.qp.mu
     G = np.array([[mu, -mu, 0, 0], [0, 0, mu, -mu], [1, 1, 1, 1]], float)
     for k in range(W):
-        qacc, f, act, tau, objective, beta = _reference_solution(m, c, q[k], v[k], t, opts, lo, hi)
+        qacc, f, act, tau, objective, beta, nswing = _reference_solution(m, c, q[k], v[k], t, opts, lo, hi)
+        assert (nswing > 0) == (kind == "walk"), nswing  # the walk's step is in single stance: a swing task
         assert act.sum() >= 4, "no support points: the test would not exercise the forces"
         np.testing.assert_array_equal(act_w[k].astype(bool)[: len(act)], act)
         bw = beta_w[k].reshape(-1, 4)[: len(act)][act]
