@@ -30,7 +30,7 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("-o", "--output", required=True, help="output file (one input) or folder")
     c.add_argument("--method", default="auto", choices=METHODS, help="tracking method (default: auto = first residual-free method that succeeds)")
     c.add_argument("--to", choices=FORMATS, help="output format (default: the input's, or the output file's extension)")
-    c.add_argument("--backend", default="mujoco", choices=("mujoco", "warp"), help="simulator: C MuJoCo (default) or MuJoCo Warp (methods pd, pd+residual)")
+    c.add_argument("--backend", default="mujoco", choices=("mujoco", "warp"), help="simulator: C MuJoCo (default) or MuJoCo Warp (methods qp, the default there, pd, pd+residual)")
     c.add_argument("--report", help="write the per-clip JSON report here")
     c.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     c.add_argument("--keep-failed", action="store_true", help="write clips that failed too (marked failed in the report)")

@@ -56,8 +56,8 @@ TRAJOPT_FPS = 30.0
 #: What ``auto`` tries, in order (residual-free methods only).
 AUTO_CHAIN = ("qp+mpc", "mpc", "pd")
 BACKENDS = ("mujoco", "warp")
-#: Methods the Warp backend runs (``auto`` means ``pd`` there).
-WARP_METHODS = ("pd", "pd+residual")
+#: Methods the Warp backend runs (``auto`` means ``qp`` there, its residual-free whole-body QP).
+WARP_METHODS = ("qp", "pd", "pd+residual")
 
 
 _WHERE = re.compile(r"at t = [-0-9.]+ s \(step (\d+)\)")
@@ -477,8 +477,8 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         method: ``auto`` (default), ``qp``, ``pd`` or the residual baseline ``pd+residual``.
         seed: random seed (the result is deterministic for a given input and seed).
         backend: ``mujoco`` (CPU, C MuJoCo) or ``warp`` (MuJoCo Warp, GPU or Warp's CPU device;
-            methods ``pd`` / ``pd+residual``; see docs/warp.md and :func:`physproj.warp.project_batch_warp`
-            for whole batches).
+            methods ``qp`` (what ``auto`` runs there), ``pd``, ``pd+residual``; see docs/warp.md and
+            :func:`physproj.warp.project_batch_warp` for whole batches).
         metrics: compute the before/after metrics (the feasibility check costs a little time).
         ground: pre-correct the reference's floor offset and planted-foot sliding before tracking
             (:mod:`physproj.preprocess`); the deviation is still measured against ``motion``.
@@ -540,7 +540,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     if backend == "warp":
         from .warp import track_batch_warp
 
-        m = "pd" if method == "auto" else method
+        m = "qp" if method == "auto" else method
         tr = track_batch_warp([model], [ref], method=m, seed=seed, **options)[0]
         attempts.append(Attempt(f"warp:{m}", bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s)))
         best, best_method = tr, m

@@ -285,7 +285,7 @@ def test_ddim_hook_projects_batch_like_cpu_project():
         pytest.skip(f"{d} not found: shared data absent")
     x = torch.tensor(np.stack([np.load(d / n)[:16] for n in names]), dtype=torch.float32)
     codec = JointPositionCodec()
-    mp = WarpMotionProjector(device=DEV)
+    mp = WarpMotionProjector(method="pd", device=DEV)
     y = MotionTensorProjector(codec, mp)(x, 10)
     assert y.shape == x.shape and y.dtype == x.dtype
     assert mp.calls == 1 and mp.clips == 2 and mp.failures == 0

@@ -1,7 +1,7 @@
 """The Warp backend's whole-body QP (method "qp", physproj.warp._qp_kernels) on Warp's CPU device.
 
 * The kernel's solve against the same QP built from C MuJoCo (float64 ``mj_fullM``, ``mj_jac``,
-  ``subtree_linvel``) and solved by DAQP, on a stand and a single-stance walk state (pose, root,
+  ``mj_jacDot``, ``subtree_linvel``) and solved by DAQP, on a stand and a single-stance walk state (pose, root,
   CoM, no-slip and swing-foot tasks; the stateful anchor and capture-point shift off), with the
   actuator limits as they are and scaled to 0.15 so that several bind: joint accelerations within
   5e-4 relative, net contact force within 0.2 % of body weight (the corners of one foot are
@@ -74,11 +74,12 @@ def _reference_solution(m, c, q, v, t, opts, lo, hi):
             continue
         act[k] = True
         stance |= 1 << int(col)
-        jp = np.zeros((3, nv))
+        jp, jdp = np.zeros((3, nv)), np.zeros((3, nv))
         mujoco.mj_jac(m, d, jp, None, p, int(b))
+        mujoco.mj_jacDot(m, d, jdp, None, p, int(b))
         J.append(jp)
         Hq += w.stance * jp.T @ jp
-        h -= w.stance * jp.T @ (g.stance_damping * (jp @ v))
+        h -= w.stance * jp.T @ (g.stance_damping * (jp @ v) + jdp @ v)
     # swing bodies (anchor and step adjustment off in this test): 6-D pose toward the grounded reference
     ksp, ksd = g.kp_kd(g.swing)
     nswing = 0
@@ -87,8 +88,9 @@ def _reference_solution(m, c, q, v, t, opts, lo, hi):
             continue
         nswing += 1
         b = int(b)
-        jr, jpp = np.zeros((3, nv)), np.zeros((3, nv))
+        jr, jpp, jdr, jdp = (np.zeros((3, nv)) for _ in range(4))
         mujoco.mj_jac(m, d, jpp, jr, d.xpos[b], b)
+        mujoco.mj_jacDot(m, d, jdp, jdr, d.xpos[b], b)
         Jb = np.vstack([jr, jpp])
         low = qt.ref_low[t, k]
         pr = qt.ref_body[kc, k, 0].copy()
@@ -99,7 +101,7 @@ def _reference_solution(m, c, q, v, t, opts, lo, hi):
         vel = Jb @ v
         tgt = np.r_[qt.ref_body[kc, k, 3], qt.ref_body[kc, k, 4]] + ksp * np.r_[er, pr - d.xpos[b]] + ksd * (np.r_[qt.ref_body[kc, k, 1], qt.ref_body[kc, k, 2]] - vel)
         Hq += w.swing * Jb.T @ Jb
-        h += w.swing * Jb.T @ tgt
+        h += w.swing * Jb.T @ (tgt - np.r_[jdr @ v, jdp @ v])
     P = len(J)
     mu = qt.mu
     G = np.array([[mu, -mu, 0, 0], [0, 0, mu, -mu], [1, 1, 1, 1]], float)
@@ -225,6 +227,27 @@ def test_qp_tracks_stand_and_walks_longer_than_pd():
     hw, rw = _clip("walk", 3.0)
     qp, pd = track_batch_warp([hw.model], [rw], method="qp", device=DEV)[0], track_batch_warp([hw.model], [rw], method="pd", device=DEV)[0]
     assert qp.frames_tracked > pd.frames_tracked + 15, (qp.frames_tracked, pd.frames_tracked)
+
+
+def test_qp_tracking_agrees_with_cpu_qp():
+    """The same 1 s procedural walk through the CPU QP (trackers.track, method qp) and the Warp QP:
+    both tracked to the end; body positions of the two outputs within 10 mm mean and 40 mm max
+    (measured 5.4 / 26 mm: float32, no angular-momentum task, a different support test), mean
+    vertical contact force within 2 % (0.05 %), mean |torque| within 15 % (7 %), worst deviation
+    from the reference within 10 mm (73 vs 71 mm)."""
+    from physproj.trackers import track
+
+    hum, ref = _clip("walk", 1.0)
+    cpu = track(hum.model, ref, method="qp")
+    r = track_batch_warp([hum.model], [ref], method="qp", device=DEV)[0]
+    assert cpu.success and r.success and r.num_steps == cpu.num_steps
+    e = np.linalg.norm(hum.body_positions(r.qpos) - hum.body_positions(cpu.qpos), axis=-1)
+    assert e.mean() < 0.010 and e.max() < 0.040, (e.mean(), e.max())
+    fz_w, fz_c = r.contact_forces[..., 2].sum(-1).mean(), cpu.contact_forces[..., 2].sum(-1).mean()
+    assert abs(fz_w - fz_c) < 0.02 * fz_c
+    assert abs(np.abs(r.torques).mean() - np.abs(cpu.torques).mean()) < 0.15 * np.abs(cpu.torques).mean()
+    assert abs(r.worst_deviation - cpu.worst_deviation) < 0.010
+    assert r.residual_force_max == 0.0
 
 
 def test_qp_options_are_checked():

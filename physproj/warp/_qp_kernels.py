@@ -1,21 +1,30 @@
 """Device kernel of the Warp backend's whole-body QP (``method="qp"``), one thread per world.
 
-The reduced form of :mod:`physproj.trackers.qp` (the CPU default) that a GPU thread can solve in
-a fixed number of operations. Every ``ctrl_every`` steps, per world, over
+The CPU default :mod:`physproj.trackers.qp` in a form one GPU thread solves in a bounded number
+of operations. Every ``ctrl_every`` steps, per world, over
 
     x = [qacc (nv), beta (4 P)]        beta >= 0: friction-pyramid coefficients, f_p = G beta_p
 
     minimise   1/2 sum_d w_d (qacc_d - a*_d)^2                  pose and root (PD at the acceleration level)
              + 1/2 w_com |sum_p f_p / m + g - a*_com|^2         centre of mass, through the contact forces
-             + 1/2 w_st sum_p |J_p qacc + k_v v_p|^2            no slip of the support points
+             + 1/2 w_st sum_p |J_p qacc + Jdot_p qvel + k_v v_p|^2   no slip of the support points
+             + 1/2 w_sw sum_b |J_b qacc + Jdot_b qvel - a*_b|^2      swing bodies: 6-D pose
              + 1/2 w_f |beta|^2 + 1/2 w_q |qacc|^2              regularisation
     subject to M_r qacc + c_r = sum_p J_p,r^T f_p               the 6 root rows of the equations of
                                                                  motion: no root actuation
+               lo <= tau_a(qacc, beta) <= hi                     actuator limits (below)
 
-(``a* = a_ref + Kp e + Kd e_dot``; ``c = qfrc_bias - qfrc_passive``; ``P`` support points: box
-corners of the contact bodies that the schedule puts on the floor and that are within
-``contact_tol`` of it). The joint torques then follow from the joint rows,
-``tau = (M qacc + c - sum_p J_p^T f_p)_joints``, and are clipped to the actuator limits.
+(``a* = a_ref + Kp e + Kd e_dot``; ``c = qfrc_bias - qfrc_passive``; ``P`` support points: the sole
+corners of the contact bodies that are scheduled down or landing within ``early_contact`` and
+are within ``contact_tol`` of the floor). As in the CPU QP: the CoM and root targets move by the
+low-passed offset of the stance feet from their reference positions (support anchoring, state
+``anchor``); the swing targets by ``anchor_swing`` of it plus the capture-point shift (sideways
+``step_adjust``, forward ``step_forward``, capped at ``step_max``; also in flight with
+``flight_adjust``), grounded (a scheduled foot 2 mm into the floor). The joint torques follow from
+the joint rows, ``tau = (M qacc + c - sum_p J_p^T f_p)_joints``. ``Jdot qvel`` is MuJoCo Warp's
+``jac_dot_dof``. Not modelled: the CPU QP's weak angular-momentum task (weight 0.05), its torque
+regularisation (1e-8 per (N m)^2), the convex-hull reduction of the support points and the
+"MuJoCo has the body touching" test (here: within ``contact_tol``).
 
 Solve, exactly for the qacc part: with ``H = diag(w) + w_q I + w_st sum J_p^T J_p`` (Cholesky) and
 the equality rows ``A qacc - D beta = -c`` (first the 6 root rows: ``A = M_r``, ``D = [J_p,r^T G]``,
@@ -31,12 +40,10 @@ Torque limits: after a solve, the actuator that exceeds its limit most becomes o
 row (its torque at the limit: ``A_i = coef M_j``, ``D_i = coef (J^T G)_j``, ``c_i = coef c_j -
 limit``) and the problem is solved again, up to ``NE - 6`` such rows (``NE = Ae.shape[1]``); a row
 whose multiplier says the limit holds the torque back from the optimum is released again (an
-active-set method on the limits, at most ``3 NE`` re-solves); what still exceeds is clipped. Clipping alone, without the rows, breaks the root balance the QP
-planned: the same formulation in float64 on C MuJoCo lost a 3 s procedural walk at 2.2 s with
-clipping and tracked it with the limits as constraints (DAQP), as the CPU QP does. Not
-modelled, unlike the CPU QP: swing-foot targets with capture-point step adjustment, support
-anchoring, angular momentum, ``Jdot qvel`` of the no-slip rows (neither changed that walk's
-outcome on the CPU).
+active-set method on the limits, at most ``3 NE`` re-solves); what still exceeds is clipped.
+Clipping alone, without the rows, breaks the root balance the QP planned: without swing tasks
+the formulation in float64 on C MuJoCo lost a 3 s procedural walk at 2.2 s with clipping and
+tracked it with the limits as constraints (DAQP), as the CPU QP does.
 
 Scratch (per world, global memory): ``H (nworld, nv, nv)`` (its Cholesky factor in place), ``U
 (nworld, 1, nv)`` (``h``, then ``u``), ``Jp (nworld, 3 P, nv)``, ``Ae, Yt (nworld, NE, nv)``, ``De
@@ -52,7 +59,9 @@ from __future__ import annotations
 
 import warp as wp
 
-from ._kernels import JNT_BALL, JNT_FREE, JNT_HINGE, JNT_SLIDE, _qpos_quat, _quat_err, _ref_quat
+from mujoco_warp._src.support import jac_dot_dof  # MuJoCo Warp's mj_jacDot per dof (pinned version)
+
+from ._kernels import JNT_BALL, JNT_FREE, _qpos_quat, _quat_err, _ref_quat
 
 @wp.func
 def _cholesky(A: wp.array3d(dtype=float), w: int, n: int):
@@ -241,6 +250,9 @@ def _qp_control(
     jnt_dofadr: wp.array(dtype=int),
     body_rootid: wp.array(dtype=int),
     body_isdofancestor: wp.array2d(dtype=int),
+    body_parentid: wp.array(dtype=int),
+    dof_bodyid: wp.array(dtype=int),
+    dof_jntid: wp.array(dtype=int),
     actuator_trnid: wp.array(dtype=wp.vec2i),
     M_mulm_rowadr: wp.array(dtype=int),
     M_mulm_col: wp.array(dtype=int),
@@ -257,6 +269,7 @@ def _qp_control(
     subtree_com_in: wp.array2d(dtype=wp.vec3),
     cdof_in: wp.array2d(dtype=wp.spatial_vector),
     cvel_in: wp.array2d(dtype=wp.spatial_vector),
+    cdof_dot_in: wp.array2d(dtype=wp.spatial_vector),
     M_in: wp.array2d(dtype=float),
     qfrc_bias_in: wp.array2d(dtype=float),
     qfrc_passive_in: wp.array2d(dtype=float),
@@ -493,11 +506,17 @@ def _qp_control(
         p = xpos_in[w, b] + xmat_in[w, b] * pts_local_in[row, k]
         off = p - subtree_com_in[w, body_rootid[b]]
         vp = wp.vec3(0.0)
+        jdv = wp.vec3(0.0)
         for d in range(nv):
             jp = wp.vec3(0.0)
             if body_isdofancestor[b, d] != 0:
                 cd = cdof_in[w, d]
                 jp = wp.spatial_bottom(cd) + wp.cross(wp.spatial_top(cd), off)
+                jdp, jdr = jac_dot_dof(
+                    body_parentid, body_rootid, jnt_type, jnt_dofadr, dof_bodyid, dof_jntid, body_isdofancestor,
+                    subtree_com_in, cdof_in, cvel_in, cdof_dot_in, p, b, d, w,
+                )
+                jdv += jdp * qvel_in[w, d]
             for i in range(3):
                 Jp[w, 3 * k + i, d] = jp[i]
             vp += jp * qvel_in[w, d]
@@ -505,7 +524,7 @@ def _qp_control(
             for d in range(nv):
                 jd = Jp[w, 3 * k + i, d]
                 if jd != 0.0:
-                    U[w, 0, d] += w_stance * jd * (-k_stance * vp[i])
+                    U[w, 0, d] += w_stance * jd * (-k_stance * vp[i] - jdv[i])
                     for c2 in range(d + 1):
                         H[w, d, c2] += w_stance * jd * Jp[w, 3 * k + i, c2]
     # ---- swing bodies: 6-D pose toward the grounded, shifted reference pose
@@ -517,6 +536,8 @@ def _qp_control(
         off = x - subtree_com_in[w, body_rootid[b]]
         va = wp.vec3(0.0)
         vl = wp.vec3(0.0)
+        ba = wp.vec3(0.0)
+        bl = wp.vec3(0.0)
         for d in range(nv):
             ja = wp.vec3(0.0)
             jl = wp.vec3(0.0)
@@ -524,6 +545,12 @@ def _qp_control(
                 cd = cdof_in[w, d]
                 ja = wp.spatial_top(cd)
                 jl = wp.spatial_bottom(cd) + wp.cross(ja, off)
+                jdp, jdr = jac_dot_dof(
+                    body_parentid, body_rootid, jnt_type, jnt_dofadr, dof_bodyid, dof_jntid, body_isdofancestor,
+                    subtree_com_in, cdof_in, cvel_in, cdof_dot_in, x, b, d, w,
+                )
+                ba += jdr * qvel_in[w, d]
+                bl += jdp * qvel_in[w, d]
             for i in range(3):
                 Jb[w, i, d] = ja[i]
                 Jb[w, 3 + i, d] = jl[i]
@@ -537,8 +564,8 @@ def _qp_control(
         pr = wp.vec3(pr[0] + shx + anchor_swing * offx, pr[1] + shy + anchor_swing * offy, pr[2] - dz)
         qb = xquat_in[w, b]
         e_rot = xmat_in[w, b] * _quat_err(ref_quat_in[row, kc, k], wp.vec4(qb[0], qb[1], qb[2], qb[3]))
-        t_ang = ref_body_in[row, kc, k, 3] + sw_kp * e_rot + sw_kd * (ref_body_in[row, kc, k, 1] - va)
-        t_lin = ref_body_in[row, kc, k, 4] + sw_kp * (pr - x) + sw_kd * (ref_body_in[row, kc, k, 2] - vl)
+        t_ang = ref_body_in[row, kc, k, 3] + sw_kp * e_rot + sw_kd * (ref_body_in[row, kc, k, 1] - va) - ba
+        t_lin = ref_body_in[row, kc, k, 4] + sw_kp * (pr - x) + sw_kd * (ref_body_in[row, kc, k, 2] - vl) - bl
         for i in range(6):
             ti = float(0.0)
             if i < 3:

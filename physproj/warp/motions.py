@@ -1,7 +1,7 @@
 """Motions in, projected motions out, a whole batch per call on the Warp backend.
 
 :func:`project_motions_warp` is the batched counterpart of :func:`physproj.projection.project` for
-``method`` in ``("pd", "pd+residual")``: per clip, on the host, the same steps 1-3 as ``project``
+``method`` in ``("qp", "pd", "pd+residual")``: per clip, on the host, the same steps 1-3 as ``project``
 (:func:`~physproj.projection.retarget_to_humanoid`: humanoid built for the clip, rotation data
 mapped directly, position-only data through branch-offset fitting and IK; then
 :func:`~physproj.preprocess.ground_reference` and the resampled
@@ -75,7 +75,7 @@ def _prepare_for_pool(args: tuple[Motion, bool]) -> tuple[Any, Motion, Any]:
 def project_motions_warp(
     motions: Sequence[Motion],
     *,
-    method: str = "pd",
+    method: str = "qp",
     device: Any = None,
     ground: bool = True,
     workers: int = 1,
@@ -85,7 +85,8 @@ def project_motions_warp(
     """Project every clip of ``motions`` in one batched Warp run (module docstring).
 
     Args:
-        method: ``"pd"`` (residual-free, default) or ``"pd+residual"``.
+        method: ``"qp"`` (the whole-body QP, residual-free, default), ``"pd"`` (residual-free) or
+            ``"pd+residual"``.
         device: Warp device (``None``: ``cuda:0`` if present, else ``cpu``).
         ground: pre-correct floor offset and foot skating of each reference, as ``project``.
         workers: processes for the per-clip host work (retargeting, grounding; then gains and
@@ -144,7 +145,7 @@ class WarpMotionProjector:
     ``loop_s`` = device step loop).
     """
 
-    method: str = "pd"
+    method: str = "qp"
     device: Any = None
     ground: bool = True
     workers: int = 1

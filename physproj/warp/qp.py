@@ -4,7 +4,7 @@ The formulation and its solve are in :mod:`._qp_kernels` (the CPU default
 :mod:`physproj.trackers.qp` in a form a GPU thread solves in a bounded number of operations: the
 same pose, root, centre-of-mass, no-slip and swing-foot tasks with the same weights and gains,
 capture-point foot placement and support anchoring, the same friction pyramids at the same box
-corners, torque limits; not modelled: angular momentum, the ``Jdot qvel`` terms). The reference
+corners, torque limits; not modelled: the angular-momentum task). The reference
 quantities come from the CPU controller itself (:class:`~physproj.trackers.qp.QPController`'s
 reference cache at the control steps), so the two cannot drift apart. Tables per clip (one row of
 the device tables each; ``K`` control steps, ``B`` contact bodies)::
@@ -26,6 +26,7 @@ the device tables each; ``K`` control steps, ``B`` contact bodies)::
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -42,7 +43,12 @@ __all__ = ["QPOptions", "QPTables", "qp_tables", "DeviceQP"]
 
 @dataclass(frozen=True)
 class QPOptions:
-    """Options of the Warp QP. ``gains`` / ``weights``: as the CPU QP's (its defaults);
+    """Options of the Warp QP. ``gains`` / ``weights``: as the CPU QP's (its defaults, except the
+    force regularisation ``weights.force`` 1e-5 instead of 1e-7: in float32 a weight that small
+    leaves the split of the force between the corners of a foot to round-off, and the active-set
+    solve lands on two loaded corners per foot; measured on Warp's CPU device, 1 s procedural stand:
+    mean body deviation 7.0 mm and mean |torque| 7.1 N m with 1e-7, 0.1 mm and 1.8 N m with 1e-5
+    (1e-4: 0.1 mm, 1.76; the CPU QP: 1.8 N m); the 3 s and 10 s walks tracked to the end with all three);
     ``ctrl_every``: simulation steps per QP solve (3: 167 Hz at 2 ms, the CPU default);
     ``iters``: most active-set iterations over the force coefficients per solve (warm-started;
     an iteration frees or bounds one coefficient);
@@ -51,7 +57,7 @@ class QPOptions:
     actuators held at their torque limit as equality rows per solve (the rest are clipped)."""
 
     gains: QPGains = QPGains()
-    weights: QPWeights = QPWeights()
+    weights: QPWeights = QPWeights(force=1.0e-5)
     ctrl_every: int = 3
     iters: int = 64
     contact_tol: float = 0.005
@@ -93,6 +99,39 @@ class QPTables:
     dt: float
 
 
+def _sole_corners(model: mujoco.MjModel, ref: Reference, geo: Any, steps: np.ndarray) -> np.ndarray:
+    """Indices of the support-geometry corners kept as candidate points: of each box (blocks of 8,
+    in :func:`~physproj.trackers.contacts.support_geometry`'s sign order), the 4 corners of the face
+    that looks most downward in the reference while its body is scheduled on the floor (all
+    frames if never). The other 4 cannot touch a floor the box lies on, and halve the QP."""
+    from physproj.trackers.reference import kinematics
+
+    n = len(geo.corner_body)
+    if not n:
+        return np.zeros(0, np.int64)
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    xmat = kinematics(model, ref.qpos_frames).xmat  # (F, nbody, 3, 3)
+    fs = np.minimum(np.round(np.arange(ref.num_frames) / ref.fps / ref.dt).astype(np.int64), len(steps) - 1)
+    down = steps[fs] if len(steps) else None
+    keep = []
+    for blk in range(n // 8):
+        C = geo.corner_local[8 * blk : 8 * blk + 8]
+        b = int(geo.corner_body[8 * blk])
+        col = int(geo.corner_group[8 * blk])
+        frames = np.arange(ref.num_frames)
+        if down is not None and down[:, col].any():
+            frames = np.nonzero(down[:, col])[0]
+        best, pick = np.inf, None
+        for a in range(3):
+            for sgn in (-1.0, 1.0):
+                nrm = sgn * (C[signs[:, a] > 0].mean(0) - C[signs[:, a] < 0].mean(0))
+                nz = float(np.mean(xmat[frames, b] @ nrm, axis=0)[2])
+                if nz < best:
+                    best, pick = nz, np.nonzero(signs[:, a] == sgn)[0]
+        keep.extend(8 * blk + pick)
+    return np.asarray(keep, np.int64)
+
+
 def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: ContactSchedule, opts: QPOptions) -> QPTables:
     """The tables of one clip (module docstring), from the CPU controller's own setup."""
     if len(sched.body_ids) > 30:
@@ -117,11 +156,9 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
     vr = np.asarray(ref.qvel, float)
     wild = np.abs(vr) > SAFE_QVEL[1]
     geo = ctl.geo
-    # corners of one box come in blocks of 8; the lower half in the body frame are the sole's
-    zc = np.repeat(geo.corner_local[:, 2].reshape(-1, 8).mean(axis=1), 8) if len(geo.corner_body) else np.zeros(0)
-    keep = np.nonzero(geo.corner_local[:, 2] < zc)[0]
-    c = ctl.cache
     steps = np.asarray(sched.steps, bool)
+    keep = _sole_corners(model, ref, geo, steps)
+    c = ctl.cache
     sup = steps | flags_within(steps, int(round(g.early_contact / ref.dt)))
     bit = np.int64(1) << np.arange(steps.shape[1], dtype=np.int64)
     return QPTables(
@@ -251,9 +288,10 @@ class DeviceQP:
             QK._qp_control,
             dim=dd.nworld,
             inputs=[
-                dm.jnt_type, dm.jnt_qposadr, dm.jnt_dofadr, dm.body_rootid, dm.body_isdofancestor, dm.actuator_trnid,
+                dm.jnt_type, dm.jnt_qposadr, dm.jnt_dofadr, dm.body_rootid, dm.body_isdofancestor, dm.body_parentid,
+                dm.dof_bodyid, dm.dof_jntid, dm.actuator_trnid,
                 dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, int(mjm.njnt), int(root_body), int(root_dofadr),
-                dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.xipos, dd.subtree_com, dd.cdof, dd.cvel, dd.M, dd.qfrc_bias,
+                dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.xipos, dd.subtree_com, dd.cdof, dd.cvel, dd.cdof_dot, dd.M, dd.qfrc_bias,
                 dd.qfrc_passive, dd.xquat, step, nstep, done, ref_row, ref_qpos, self.ref_qvel, self.ref_qacc, self.ref_com,
                 self.ref_body, self.ref_quat, self.ref_low, self.sup_bits, self.cb_body, self.fwd_axis, self.fwd_sign,
                 sched_bits, self.w_dof, self.kp_dof, self.kd_dof, self.pts_body, self.pts_local, self.pts_col, self.mu,
