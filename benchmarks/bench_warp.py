@@ -3,14 +3,16 @@
 For procedural clips of 10 s (``physproj.procedural.generate(kind, duration=10)``) and their
 humanoids, for batches of 1, 32, 256 and 1024 copies of a clip (one world each), in this order:
 
-* ``pd`` (residual-free, the warp default) on the walk: PD alone does not balance; on the CPU
-  tracker too the body drifts sideways and falls after ~1.5 s (the table shows the CPU tracker's
-  failure next to the device's: same reason, same step);
+* ``qp`` (the whole-body QP of physproj/warp/_qp_kernels.py, residual-free, the warp default) on
+  the walk and the stand clip: the CPU default's formulation, one Warp thread per world;
+* ``pd`` (residual-free) on the walk: PD alone does not balance; on the CPU tracker too the body
+  drifts sideways and falls after ~1.5 s (the table shows the CPU tracker's failure next to the
+  device's: same reason, same step);
 * ``pd`` on the stand clip (10 s of standing with arm and weight shifts): tracked to the end, the
   residual-free throughput figure;
 * ``pd+residual`` on the walk: the residual baseline, tracked to the end;
-* ``pd+balance`` (``pd`` with ``balance=1.0``, the stance-leg / swing-foot balance feedback of
-  trackers/pd.py) on the walk and the stand clip.
+* on request (``--rows``): ``pd+balance`` (``pd`` with ``balance=1.0``, the stance-leg /
+  swing-foot balance feedback of trackers/pd.py).
 
 Per row: worlds tracked to the end (``success``); **tracked clip-s / s** counts only those worlds'
 clip-seconds per wall second of the device loop (0 when none tracked), **simulated clip-s / s**
@@ -65,10 +67,21 @@ VARIANTS = {
 _RUN_KEYS = ("nconmax", "njmax", "chunk")
 
 #: row labels -> (track_batch_warp method, extra options)
-LABELS = {"pd": ("pd", {}), "pd+balance": ("pd", {"balance": 1.0}), "pd+residual": ("pd+residual", {})}
+LABELS = {"qp": ("qp", {}), "pd": ("pd", {}), "pd+balance": ("pd", {"balance": 1.0}), "pd+residual": ("pd+residual", {})}
 
 #: (method, clip kind) rows, in order
-ROWS = (("pd", "walk"), ("pd+balance", "walk"), ("pd", "stand"), ("pd+balance", "stand"), ("pd+residual", "walk"))
+ROWS = (("qp", "walk"), ("qp", "stand"), ("pd", "walk"), ("pd", "stand"), ("pd+residual", "walk"))
+#: rows that track to the end (the model-choice variants are measured on these)
+TRACKING_ROWS = (("qp", "walk"), ("qp", "stand"), ("pd", "stand"), ("pd+residual", "walk"))
+
+
+def cpu_track(label: str, model, ref):
+    """The CPU tracker of a row label (C MuJoCo): trackers.track(method qp) or track_pd."""
+    from physproj.trackers import track, track_pd
+
+    if label == "qp":
+        return track(model, ref, method="qp")
+    return track_pd(model, ref, residual=(label == "pd+residual"), **LABELS[label][1])
 
 
 def _device_label(wp, dev) -> str:
@@ -121,13 +134,13 @@ def bare_step(wp, mjw, model, ref, nworld: int, nsteps: int, dev, *, graph: bool
 def agreement(pw, hum, model, ref, dev, *, graph: bool, chunk: int) -> str:
     """One line: the Warp tracker on this device against the CPU tracker (C MuJoCo) on the first
     0.5 s of the clip (body-position distance between the two outputs; docs/warp.md)."""
-    from physproj.trackers import Reference, track_pd
+    from physproj.trackers import Reference
 
     short = Reference.from_qpos(model, ref.qpos_frames[:16], ref.fps)  # 0.5 s at 30 fps
     out = []
-    for m in ("pd", "pd+balance", "pd+residual"):
+    for m in ("qp", "pd", "pd+residual"):
         meth, extra = LABELS[m]
-        cpu = track_pd(model, short, residual=(m == "pd+residual"), **extra)
+        cpu = cpu_track(m, model, short)
         w = pw.track_batch_warp([model], [short], method=meth, device=dev, graph=graph, chunk=chunk, **extra)[0]
         n = min(cpu.num_steps, w.num_steps)
         e = np.linalg.norm(hum.body_positions(w.qpos[:n]) - hum.body_positions(cpu.qpos[:n]), axis=-1)
@@ -179,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
     from physproj.humanoid import build_humanoid
     from physproj.procedural import generate
-    from physproj.trackers import Reference, track_pd
+    from physproj.trackers import Reference
     from physproj.warp.backend import DEFAULT_NCONMAX, DEFAULT_NJMAX, resolve_device
 
     dev = resolve_device(a.device)
@@ -215,13 +228,13 @@ def main(argv: list[str] | None = None) -> int:
     warm_s = time.perf_counter() - t0
     print(f"warm-up (compile/load) {warm_s:.1f} s on {_device_label(wp, dev)}", file=sys.stderr)
     agree = agreement(pw, hum, hum.model, ref, dev, graph=graph, chunk=a.chunk)
-    print(f"agreement with track_pd: {agree}", file=sys.stderr)
+    print(f"agreement with the CPU trackers: {agree}", file=sys.stderr)
 
     cpu_rows = []  # (method, kind, loop, wall, steps, success, fail_reason)
     if not a.no_cpu_baseline:
         for m, kind in rows_wanted:
             _, h, _, r = clips[kind]
-            tr = track_pd(h.model, r, residual=(m == "pd+residual"), **LABELS[m][1])
+            tr = cpu_track(m, h.model, r)
             cpu_rows.append((m, kind, tr.info["loop_s"], tr.wall_s, tr.num_steps, tr.success, tr.fail_reason, r))
 
     bare_cache: dict[tuple, tuple[float, float]] = {}
@@ -305,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
         if variants:
             lines += ["", "Variants: " + "; ".join(f"`{v}`: {VARIANTS[v][0]}" for v in variants) + "."]
         if cpu_rows:
-            lines += ["", "CPU tracker on the same clips (C MuJoCo `track_pd`, one core of this host):", ""]
+            lines += ["", "CPU tracker on the same clips (C MuJoCo: `track(method='qp')` for qp, `track_pd` otherwise; one core of this host):", ""]
             lines += ["| method | clip | clip-s / s (loop) | steps / s | tracked to the end | failure |"]
             lines += ["|---|---|---:|---:|---:|---|"]
             for m, kind, loop, wall, n, ok, why, r in cpu_rows:
@@ -322,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
             measure(m, kind, B)
     for v in variants:
         for m, kind in rows_wanted:
-            if (m, kind) in (("pd", "stand"), ("pd+residual", "walk")):  # the rows that track to the end
+            if (m, kind) in TRACKING_ROWS:
                 measure(m, kind, max(batches), v)
 
     text = render(rows, cpu_rows)
