@@ -65,8 +65,8 @@ def _parse(items: list[str]) -> dict[str, float]:
     return out
 
 
-def _one(args: tuple[Path, dict[str, float], dict[str, float], dict[str, float], str, float]) -> tuple[str, bool, float, float, float, str]:
-    f, gains, weights, extra, method, seconds = args
+def _one(args: tuple[Path, dict[str, float], dict[str, float], dict[str, float], str, float, str]) -> tuple[str, bool, float, float, float, str]:
+    f, gains, weights, extra, method, seconds, backend = args
     from physproj.io import load
     from physproj.projection import project
     from physproj.trackers.qp import QPGains, QPWeights
@@ -75,12 +75,26 @@ def _one(args: tuple[Path, dict[str, float], dict[str, float], dict[str, float],
     n = min(m.num_frames, int(seconds * m.fps))
     m = m.slice(0, n) if n < m.num_frames else m
     opts: dict[str, Any] = {k: (int(v) if float(v).is_integer() and k in _INT_OPTIONS else v) for k, v in extra.items()}
-    if gains:
-        opts["gains"] = QPGains(**gains)
-    if weights:
-        opts["weights"] = QPWeights(**weights)
+    if backend == "warp":
+        import dataclasses
+
+        from physproj.warp.qp import QPOptions
+
+        base = QPOptions()
+        qo = {k: (int(v) if k in _INT_OPTIONS else v) for k, v in opts.items() if k in ("ctrl_every", "contact_tol", "mu_scale")}
+        opts = {k: v for k, v in opts.items() if k not in qo}
+        if method in ("qp", "auto"):
+            opts["qp_options"] = dataclasses.replace(
+                base, gains=dataclasses.replace(base.gains, **gains), weights=dataclasses.replace(base.weights, **weights), **qo
+            )
+        opts["device"] = "cpu"
+    else:
+        if gains:
+            opts["gains"] = QPGains(**gains)
+        if weights:
+            opts["weights"] = QPWeights(**weights)
     t0 = time.perf_counter()
-    r = project(m, method=method, metrics=False, **opts)
+    r = project(m, method=method, metrics=False, backend=backend, **opts)
     return f.name, bool(r.success), r.frames_tracked / r.frames, float(r.deviation_mm), time.perf_counter() - t0, r.fail_reason or ""
 
 
@@ -94,6 +108,7 @@ def main() -> int:
     ap.add_argument("--options", nargs="*", default=[], metavar="NAME=VALUE", help="other tracker keyword arguments (ctrl_every, mu_scale, contact_tol)")
     ap.add_argument("--only", default="", metavar="SUBSTRING", help="only the set's clips whose file name contains this (e.g. _run_)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--backend", default="mujoco", choices=("mujoco", "warp"), help="warp: MuJoCo Warp on Warp's CPU device, one clip per call (no re-planning)")
     a = ap.parse_args()
     if not DATA.is_dir():
         print(f"{DATA} not found: shared data absent; nothing to run")
@@ -101,12 +116,12 @@ def main() -> int:
     files = [f for f in clips(a.set) if a.only in f.name]
     gains, weights, extra = _parse(a.gains), _parse(a.weights), _parse(a.options)
     with Pool(a.workers) as pool:
-        res = pool.map(_one, [(f, gains, weights, extra, a.method, a.seconds) for f in files], chunksize=1)
+        res = pool.map(_one, [(f, gains, weights, extra, a.method, a.seconds, a.backend) for f in files], chunksize=1)
     for name, ok, frac, dev, wall, why in res:
         print(f"{name[:45]:45s} {'ok' if ok else '--'} {frac:.2f} {dev:6.0f} mm {wall:5.1f} s  {'' if ok else why[:80]}")
     ok = [r for r in res if r[1]]
     dev = sum(r[3] for r in ok) / max(len(ok), 1)
-    print(f"set {a.set}, method {a.method}, gains {gains or 'default'}, weights {weights or 'default'}, options {extra or 'default'}: "
+    print(f"set {a.set}, method {a.method}, backend {a.backend}, gains {gains or 'default'}, weights {weights or 'default'}, options {extra or 'default'}: "
           f"{len(ok)}/{len(res)} tracked to the end, mean tracked fraction {sum(r[2] for r in res) / len(res):.3f}, "
           f"mean deviation of the tracked {dev:.0f} mm")
     return 0

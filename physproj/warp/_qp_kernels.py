@@ -177,6 +177,53 @@ def _nnqp(
 
 
 @wp.func
+def _support_point(
+    w: int,
+    row: int,
+    k: int,
+    b: int,
+    xpos_in: wp.array2d(dtype=wp.vec3),
+    xmat_in: wp.array2d(dtype=wp.mat33),
+    pts_local_in: wp.array2d(dtype=wp.vec3),
+    pts_kind_in: wp.array2d(dtype=int),
+    pts_geom_in: wp.array2d(dtype=int),
+    geom_xpos_in: wp.array2d(dtype=wp.vec3),
+    geom_xmat_in: wp.array2d(dtype=wp.mat33),
+) -> wp.vec3:
+    """World position of candidate point ``k``: a box corner (kind 0) or the lowest point of a
+    rounded geom (kind 1 + mjtGeom type; as :func:`physproj.trackers.contacts.lowest_geom_points`)."""
+    kind = pts_kind_in[row, k]
+    if kind == 0:
+        return xpos_in[w, b] + xmat_in[w, b] * pts_local_in[row, k]
+    g = pts_geom_in[row, k]
+    c = geom_xpos_in[w, g]
+    R = geom_xmat_in[w, g]
+    s = pts_local_in[row, k]
+    t = kind - 1
+    if t == 3 or t == 5:  # capsule, cylinder: the lower end of the axis
+        ax = wp.vec3(R[0, 2], R[1, 2], R[2, 2])
+        sg = float(1.0)
+        if ax[2] > 0.0:
+            sg = -1.0
+        end = c + sg * s[1] * ax
+        if t == 3:
+            return end - wp.vec3(0.0, 0.0, s[0])
+        radial = -(wp.vec3(0.0, 0.0, 1.0) - ax[2] * ax)
+        n = wp.length(radial)
+        if n > 1.0e-9:
+            radial = radial / n
+        else:
+            radial = wp.vec3(0.0)
+        return end + s[0] * radial
+    if t == 4:  # ellipsoid: minimise z over x = R diag(s) u, |u| = 1
+        up = wp.vec3(R[2, 0], R[2, 1], R[2, 2])
+        u = -wp.cw_mul(s, up)
+        u = u / wp.max(wp.length(u), 1.0e-12)
+        return c + R * wp.cw_mul(s, u)
+    return c - wp.vec3(0.0, 0.0, s[0])  # sphere (and the bounding sphere of anything else)
+
+
+@wp.func
 def _gen(mu: float, j: int) -> wp.vec3:
     """Generator ``j`` of :func:`physproj.trackers.pd.pyramid` (columns of ``G``)."""
     if j == 0:
@@ -297,6 +344,10 @@ def _qp_control(
     pts_body_in: wp.array2d(dtype=int),
     pts_local_in: wp.array2d(dtype=wp.vec3),
     pts_col_in: wp.array2d(dtype=int),
+    pts_kind_in: wp.array2d(dtype=int),
+    pts_geom_in: wp.array2d(dtype=int),
+    geom_xpos_in: wp.array2d(dtype=wp.vec3),
+    geom_xmat_in: wp.array2d(dtype=wp.mat33),
     mu_in: wp.array(dtype=float),
     mass_in: wp.array(dtype=float),
     body_mass_in: wp.array2d(dtype=float),
@@ -389,7 +440,10 @@ def _qp_control(
         col = pts_col_in[row, k]
         if (sbits >> col) & 1 == 0:
             continue
-        p = xpos_in[w, b] + xmat_in[w, b] * pts_local_in[row, k]
+        p = _support_point(w, row, k, b, xpos_in, xmat_in, pts_local_in, pts_kind_in, pts_geom_in, geom_xpos_in, geom_xmat_in)
+        Jp[w, 3 * k, 0] = p[0]  # kept for the Jacobian pass below (overwritten there)
+        Jp[w, 3 * k + 1, 0] = p[1]
+        Jp[w, 3 * k + 2, 0] = p[2]
         if p[2] > contact_tol:
             continue
         act[w, k] = 1
@@ -503,7 +557,7 @@ def _qp_control(
         if act[w, k] == 0:
             continue
         b = pts_body_in[row, k]
-        p = xpos_in[w, b] + xmat_in[w, b] * pts_local_in[row, k]
+        p = wp.vec3(Jp[w, 3 * k, 0], Jp[w, 3 * k + 1, 0], Jp[w, 3 * k + 2, 0])
         off = p - subtree_com_in[w, body_rootid[b]]
         vp = wp.vec3(0.0)
         jdv = wp.vec3(0.0)

@@ -18,8 +18,10 @@ the device tables each; ``K`` control steps, ``B`` contact bodies)::
     sup_bits (N,)                  bit k: body k scheduled down or landing within early_contact
     cb_body (B,)                   their body ids
     w_dof, kp_dof, kd_dof (nv,)    pose-task weight and PD gains per dof (root rows: root task)
-    pts_body (P,), pts_local (P, 3), pts_col (P,)   candidate support points: the corners of the
-                                   contact bodies' box geoms below the box centre in the body frame
+    pts_body (P,), pts_local (P, 3), pts_col (P,), pts_kind (P,), pts_geom (P,)   candidate support
+                                   points: the 4 sole corners of each box geom of the contact bodies
+                                   (kind 0, body-frame position), and for each rounded geom its
+                                   lowest point (kind 1 + mjtGeom type, geom size in pts_local)
     mu, mass, body_mass (nbody,), fwd_axis, fwd_sign (the root axis that points forward), dt
 """
 
@@ -91,12 +93,18 @@ class QPTables:
     pts_body: np.ndarray
     pts_local: np.ndarray
     pts_col: np.ndarray
+    pts_kind: np.ndarray
+    pts_geom: np.ndarray
     mu: float
     mass: float
     body_mass: np.ndarray
     fwd_axis: int
     fwd_sign: float
     dt: float
+
+
+#: rounded geom types whose lowest point the kernel computes exactly (others: bounding sphere)
+_ROUND = (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_ELLIPSOID)
 
 
 def _sole_corners(model: mujoco.MjModel, ref: Reference, geo: Any, steps: np.ndarray) -> np.ndarray:
@@ -140,9 +148,6 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
         model, lay, ref, sched, weights=opts.weights, gains=opts.gains, contact_tol=opts.contact_tol,
         mu_scale=opts.mu_scale, ctrl_every=opts.ctrl_every,
     )
-    if len(ctl.geo.round_geoms):
-        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(gg)) or f"#{gg}" for gg in ctl.geo.round_geoms]
-        raise UsageError("the Warp QP supports contact bodies with box geoms only; these are not boxes: " + ", ".join(names))
     g, w = opts.gains, opts.weights
     nv = model.nv
     rd = np.asarray(lay.root_dofs)
@@ -158,6 +163,11 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
     geo = ctl.geo
     steps = np.asarray(sched.steps, bool)
     keep = _sole_corners(model, ref, geo, steps)
+    # rounded geoms (capsules of knees, spheres of hands, ...): one candidate point each, their
+    # lowest point, found on the device (kind 1 + mjtGeom type, size in pts_local)
+    rg = np.asarray(geo.round_geoms, np.int64)
+    r_size = np.array([[*model.geom_size[g][:3]] if model.geom_type[g] in _ROUND else [model.geom_rbound[g], 0.0, 0.0] for g in rg]).reshape(-1, 3)
+    r_kind = np.array([1 + int(model.geom_type[g]) if model.geom_type[g] in _ROUND else 1 + int(mujoco.mjtGeom.mjGEOM_SPHERE) for g in rg], np.int64)
     c = ctl.cache
     sup = steps | flags_within(steps, int(round(g.early_contact / ref.dt)))
     bit = np.int64(1) << np.arange(steps.shape[1], dtype=np.int64)
@@ -173,9 +183,11 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
         w_dof=w_dof,
         kp_dof=kp_dof,
         kd_dof=kd_dof,
-        pts_body=geo.corner_body[keep],
-        pts_local=geo.corner_local[keep],
-        pts_col=geo.corner_group[keep],
+        pts_body=np.r_[geo.corner_body[keep], model.geom_bodyid[rg]].astype(np.int64),
+        pts_local=np.concatenate([geo.corner_local[keep], r_size]),
+        pts_col=np.r_[geo.corner_group[keep], np.asarray(geo.round_group, np.int64)].astype(np.int64),
+        pts_kind=np.r_[np.zeros(len(keep), np.int64), r_kind],
+        pts_geom=np.r_[np.full(len(keep), -1, np.int64), rg],
         mu=float(opts.mu_scale) * floor_friction(model, sched.body_ids),
         mass=float(model.body_subtreemass[lay.root_body]),
         body_mass=np.asarray(model.body_mass, float).copy(),
@@ -239,6 +251,8 @@ class DeviceQP:
         self.pts_body = wp.array(np.stack([padp(t.pts_body, -1) for t in tables]).astype(np.int32), dtype=int)
         self.pts_local = wp.array(np.stack([padp(t.pts_local, 0.0) for t in tables]).astype(f32), dtype=wp.vec3)
         self.pts_col = wp.array(np.stack([padp(t.pts_col, 0) for t in tables]).astype(np.int32), dtype=int)
+        self.pts_kind = wp.array(np.stack([padp(t.pts_kind, 0) for t in tables]).astype(np.int32), dtype=int)
+        self.pts_geom = wp.array(np.stack([padp(t.pts_geom, -1) for t in tables]).astype(np.int32), dtype=int)
         self.mu = wp.array(np.array([t.mu for t in tables], f32), dtype=float)
         self.mass = wp.array(np.array([t.mass for t in tables], f32), dtype=float)
         self.body_mass = wp.array(np.stack([t.body_mass for t in tables]).astype(f32), dtype=float)
@@ -294,7 +308,7 @@ class DeviceQP:
                 dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.xipos, dd.subtree_com, dd.cdof, dd.cvel, dd.cdof_dot, dd.M, dd.qfrc_bias,
                 dd.qfrc_passive, dd.xquat, step, nstep, done, ref_row, ref_qpos, self.ref_qvel, self.ref_qacc, self.ref_com,
                 self.ref_body, self.ref_quat, self.ref_low, self.sup_bits, self.cb_body, self.fwd_axis, self.fwd_sign,
-                sched_bits, self.w_dof, self.kp_dof, self.kd_dof, self.pts_body, self.pts_local, self.pts_col, self.mu,
+                sched_bits, self.w_dof, self.kp_dof, self.kd_dof, self.pts_body, self.pts_local, self.pts_col, self.pts_kind, self.pts_geom, dd.geom_xpos, dd.geom_xmat, self.mu,
                 self.mass, self.body_mass, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, float(self.com_kp),
                 float(self.com_kd), float(w.com), float(w.stance), float(g.stance_damping), float(w.force),
                 float(w.qacc), float(g.pose_ff), float(o.contact_tol), int(o.ctrl_every), int(o.iters),
