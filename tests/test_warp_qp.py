@@ -258,3 +258,38 @@ def test_qp_options_are_checked():
         track_batch_warp([hum.model], [ref], method="pd", qp_options=QPOptions(), device=DEV)
     with pytest.raises(UsageError, match="iters"):
         QPOptions(iters=0)
+
+
+def test_round_support_points_match_cpu_lowest_points():
+    """_support_point of rounded geoms (the humanoid's capsules, in a random pose) against
+    trackers.contacts.lowest_geom_points on C MuJoCo's geom frames: within 1e-5 m (float32)."""
+    from physproj.trackers.contacts import lowest_geom_points
+    from physproj.warp import _qp_kernels as QK
+
+    hum, ref = _clip("stand", 0.2)
+    m = hum.model
+    geoms = [g for g in range(m.ngeom) if int(m.geom_type[g]) in (int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_SPHERE))]
+    assert geoms, "the humanoid has no rounded geoms"
+    d = mujoco.MjData(m)
+    d.qpos[:] = ref.qpos[0]
+    mujoco.mj_integratePos(m, d.qpos, np.random.default_rng(2).normal(0, 1.0, m.nv), 1.0)
+    mujoco.mj_kinematics(m, d)
+    want = np.stack([lowest_geom_points(m, g, d.geom_xpos[g], d.geom_xmat[g])[0] for g in geoms])
+
+    @wp.kernel
+    def run(pl: wp.array2d(dtype=wp.vec3), kind: wp.array2d(dtype=int), geom: wp.array2d(dtype=int),
+            gx: wp.array2d(dtype=wp.vec3), gm: wp.array2d(dtype=wp.mat33), out: wp.array(dtype=wp.vec3)):
+        k = wp.tid()
+        out[k] = QK._support_point(0, 0, k, 0, gx, gm, pl, kind, geom, gx, gm)
+
+    f32 = np.float32
+    with wp.ScopedDevice(DEV):
+        pl = wp.array(np.array([m.geom_size[g] for g in geoms], f32)[None], dtype=wp.vec3)
+        kind = wp.array(np.array([[1 + int(m.geom_type[g]) for g in geoms]], np.int32), dtype=int)
+        geom = wp.array(np.array([geoms], np.int32), dtype=int)
+        gx = wp.array(d.geom_xpos.astype(f32)[None], dtype=wp.vec3)
+        gm = wp.array(d.geom_xmat.reshape(-1, 3, 3).astype(f32)[None], dtype=wp.mat33)
+        out = wp.zeros(len(geoms), dtype=wp.vec3)
+        wp.launch(run, dim=len(geoms), inputs=[pl, kind, geom, gx, gm], outputs=[out])
+        got = out.numpy()
+    assert np.max(np.abs(got - want)) < 1e-5, np.max(np.abs(got - want))

@@ -104,7 +104,7 @@ class QPTables:
 
 
 #: rounded geom types whose lowest point the kernel computes exactly (others: bounding sphere)
-_ROUND = (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_ELLIPSOID)
+_ROUND = tuple(int(t) for t in (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_ELLIPSOID))
 
 
 def _sole_corners(model: mujoco.MjModel, ref: Reference, geo: Any, steps: np.ndarray) -> np.ndarray:
@@ -166,8 +166,8 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
     # rounded geoms (capsules of knees, spheres of hands, ...): one candidate point each, their
     # lowest point, found on the device (kind 1 + mjtGeom type, size in pts_local)
     rg = np.asarray(geo.round_geoms, np.int64)
-    r_size = np.array([[*model.geom_size[g][:3]] if model.geom_type[g] in _ROUND else [model.geom_rbound[g], 0.0, 0.0] for g in rg]).reshape(-1, 3)
-    r_kind = np.array([1 + int(model.geom_type[g]) if model.geom_type[g] in _ROUND else 1 + int(mujoco.mjtGeom.mjGEOM_SPHERE) for g in rg], np.int64)
+    r_size = np.array([[*model.geom_size[g][:3]] if int(model.geom_type[g]) in _ROUND else [model.geom_rbound[g], 0.0, 0.0] for g in rg]).reshape(-1, 3)
+    r_kind = np.array([1 + int(model.geom_type[g]) if int(model.geom_type[g]) in _ROUND else 1 + int(mujoco.mjtGeom.mjGEOM_SPHERE) for g in rg], np.int64)
     c = ctl.cache
     sup = steps | flags_within(steps, int(round(g.early_contact / ref.dt)))
     bit = np.int64(1) << np.arange(steps.shape[1], dtype=np.int64)
