@@ -172,7 +172,7 @@ def test_qp_kernel_solves_the_qp(kind, frac, limit):
             wp.zeros(W, dtype=int), wp.zeros(W, dtype=int), A1(ref.qpos), A1(c.sched_bits, int), A1(c.act_coef, wp.vec3),
             A1(limit * c.ctrl_lo), A1(limit * c.ctrl_hi), A1(c.force_per_ctrl), rec,
         )
-        qacc_w, beta_w, act_w, force_w = dqp.qacc.numpy(), dqp.beta.numpy(), dqp.act.numpy(), rec.numpy()[:, t]
+        qacc_w, beta_w, act_w, force_w = dqp.qacc.numpy(), dqp.beta.numpy().T, dqp.act.numpy().T, rec.numpy()[:, t]  # world-last scratch
         nsat = dqp.nsat.numpy()
     mg = c.qp.mass * 9.81
     Pmap = lay.force_to_dof

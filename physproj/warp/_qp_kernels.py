@@ -38,21 +38,22 @@ still left qacc 3e-3 off DAQP's optimum (100 sweeps: 3e-2).
 
 Torque limits: after a solve, the actuator that exceeds its limit most becomes one more equality
 row (its torque at the limit: ``A_i = coef M_j``, ``D_i = coef (J^T G)_j``, ``c_i = coef c_j -
-limit``) and the problem is solved again, up to ``NE - 6`` such rows (``NE = Ae.shape[1]``); a row
+limit``) and the problem is solved again, up to ``NE - 6`` such rows (``NE = Ae.shape[0]``); a row
 whose multiplier says the limit holds the torque back from the optimum is released again (an
 active-set method on the limits, at most ``3 NE`` re-solves); what still exceeds is clipped.
 Clipping alone, without the rows, breaks the root balance the QP planned: without swing tasks
 the formulation in float64 on C MuJoCo lost a 3 s procedural walk at 2.2 s with clipping and
 tracked it with the limits as constraints (DAQP), as the CPU QP does.
 
-Scratch (per world, global memory): ``H (nworld, nv, nv)`` (its Cholesky factor in place), ``U
-(nworld, 1, nv)`` (``h``, then ``u``), ``Jp (nworld, 3 P, nv)``, ``Ae, Yt (nworld, NE, nv)``, ``De
-(nworld, NE, 4 P)``, ``Zt (nworld, 4 P, NE)``, ``Ls (nworld, NE, NE)``, ``ev (nworld, 3, NE)`` (``c``,
-``e``, ``lambda``), ``tq (nworld, 1, nv)`` (joint torques), ``erow (nworld, NE)`` (actuator of each
-limit row), ``R (nworld, 4 P, 4 P)``, ``rl (nworld, 4 P)``, ``free, idx (nworld, 4 P)``, ``Lf (nworld,
-4 P, 4 P)``, ``z (nworld, 1, 4 P)`` (active-set work); state: ``beta (nworld, 4 P)``; outputs:
-``qp_qacc (nworld, nv)`` (the last solution), ``qp_iters`` (active-set iterations), ``qp_nsat``
-(limit rows added).
+Scratch (per world, global memory), **world index last** so that the threads of a warp (consecutive
+worlds) read consecutive addresses: ``H (nv, nv, nworld)`` (its Cholesky factor in place), ``U (1,
+nv, nworld)`` (``h``, then ``u``), ``Jp (3 P, nv, nworld)``, ``Ae, Yt (NE, nv, nworld)``, ``De (NE,
+4 P, nworld)``, ``Zt (4 P, NE, nworld)``, ``Ls (NE, NE, nworld)``, ``ev (3, NE, nworld)`` (``c``,
+``e``, ``lambda``), ``tq (1, nv, nworld)`` (joint torques), ``erow (NE, nworld)`` (actuator of each
+limit row), ``R (4 P, 4 P, nworld)``, ``rl (4 P, nworld)``, ``free, idx (4 P, nworld)``, ``Lf (4 P,
+4 P, nworld)``, ``z (1, 4 P, nworld)``, ``Jb (6, nv, nworld)``; state: ``beta (4 P, nworld)``,
+``anchor (nworld,)``; outputs: ``qp_qacc (nworld, nv)`` (the last solution), ``qp_iters``
+(active-set iterations), ``qp_nsat`` (limit rows added).
 """
 
 from __future__ import annotations
@@ -65,34 +66,34 @@ from ._kernels import JNT_BALL, JNT_FREE, _qpos_quat, _quat_err, _ref_quat
 
 @wp.func
 def _cholesky(A: wp.array3d(dtype=float), w: int, n: int):
-    """In-place lower Cholesky factor of ``A[w, :n, :n]`` (only the lower triangle is read)."""
+    """In-place lower Cholesky factor of ``A[:n, :n, w]`` (only the lower triangle is read)."""
     for j in range(n):
-        s = A[w, j, j]
+        s = A[j, j, w]
         for k in range(j):
-            s -= A[w, j, k] * A[w, j, k]
+            s -= A[j, k, w] * A[j, k, w]
         s = wp.sqrt(wp.max(s, 1.0e-12))
-        A[w, j, j] = s
+        A[j, j, w] = s
         for i in range(j + 1, n):
-            a = A[w, i, j]
+            a = A[i, j, w]
             for k in range(j):
-                a -= A[w, i, k] * A[w, j, k]
-            A[w, i, j] = a / s
+                a -= A[i, k, w] * A[j, k, w]
+            A[i, j, w] = a / s
 
 
 @wp.func
 def _chol_solve(L: wp.array3d(dtype=float), w: int, n: int, X: wp.array3d(dtype=float), r: int):
-    """``X[w, r, :n] <- (L L^T)^-1 X[w, r, :n]`` with ``L = L[w]`` from :func:`_cholesky`."""
+    """``X[r, :n, w] <- (L L^T)^-1 X[r, :n, w]`` with ``L = L[w]`` from :func:`_cholesky`."""
     for i in range(n):
-        s = X[w, r, i]
+        s = X[r, i, w]
         for k in range(i):
-            s -= L[w, i, k] * X[w, r, k]
-        X[w, r, i] = s / L[w, i, i]
+            s -= L[i, k, w] * X[r, k, w]
+        X[r, i, w] = s / L[i, i, w]
     for ii in range(n):
         i = n - 1 - ii
-        s = X[w, r, i]
+        s = X[r, i, w]
         for k in range(i + 1, n):
-            s -= L[w, k, i] * X[w, r, k]
-        X[w, r, i] = s / L[w, i, i]
+            s -= L[k, i, w] * X[r, k, w]
+        X[r, i, w] = s / L[i, i, w]
 
 
 @wp.func
@@ -116,63 +117,63 @@ def _nnqp(
     number of iterations (``max_iter`` if the KKT conditions were not met)."""
     scale = float(0.0)
     for a in range(NB):
-        if act[w, a // 4] == 0:
-            beta[w, a] = 0.0
-            free[w, a] = 0
+        if act[a // 4, w] == 0:
+            beta[a, w] = 0.0
+            free[a, w] = 0
         else:
-            beta[w, a] = wp.max(beta[w, a], 0.0)
-            free[w, a] = int(beta[w, a] > 0.0)
-            scale = wp.max(scale, wp.abs(rl[w, a]))
+            beta[a, w] = wp.max(beta[a, w], 0.0)
+            free[a, w] = int(beta[a, w] > 0.0)
+            scale = wp.max(scale, wp.abs(rl[a, w]))
     tol = 1.0e-6 * scale
     it = int(0)
     while it < max_iter:
         it += 1
         nf = int(0)
         for a in range(NB):
-            if free[w, a] != 0:
-                idx[w, nf] = a
+            if free[a, w] != 0:
+                idx[nf, w] = a
                 nf += 1
         if nf > 0:
             for i in range(nf):
                 for j in range(i + 1):
-                    Lf[w, i, j] = R[w, idx[w, i], idx[w, j]]
-                z[w, 0, i] = rl[w, idx[w, i]]
+                    Lf[i, j, w] = R[idx[i, w], idx[j, w], w]
+                z[0, i, w] = rl[idx[i, w], w]
             _cholesky(Lf, w, nf)
             _chol_solve(Lf, w, nf, z, 0)
             alpha = float(1.0)
             blocked = int(-1)
             for i in range(nf):
-                zi = z[w, 0, i]
+                zi = z[0, i, w]
                 if zi <= 0.0:
-                    bi = beta[w, idx[w, i]]
+                    bi = beta[idx[i, w], w]
                     ratio = bi / (bi - zi)
                     if ratio < alpha or blocked < 0:
                         alpha = wp.min(ratio, alpha)
                         blocked = i
             if blocked >= 0:
                 for i in range(nf):
-                    a = idx[w, i]
-                    nb = beta[w, a] + alpha * (z[w, 0, i] - beta[w, a])
+                    a = idx[i, w]
+                    nb = beta[a, w] + alpha * (z[0, i, w] - beta[a, w])
                     if i == blocked or nb <= 0.0:
                         nb = 0.0
-                        free[w, a] = 0
-                    beta[w, a] = nb
+                        free[a, w] = 0
+                    beta[a, w] = nb
                 continue
             for i in range(nf):
-                beta[w, idx[w, i]] = z[w, 0, i]
+                beta[idx[i, w], w] = z[0, i, w]
         best = tol
         add = int(-1)
         for a in range(NB):
-            if act[w, a // 4] != 0 and free[w, a] == 0:
-                g = rl[w, a]
+            if act[a // 4, w] != 0 and free[a, w] == 0:
+                g = rl[a, w]
                 for b in range(NB):
-                    g -= R[w, a, b] * beta[w, b]
+                    g -= R[a, b, w] * beta[b, w]
                 if g > best:
                     best = g
                     add = a
         if add < 0:
             return it
-        free[w, add] = 1
+        free[add, w] = 1
     return it
 
 
@@ -248,21 +249,21 @@ def _row_m(
     r: int,
     clear: bool,
 ):
-    """``out[w, r, :] (+)= scale * M[d, :]`` from MuJoCo Warp's gather table of the sparse ``M``."""
+    """``out[r, :, w] (+)= scale * M[d, :]`` from MuJoCo Warp's gather table of the sparse ``M``."""
     if clear:
-        for c in range(out.shape[2]):
-            out[w, r, c] = 0.0
+        for c in range(out.shape[1]):
+            out[r, c, w] = 0.0
     for kk in range(M_mulm_rowadr[d], M_mulm_rowadr[d + 1]):
-        out[w, r, M_mulm_col[kk]] += scale * M_in[w, M_mulm_madr[kk]]
+        out[r, M_mulm_col[kk], w] += scale * M_in[w, M_mulm_madr[kk]]
 
 
 @wp.func
 def _jg(w: int, k: int, d: int, mu: float, j: int, act: wp.array2d(dtype=int), Jp: wp.array3d(dtype=float)) -> float:
     """``(J_k^T g_j)[d]``: dof ``d``'s share of pyramid generator ``j`` at support point ``k``."""
-    if act[w, k] == 0:
+    if act[k, w] == 0:
         return 0.0
     g = _gen(mu, j)
-    return Jp[w, 3 * k, d] * g[0] + Jp[w, 3 * k + 1, d] * g[1] + Jp[w, 3 * k + 2, d] * g[2]
+    return Jp[3 * k, d, w] * g[0] + Jp[3 * k + 1, d, w] * g[1] + Jp[3 * k + 2, d, w] * g[2]
 
 
 @wp.func
@@ -276,7 +277,7 @@ def _act_ctrl(
     tq: wp.array3d(dtype=float),
     w: int,
 ) -> float:
-    """Actuator ``a``'s control for the joint torques ``tq[w, 0]`` (its own joint's dofs)."""
+    """Actuator ``a``'s control for the joint torques ``tq[0, w]`` (its own joint's dofs)."""
     jn = actuator_trnid[a][0]
     da = jnt_dofadr[jn]
     nd = 1
@@ -285,7 +286,7 @@ def _act_ctrl(
     coef = act_coef[row, a]
     out = float(0.0)
     for k in range(nd):
-        out += coef[k] * tq[w, 0, da + k]
+        out += coef[k] * tq[0, da + k, w]
     return out
 
 
@@ -433,7 +434,7 @@ def _qp_control(
     zsum = float(0.0)
     nact = int(0)
     for k in range(P):
-        act[w, k] = 0
+        act[k, w] = 0
         b = pts_body_in[row, k]
         if b < 0:
             continue
@@ -441,12 +442,12 @@ def _qp_control(
         if (sbits >> col) & 1 == 0:
             continue
         p = _support_point(w, row, k, b, xpos_in, xmat_in, pts_local_in, pts_kind_in, pts_geom_in, geom_xpos_in, geom_xmat_in)
-        Jp[w, 3 * k, 0] = p[0]  # kept for the Jacobian pass below (overwritten there)
-        Jp[w, 3 * k + 1, 0] = p[1]
-        Jp[w, 3 * k + 2, 0] = p[2]
+        Jp[3 * k, 0, w] = p[0]  # kept for the Jacobian pass below (overwritten there)
+        Jp[3 * k + 1, 0, w] = p[1]
+        Jp[3 * k + 2, 0, w] = p[2]
         if p[2] > contact_tol:
             continue
-        act[w, k] = 1
+        act[k, w] = 1
         stance = stance | (1 << col)
         zsum += p[2]
         nact += 1
@@ -524,40 +525,40 @@ def _qp_control(
     # ---- pose / root tasks: H diagonal, h (in U)
     for i in range(nv):
         for j in range(nv):
-            H[w, i, j] = 0.0
+            H[i, j, w] = 0.0
     for jn in range(njnt):
         jt = jnt_type[jn]
         qa = jnt_qposadr[jn]
         da = jnt_dofadr[jn]
         if jt == JNT_FREE:
             for k in range(3):
-                U[w, 0, da + k] = ref_qpos_in[row, t, qa + k] - qpos_in[w, qa + k]
-            U[w, 0, da] += offx
-            U[w, 0, da + 1] += offy
+                U[0, da + k, w] = ref_qpos_in[row, t, qa + k] - qpos_in[w, qa + k]
+            U[0, da, w] += offx
+            U[0, da + 1, w] += offy
             er = _quat_err(_ref_quat(ref_qpos_in, row, t, qa + 3), _qpos_quat(qpos_in, w, qa + 3))
             for k in range(3):
-                U[w, 0, da + 3 + k] = er[k]
+                U[0, da + 3 + k, w] = er[k]
         elif jt == JNT_BALL:
             er = _quat_err(_ref_quat(ref_qpos_in, row, t, qa), _qpos_quat(qpos_in, w, qa))
             for k in range(3):
-                U[w, 0, da + k] = er[k]
+                U[0, da + k, w] = er[k]
         else:
-            U[w, 0, da] = ref_qpos_in[row, t, qa] - qpos_in[w, qa]
+            U[0, da, w] = ref_qpos_in[row, t, qa] - qpos_in[w, qa]
     for d in range(nv):
         a_star = (
             pose_ff * ref_qacc_in[row, t, d]
-            + kp_dof_in[row, d] * U[w, 0, d]
+            + kp_dof_in[row, d] * U[0, d, w]
             + kd_dof_in[row, d] * (ref_qvel_in[row, t, d] - qvel_in[w, d])
         )
         wd = w_dof_in[row, d]
-        H[w, d, d] = wd + w_qacc
-        U[w, 0, d] = wd * a_star
+        H[d, d, w] = wd + w_qacc
+        U[0, d, w] = wd * a_star
     # ---- no slip of the support points in contact
     for k in range(P):
-        if act[w, k] == 0:
+        if act[k, w] == 0:
             continue
         b = pts_body_in[row, k]
-        p = wp.vec3(Jp[w, 3 * k, 0], Jp[w, 3 * k + 1, 0], Jp[w, 3 * k + 2, 0])
+        p = wp.vec3(Jp[3 * k, 0, w], Jp[3 * k + 1, 0, w], Jp[3 * k + 2, 0, w])
         off = p - subtree_com_in[w, body_rootid[b]]
         vp = wp.vec3(0.0)
         jdv = wp.vec3(0.0)
@@ -572,15 +573,15 @@ def _qp_control(
                 )
                 jdv += jdp * qvel_in[w, d]
             for i in range(3):
-                Jp[w, 3 * k + i, d] = jp[i]
+                Jp[3 * k + i, d, w] = jp[i]
             vp += jp * qvel_in[w, d]
         for i in range(3):
             for d in range(nv):
-                jd = Jp[w, 3 * k + i, d]
+                jd = Jp[3 * k + i, d, w]
                 if jd != 0.0:
-                    U[w, 0, d] += w_stance * jd * (-k_stance * vp[i] - jdv[i])
+                    U[0, d, w] += w_stance * jd * (-k_stance * vp[i] - jdv[i])
                     for c2 in range(d + 1):
-                        H[w, d, c2] += w_stance * jd * Jp[w, 3 * k + i, c2]
+                        H[d, c2, w] += w_stance * jd * Jp[3 * k + i, c2, w]
     # ---- swing bodies: 6-D pose toward the grounded, shifted reference pose
     for k in range(NBODY):
         b = cb_body_in[row, k]
@@ -606,8 +607,8 @@ def _qp_control(
                 ba += jdr * qvel_in[w, d]
                 bl += jdp * qvel_in[w, d]
             for i in range(3):
-                Jb[w, i, d] = ja[i]
-                Jb[w, 3 + i, d] = jl[i]
+                Jb[i, d, w] = ja[i]
+                Jb[3 + i, d, w] = jl[i]
             va += ja * qvel_in[w, d]
             vl += jl * qvel_in[w, d]
         pr = ref_body_in[row, kc, k, 0]
@@ -627,11 +628,11 @@ def _qp_control(
             else:
                 ti = t_lin[i - 3]
             for d in range(nv):
-                jd = Jb[w, i, d]
+                jd = Jb[i, d, w]
                 if jd != 0.0:
-                    U[w, 0, d] += w_swing * jd * ti
+                    U[0, d, w] += w_swing * jd * ti
                     for c2 in range(d + 1):
-                        H[w, d, c2] += w_swing * jd * Jb[w, i, c2]
+                        H[d, c2, w] += w_swing * jd * Jb[i, c2, w]
     # ---- exact elimination of qacc
     _cholesky(H, w, nv)
     _chol_solve(H, w, nv, U, 0)
@@ -641,12 +642,12 @@ def _qp_control(
         _row_m(w, rd + r, 1.0, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, Ae, r, True)
         for k in range(P):
             for j in range(4):
-                De[w, r, 4 * k + j] = _jg(w, k, rd + r, mu, j, act, Jp)
-        ev[w, 0, r] = qfrc_bias_in[w, rd + r] - qfrc_passive_in[w, rd + r]
+                De[r, 4 * k + j, w] = _jg(w, k, rd + r, mu, j, act, Jp)
+        ev[0, r, w] = qfrc_bias_in[w, rd + r] - qfrc_passive_in[w, rd + r]
         for d in range(nv):
-            Yt[w, r, d] = Ae[w, r, d]
+            Yt[r, d, w] = Ae[r, d, w]
         _chol_solve(H, w, nv, Yt, r)
-    NE = Ae.shape[1]
+    NE = Ae.shape[0]
     ne = int(6)
     nit = int(0)
     outer = int(0)
@@ -656,61 +657,61 @@ def _qp_control(
             for j in range(i + 1):
                 sij = float(0.0)
                 for d in range(nv):
-                    sij += Ae[w, i, d] * Yt[w, j, d]
-                Ls[w, i, j] = sij
-            ei = ev[w, 0, i]
+                    sij += Ae[i, d, w] * Yt[j, d, w]
+                Ls[i, j, w] = sij
+            ei = ev[0, i, w]
             for d in range(nv):
-                ei += Ae[w, i, d] * U[w, 0, d]
-            ev[w, 1, i] = ei
+                ei += Ae[i, d, w] * U[0, d, w]
+            ev[1, i, w] = ei
         _cholesky(Ls, w, ne)
         for a in range(NB):
             for i in range(ne):
-                Zt[w, a, i] = De[w, i, a]
-            if act[w, a // 4] != 0:
+                Zt[a, i, w] = De[i, a, w]
+            if act[a // 4, w] != 0:
                 _chol_solve(Ls, w, ne, Zt, a)
         # the reduced problem over beta
         for a in range(NB):
             ka = a // 4
             ga = _gen(mu, a % 4)
             ra = float(0.0)
-            if act[w, ka] != 0:
+            if act[ka, w] != 0:
                 ra = w_com / (m * m) * wp.dot(ga, need)
                 for i in range(ne):
-                    ra += Zt[w, a, i] * ev[w, 1, i]
-            rl[w, a] = ra
+                    ra += Zt[a, i, w] * ev[1, i, w]
+            rl[a, w] = ra
             for bb in range(NB):
                 v = float(0.0)
-                if act[w, ka] != 0 and act[w, bb // 4] != 0:
+                if act[ka, w] != 0 and act[bb // 4, w] != 0:
                     v = w_com / (m * m) * wp.dot(ga, _gen(mu, bb % 4))
                     for i in range(ne):
-                        v += De[w, i, a] * Zt[w, bb, i]
+                        v += De[i, a, w] * Zt[bb, i, w]
                 if a == bb:
                     v += w_force
-                R[w, a, bb] = v
+                R[a, bb, w] = v
         nit += _nnqp(w, NB, R, rl, act, iters, beta_out, free, idx, Lf, z)
         # back-substitution: lambda = S^-1 (e - D beta), qacc = u - Y lambda, torques
         for i in range(ne):
-            sl = ev[w, 1, i]
+            sl = ev[1, i, w]
             for a in range(NB):
-                sl -= De[w, i, a] * beta_out[w, a]
-            ev[w, 2, i] = sl
+                sl -= De[i, a, w] * beta_out[a, w]
+            ev[2, i, w] = sl
         _chol_solve(Ls, w, ne, ev, 2)
         for d in range(nv):
-            q = U[w, 0, d]
+            q = U[0, d, w]
             for i in range(ne):
-                q -= Yt[w, i, d] * ev[w, 2, i]
+                q -= Yt[i, d, w] * ev[2, i, w]
             qp_qacc_out[w, d] = q
         for d in range(nv):
             tau = qfrc_bias_in[w, d] - qfrc_passive_in[w, d]
             for kk in range(M_mulm_rowadr[d], M_mulm_rowadr[d + 1]):
                 tau += M_in[w, M_mulm_madr[kk]] * qp_qacc_out[w, M_mulm_col[kk]]
             for kp in range(P):
-                if act[w, kp] != 0:
+                if act[kp, w] != 0:
                     f = wp.vec3(0.0)
                     for j in range(4):
-                        f += _gen(mu, j) * beta_out[w, 4 * kp + j]
-                    tau -= Jp[w, 3 * kp, d] * f[0] + Jp[w, 3 * kp + 1, d] * f[1] + Jp[w, 3 * kp + 2, d] * f[2]
-            tq[w, 0, d] = tau
+                        f += _gen(mu, j) * beta_out[4 * kp + j, w]
+                    tau -= Jp[3 * kp, d, w] * f[0] + Jp[3 * kp + 1, d, w] * f[1] + Jp[3 * kp + 2, d, w] * f[2]
+            tq[0, d, w] = tau
         outer += 1
         if outer > 3 * NE:
             break
@@ -719,8 +720,8 @@ def _qp_control(
         rel = int(-1)
         wrong = float(0.0)
         for i in range(6, ne):
-            li = ev[w, 2, i]
-            if erow[w, i] < 0:
+            li = ev[2, i, w]
+            if erow[i, w] < 0:
                 li = -li
             if li < wrong:
                 wrong = li
@@ -728,13 +729,13 @@ def _qp_control(
         if rel >= 0:
             ne -= 1
             if rel != ne:
-                erow[w, rel] = erow[w, ne]
-                ev[w, 0, rel] = ev[w, 0, ne]
+                erow[rel, w] = erow[ne, w]
+                ev[0, rel, w] = ev[0, ne, w]
                 for d in range(nv):
-                    Ae[w, rel, d] = Ae[w, ne, d]
-                    Yt[w, rel, d] = Yt[w, ne, d]
+                    Ae[rel, d, w] = Ae[ne, d, w]
+                    Yt[rel, d, w] = Yt[ne, d, w]
                 for a in range(NB):
-                    De[w, rel, a] = De[w, ne, a]
+                    De[rel, a, w] = De[ne, a, w]
             continue
         if ne >= NE:
             break
@@ -746,7 +747,7 @@ def _qp_control(
         for a in range(nu):
             taken = int(0)
             for i in range(6, ne):
-                if erow[w, i] == a or erow[w, i] == -(a + 1):
+                if erow[i, w] == a or erow[i, w] == -(a + 1):
                     taken = 1
             if taken != 0:
                 continue
@@ -773,20 +774,20 @@ def _qp_control(
             nd = 3
         coef = act_coef_in[row, wa]
         for d in range(nv):
-            Ae[w, ne, d] = 0.0
+            Ae[ne, d, w] = 0.0
         for a in range(NB):
-            De[w, ne, a] = 0.0
+            De[ne, a, w] = 0.0
         cc = -bound
         for k in range(nd):
             _row_m(w, da + k, coef[k], M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, Ae, ne, False)
             for kp in range(P):
                 for j in range(4):
-                    De[w, ne, 4 * kp + j] += coef[k] * _jg(w, kp, da + k, mu, j, act, Jp)
+                    De[ne, 4 * kp + j, w] += coef[k] * _jg(w, kp, da + k, mu, j, act, Jp)
             cc += coef[k] * (qfrc_bias_in[w, da + k] - qfrc_passive_in[w, da + k])
-        ev[w, 0, ne] = cc
-        erow[w, ne] = code
+        ev[0, ne, w] = cc
+        erow[ne, w] = code
         for d in range(nv):
-            Yt[w, ne, d] = Ae[w, ne, d]
+            Yt[ne, d, w] = Ae[ne, d, w]
         _chol_solve(H, w, nv, Yt, ne)
         ne += 1
     qp_iters_out[w] = nit
