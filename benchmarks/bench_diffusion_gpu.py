@@ -26,7 +26,7 @@ feed-forward: CPU) / device run (``track_batch_warp``: upload, graph capture, st
 
 Run (GPU host, see docs/warp.md)::
 
-    python3 benchmarks/bench_diffusion_gpu.py --device cuda:0 --methods pd,pd+residual --out $OUT/diff.md
+    python3 benchmarks/bench_diffusion_gpu.py --device cuda:0 --methods qp,pd --out $OUT/diff.md
 
 CPU figure (the same sampler, the CPU ``mujoco`` backend's ``physproj.project`` per clip, as the
 diffusion example's projector)::
@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backend", choices=("warp", "mujoco"), default="warp")
     ap.add_argument("--device", default=None, help="Warp device (default cuda:0 if present, else cpu)")
     ap.add_argument("--torch-device", default=None, help="torch device (default cuda if available)")
-    ap.add_argument("--methods", default="pd", help="comma-separated projection methods (pd, pd+residual)")
+    ap.add_argument("--methods", default="qp,pd", help="comma-separated projection methods (qp, pd, pd+residual)")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--frames", type=int, default=196)
     ap.add_argument("--steps", type=int, default=50)

@@ -541,8 +541,9 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         from .warp import track_batch_warp
 
         m = "qp" if method == "auto" else method
-        tr = track_batch_warp([model], [ref], method=m, seed=seed, **options)[0]
-        attempts.append(Attempt(f"warp:{m}", bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s)))
+        # re-planning as on the CPU path (track_with_replanning's limit), on the device
+        tr = track_batch_warp([model], [ref], method=m, seed=seed, **{"max_replans": 25, **options})[0]
+        attempts.append(Attempt(f"warp:{m}", bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(tr.wall_s), int(tr.info.get("replans", 0))))
         best, best_method = tr, m
     elif method != "trajopt":
         for m in chain:

@@ -293,3 +293,19 @@ def test_round_support_points_match_cpu_lowest_points():
         wp.launch(run, dim=len(geoms), inputs=[pl, kind, geom, gx, gm], outputs=[out])
         got = out.numpy()
     assert np.max(np.abs(got - want)) < 1e-5, np.max(np.abs(got - want))
+
+
+def test_device_replanning_after_drift():
+    """max_replans: with a tight drift limit (4 cm) the Warp QP fails on drift without re-planning;
+    with it, each drift moves the rest of the reference to the humanoid and the run goes on in one
+    continuous simulation (no jump of the root between steps), here to the end of the clip."""
+    hum, ref = _clip("walk", 2.0)
+    crit = FailureCriteria(max_root_drift=0.04)
+    plain = track_batch_warp([hum.model], [ref], method="qp", criteria=crit, device=DEV)[0]
+    assert not plain.success and plain.fail_reason.startswith("drift"), plain.fail_reason
+    r = track_batch_warp([hum.model], [ref], method="qp", criteria=crit, max_replans=25, device=DEV)[0]
+    assert r.info["replans"] >= 1
+    assert r.success and r.frames_tracked > plain.frames_tracked, (r.fail_reason, r.frames_tracked, plain.frames_tracked)
+    step = np.linalg.norm(np.diff(r.qpos[:, :3], axis=0), axis=1)
+    assert step.max() < 0.02  # 2 ms steps of a walk: millimetres, never a re-anchoring jump
+    assert r.residual_force_max == 0.0

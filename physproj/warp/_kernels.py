@@ -260,6 +260,9 @@ def _monitor(
     balance: int,
     bal_cd: float,
     bal_cv: float,
+    max_replans: int,
+    replan_min_steps: int,
+    replan_height_ratio: float,
     # Data out:
     qfrc_applied_out: wp.array2d(dtype=float),
     # Out:
@@ -274,6 +277,9 @@ def _monitor(
     stop_step_out: wp.array(dtype=int),
     stop_val_out: wp.array(dtype=wp.vec2),
     bal_wrench_out: wp.array2d(dtype=wp.vec3),
+    shift_out: wp.array(dtype=wp.vec3),
+    last_shift_out: wp.array(dtype=int),
+    anchor_out: wp.array(dtype=wp.vec3),
 ):
     """Failure criteria of state ``step`` (after ``step1``, so ``xpos`` is fresh), in
     FailureMonitor's order. A non-finite state and MuJoCo Warp capacity overflow are checked every
@@ -327,7 +333,9 @@ def _monitor(
         kc = wp.min(step // check_every, ref_xpos_in.shape[1] - 1)
         nbody = xpos_in.shape[1]
         root = xpos_in[worldid, root_body]
-        ref_root = ref_xpos_in[row, kc, root_body]
+        sh = shift_out[worldid]
+        shv = wp.vec3(sh[0], sh[1], 0.0)  # re-anchoring: the reference moved on the floor
+        ref_root = ref_xpos_in[row, kc, root_body] + shv
         # heading frame of the root (rotation about z by the yaw of its most horizontal axis,
         # FailureMonitor.axis): the pose error compares root-relative body positions in each
         # pose's own heading frame
@@ -340,7 +348,7 @@ def _monitor(
         pose = float(0.0)
         for b in range(1, nbody):
             x = xpos_in[worldid, b]
-            dev = wp.max(dev, wp.length(x - ref_xpos_in[row, kc, b]))
+            dev = wp.max(dev, wp.length(x - ref_xpos_in[row, kc, b] - shv))
             xr = x - root
             vh = wp.vec3(cy * xr[0] + sy * xr[1], -sy * xr[0] + cy * xr[1], xr[2])
             pose += wp.length(vh - ref_rel_in[row, kc, b])
@@ -352,8 +360,23 @@ def _monitor(
             code = FAIL_FALL
             val = wp.vec2(root[2], ref_root[2])
         elif drift > max_root_drift:
-            code = FAIL_DRIFT
-            val = wp.vec2(drift, 0.0)
+            # re-plan (project's re-planning, on the device): an upright humanoid that has drifted
+            # gets the rest of its reference moved on the floor to where it is, and goes on
+            if (
+                int(sh[2]) < max_replans
+                and step - last_shift_out[worldid] >= replan_min_steps
+                and root[2] >= replan_height_ratio * ref_root[2]
+            ):
+                dx = root[0] - ref_root[0]
+                dy = root[1] - ref_root[1]
+                shift_out[worldid] = wp.vec3(sh[0] + dx, sh[1] + dy, sh[2] + 1.0)
+                last_shift_out[worldid] = step
+                an = anchor_out[worldid]
+                if an[2] != 0.0:
+                    anchor_out[worldid] = wp.vec3(an[0] - dx, an[1] - dy, an[2])
+            else:
+                code = FAIL_DRIFT
+                val = wp.vec2(drift, 0.0)
         elif pose > max_pose_error:
             code = FAIL_POSE
             val = wp.vec2(pose, 0.0)
@@ -379,9 +402,10 @@ def _monitor(
         t = wp.min(step, nstep_in[worldid] - 1)
         a = root_qposadr
         dv = root_dofadr
+        shr = shift_out[worldid]
         e_lin = wp.vec3(
-            ref_qpos_in[row, t, a] - qpos_in[worldid, a],
-            ref_qpos_in[row, t, a + 1] - qpos_in[worldid, a + 1],
+            ref_qpos_in[row, t, a] + shr[0] - qpos_in[worldid, a],
+            ref_qpos_in[row, t, a + 1] + shr[1] - qpos_in[worldid, a + 1],
             ref_qpos_in[row, t, a + 2] - qpos_in[worldid, a + 2],
         )
         e_ang = _quat_err(_ref_quat(ref_qpos_in, row, t, a + 3), _qpos_quat(qpos_in, worldid, a + 3))

@@ -377,6 +377,7 @@ def _qp_control(
     anchor_gain: float,
     anchor_alpha: float,
     anchor_swing: float,
+    shift_in: wp.array(dtype=wp.vec3),
     # Scratch:
     H: wp.array3d(dtype=float),
     Jp: wp.array3d(dtype=float),
@@ -428,6 +429,8 @@ def _qp_control(
     NB = 4 * P
     kc = wp.min(step // ctrl_every, ref_com_in.shape[1] - 1)
     NBODY = cb_body_in.shape[1]
+    shr = shift_in[w]
+    shv = wp.vec3(shr[0], shr[1], 0.0)  # re-anchoring of the reference (the monitor's re-plans)
     # ---- support points in contact (scheduled or landing soon, within contact_tol of the floor)
     sbits = sup_bits_in[row, t]
     stance = int(0)
@@ -462,7 +465,7 @@ def _qp_control(
             continue
         nvalid += 1
         if (ab >> k) & 1 != 0:
-            meas += xpos_in[w, b] - ref_body_in[row, kc, k, 0]
+            meas += xpos_in[w, b] - ref_body_in[row, kc, k, 0] - shv
             nm += 1
     an = anchor_out[w]
     if nm > 0:
@@ -487,7 +490,7 @@ def _qp_control(
             wp.spatial_bottom(sv) + wp.cross(wp.spatial_top(sv), xipos_in[w, b] - subtree_com_in[w, body_rootid[b]])
         )
     cv = cv / m
-    com_ref = ref_com_in[row, kc, 0] + wp.vec3(offx, offy, 0.0)
+    com_ref = ref_com_in[row, kc, 0] + shv + wp.vec3(offx, offy, 0.0)
     a_com = ref_com_in[row, kc, 2] + com_kp * (com_ref - com) + com_kd * (ref_com_in[row, kc, 1] - cv)
     need = (a_com - wp.vec3(0.0, 0.0, -9.81)) * m  # total contact force the CoM task asks for
     # ---- foot placement: the capture-point error shifts the swing-foot targets
@@ -503,8 +506,8 @@ def _qp_control(
             zs = zsum / float(nact)
         hh = wp.max(com[2] - zs, 0.1)
         w0 = wp.sqrt(9.81 / hh)
-        ex = (com[0] - ref_com_in[row, kc, 0][0] - offx) + (cv[0] - ref_com_in[row, kc, 1][0]) / w0
-        ey = (com[1] - ref_com_in[row, kc, 0][1] - offy) + (cv[1] - ref_com_in[row, kc, 1][1]) / w0
+        ex = (com[0] - ref_com_in[row, kc, 0][0] - shv[0] - offx) + (cv[0] - ref_com_in[row, kc, 1][0]) / w0
+        ey = (com[1] - ref_com_in[row, kc, 0][1] - shv[1] - offy) + (cv[1] - ref_com_in[row, kc, 1][1]) / w0
         rm = xmat_in[w, root_body]
         ax = fwd_axis_in[row]
         fx = fwd_sign_in[row] * rm[0, ax]
@@ -533,8 +536,8 @@ def _qp_control(
         if jt == JNT_FREE:
             for k in range(3):
                 U[0, da + k, w] = ref_qpos_in[row, t, qa + k] - qpos_in[w, qa + k]
-            U[0, da, w] += offx
-            U[0, da + 1, w] += offy
+            U[0, da, w] += offx + shv[0]
+            U[0, da + 1, w] += offy + shv[1]
             er = _quat_err(_ref_quat(ref_qpos_in, row, t, qa + 3), _qpos_quat(qpos_in, w, qa + 3))
             for k in range(3):
                 U[0, da + 3 + k, w] = er[k]
@@ -611,7 +614,7 @@ def _qp_control(
                 Jb[3 + i, d, w] = jl[i]
             va += ja * qvel_in[w, d]
             vl += jl * qvel_in[w, d]
-        pr = ref_body_in[row, kc, k, 0]
+        pr = ref_body_in[row, kc, k, 0] + shv
         low = ref_low_in[row, t, k]
         dz = wp.min(low, 0.0)
         if (sbits >> k) & 1 != 0:

@@ -241,6 +241,10 @@ def _prepare_job(args: tuple[mujoco.MjModel, Reference, dict[str, Any]]) -> _Cli
 
 
 _PARK_HEIGHT = K.PARK_HEIGHT
+#: re-planning on the device (``max_replans``), as physproj.projection.track_with_replanning: at
+#: least this many steps since the last re-plan, root at least this fraction of the reference's height
+_REPLAN_MIN_STEPS = 25
+_REPLAN_HEIGHT_RATIO = 0.8
 #: capacity overflows that invalidate a world (the solver's iteration limits do not: C MuJoCo
 #: also accepts an unconverged solve)
 _CAPACITY_OVERFLOWS = ("NEFC", "NJMAX_NNZ", "BROADPHASE", "NARROWPHASE", "CCD", "HFIELD", "NVMAX", "EPA_HORIZON")
@@ -272,6 +276,7 @@ class _GroupOut:
     stop_code: np.ndarray
     stop_step: np.ndarray
     stop_val: np.ndarray
+    replans: np.ndarray
     batched_fields: tuple[str, ...]
     timings: dict[str, float]
     steps_launched: int
@@ -293,6 +298,7 @@ def _run_group(
     bal_cd: float = 0.0,
     bal_cv: float = 0.0,
     qp: QPOptions | None = None,
+    max_replans: int = 0,
 ) -> _GroupOut:
     """Track the clips of one structure group: world ``w`` follows ``clips[world_rows[w]]``."""
     import mujoco_warp as mjw
@@ -342,6 +348,9 @@ def _run_group(
         bal_w = wp.array(_pad([c.bal_w for c in clips], T, True).astype(f32), dtype=float)
         bal_wrench = wp.zeros((nworld, 3), dtype=wp.vec3)
         dqp = None if qp is None else DeviceQP([c.qp for c in clips], nworld, T, qp)
+        shift = wp.zeros(nworld, dtype=wp.vec3)  # re-anchoring offset (x, y) and re-plan count (z)
+        last_shift = wp.zeros(nworld, dtype=int)
+        anchor = dqp.anchor if dqp is not None else wp.zeros(nworld, dtype=wp.vec3)
         # ---- per-world state and recordings
         ref_row = wp.array(world_rows.astype(np.int32), dtype=int)
         nstep = wp.array(np.array([clips[r].reference.num_steps for r in world_rows], np.int32), dtype=int)
@@ -378,7 +387,7 @@ def _run_group(
                 a.zero_()
             for a in (step, done, fail_code, fail_step, fail_val, worst, resmax, nrows, stop_code, stop_step, stop_val):
                 a.zero_()
-            for a in (rec_qpos, rec_qvel, rec_force, rec_cforce, bal_wrench):
+            for a in (rec_qpos, rec_qvel, rec_force, rec_cforce, bal_wrench, shift, last_shift, anchor):
                 a.zero_()
             if dqp is not None:
                 dqp.reset()
@@ -407,15 +416,16 @@ def _run_group(
                     root_body, root_q, root_d, dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.overflow, step, nstep, ref_row,
                     ref_qpos, ref_qvel, ref_ff, ref_xpos, ref_rel, heading_axis, kp, kd, every, float(criteria.min_height_ratio), float(criteria.min_fall_drop),
                     float(criteria.max_root_drift), float(criteria.max_pose_error), float(criteria.max_qvel),
-                    ovf_mask, int(stop_on_failure), int(residual), balance, bal_cd, bal_cv,
+                    ovf_mask, int(stop_on_failure), int(residual), balance, bal_cd, bal_cv, int(max_replans),
+                    _REPLAN_MIN_STEPS, _REPLAN_HEIGHT_RATIO,
                 ],
                 outputs=[
                     dd.qfrc_applied, done, fail_code, fail_step, fail_val, worst, bad_body, resmax, stop_code,
-                    stop_step, stop_val, bal_wrench,
+                    stop_step, stop_val, bal_wrench, shift, last_shift, anchor,
                 ],
             )
             if dqp is not None:
-                dqp.launch(dm, dd, mjm, root_body, root_d, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, fpc, rec_force)
+                dqp.launch(dm, dd, mjm, root_body, root_d, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, fpc, rec_force, shift)
             else:
                 wp.launch(
                     K._pd_control,
@@ -466,6 +476,7 @@ def _run_group(
             stop_code=stop_code.numpy(),
             stop_step=stop_step.numpy(),
             stop_val=stop_val.numpy(),
+            replans=shift.numpy()[:, 2].astype(np.int64),
             batched_fields=batched,
             timings=tim,
             steps_launched=launched,
@@ -534,6 +545,7 @@ def track_batch_warp(
     chunk: int = 20,
     workers: int = 1,
     qp_options: QPOptions | None = None,
+    max_replans: int = 0,
 ) -> list[TrackResult]:
     """Track ``references[k]`` with ``models[k]`` for every ``k`` at once on a Warp device.
 
@@ -563,6 +575,12 @@ def track_batch_warp(
         qp_options: :class:`~physproj.warp.qp.QPOptions` of method ``"qp"`` (default: its
             defaults, the CPU QP's gains and weights); the PD options then only set the failure
             criteria and contact bodies.
+        max_replans: re-plans per world on the device (0: none, as ``track_pd``): a world whose
+            root drifts past ``criteria.max_root_drift`` while upright (root at least 0.8 x the
+            reference's height, 25 steps or more since the last re-plan) gets the rest of its
+            reference moved on the floor to where it stands and goes on -- the translation part of
+            :func:`physproj.projection.track_with_replanning` (which also turns the reference and
+            re-plans after pose errors), in one continuous simulation. ``info["replans"]``.
 
     Returns:
         One :class:`~physproj.trackers.TrackResult` per input, in order, with ``info["backend"]
@@ -627,6 +645,7 @@ def track_batch_warp(
             gclips, np.array([local[int(world_row[w])] for w in worlds]), dev, residual=residual, criteria=crit,
             stop_on_failure=stop_on_failure, record_contacts=record_contacts, nconmax=nconmax, njmax=njmax,
             graph=graph, chunk=chunk, bal_cd=float(gains["balance_cd"]), bal_cv=float(gains["balance_cv"]), qp=qp,
+            max_replans=int(max_replans),
         )
         gouts.append((g, worlds, gclips, [local[int(world_row[w])] for w in worlds], out))
     wall = time.perf_counter() - t_start
@@ -668,6 +687,7 @@ def track_batch_warp(
                 # stop_on_failure=False it can differ from fail_reason (divergence, overflow)
                 "stop_reason": _reason(int(out.stop_code[i]), int(out.stop_step[i]), out.stop_val[i], c, crit),
                 "steps_simulated": n,
+                "replans": int(out.replans[i]),
             }
             results[int(w)] = TrackResult(
                 method=method,

@@ -114,7 +114,7 @@ def project_motions_warp(
     t1 = time.perf_counter()
     trs = track_batch_warp(
         [p[0].model for p in prepared], [p[2] for p in prepared], method=method, device=device, workers=workers,
-        **options,
+        **{"max_replans": 25, **options},  # re-planning as physproj.project (on the device)
     )
     t2 = time.perf_counter()
     out = []
