@@ -197,22 +197,14 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
     )
 
 
-def _pad_rows(rows: list[np.ndarray], T: int, hold: bool) -> np.ndarray:
-    """``(len(rows), T, ...)``: each row padded to ``T`` by repeating its last entry (``hold``) or zeros."""
-    out = np.zeros((len(rows), T) + rows[0].shape[1:])
-    for r, a in enumerate(rows):
-        out[r, : len(a)] = a
-        if hold and len(a) < T:
-            out[r, len(a) :] = a[-1]
-    return out
-
-
 class DeviceQP:
     """The QP's device tables (one row per clip), scratch and warm-start state for ``nworld``
     worlds; :meth:`launch` runs :func:`._qp_control` for all worlds (under the device's scope)."""
 
     def __init__(self, tables: list[QPTables], nworld: int, T: int, opts: QPOptions) -> None:
         import warp as wp
+
+        from .batch import _pad as _pad_rows  # rows padded to a common length (the batch tracker's)
 
         f32 = np.float32
         self.opts = opts
