@@ -90,6 +90,28 @@ def _quat_err(qa: wp.vec4, qb: wp.vec4) -> wp.vec3:
 
 
 @wp.func
+def _xf_vec(xf: wp.vec4, v: wp.vec3) -> wp.vec3:
+    """Re-anchoring transform ``xf = (yaw, tx, ty, count)`` of a world-frame vector: turned about z."""
+    c = wp.cos(xf[0])
+    s = wp.sin(xf[0])
+    return wp.vec3(c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
+
+
+@wp.func
+def _xf_point(xf: wp.vec4, p: wp.vec3) -> wp.vec3:
+    """Re-anchoring transform of a world point: turned about z, then moved by ``(tx, ty)``."""
+    r = _xf_vec(xf, p)
+    return wp.vec3(r[0] + xf[1], r[1] + xf[2], r[2])
+
+
+@wp.func
+def _xf_quat(xf: wp.vec4, q: wp.vec4) -> wp.vec4:
+    """Re-anchoring transform of a world orientation (wxyz): the yaw applied on the left."""
+    h = 0.5 * xf[0]
+    return _quat_mul(wp.vec4(wp.cos(h), 0.0, 0.0, wp.sin(h)), q)
+
+
+@wp.func
 def _qpos_quat(qpos: wp.array2d(dtype=float), worldid: int, adr: int) -> wp.vec4:
     return wp.vec4(qpos[worldid, adr], qpos[worldid, adr + 1], qpos[worldid, adr + 2], qpos[worldid, adr + 3])
 
@@ -277,7 +299,7 @@ def _monitor(
     stop_step_out: wp.array(dtype=int),
     stop_val_out: wp.array(dtype=wp.vec2),
     bal_wrench_out: wp.array2d(dtype=wp.vec3),
-    shift_out: wp.array(dtype=wp.vec3),
+    shift_out: wp.array(dtype=wp.vec4),
     last_shift_out: wp.array(dtype=int),
     anchor_out: wp.array(dtype=wp.vec3),
 ):
@@ -333,9 +355,8 @@ def _monitor(
         kc = wp.min(step // check_every, ref_xpos_in.shape[1] - 1)
         nbody = xpos_in.shape[1]
         root = xpos_in[worldid, root_body]
-        sh = shift_out[worldid]
-        shv = wp.vec3(sh[0], sh[1], 0.0)  # re-anchoring: the reference moved on the floor
-        ref_root = ref_xpos_in[row, kc, root_body] + shv
+        xf = shift_out[worldid]  # re-anchoring: the reference turned and moved on the floor
+        ref_root = _xf_point(xf, ref_xpos_in[row, kc, root_body])
         # heading frame of the root (rotation about z by the yaw of its most horizontal axis,
         # FailureMonitor.axis): the pose error compares root-relative body positions in each
         # pose's own heading frame
@@ -348,7 +369,7 @@ def _monitor(
         pose = float(0.0)
         for b in range(1, nbody):
             x = xpos_in[worldid, b]
-            dev = wp.max(dev, wp.length(x - ref_xpos_in[row, kc, b] - shv))
+            dev = wp.max(dev, wp.length(x - _xf_point(xf, ref_xpos_in[row, kc, b])))
             xr = x - root
             vh = wp.vec3(cy * xr[0] + sy * xr[1], -sy * xr[0] + cy * xr[1], xr[2])
             pose += wp.length(vh - ref_rel_in[row, kc, b])
@@ -361,19 +382,24 @@ def _monitor(
             val = wp.vec2(root[2], ref_root[2])
         elif drift > max_root_drift:
             # re-plan (project's re-planning, on the device): an upright humanoid that has drifted
-            # gets the rest of its reference moved on the floor to where it is, and goes on
+            # gets the rest of its reference turned about the vertical to its heading and moved on
+            # the floor to where it is (track_with_replanning's _reanchored), and goes on
             if (
-                int(sh[2]) < max_replans
+                int(xf[3]) < max_replans
                 and step - last_shift_out[worldid] >= replan_min_steps
                 and root[2] >= replan_height_ratio * ref_root[2]
             ):
-                dx = root[0] - ref_root[0]
-                dy = root[1] - ref_root[1]
-                shift_out[worldid] = wp.vec3(sh[0] + dx, sh[1] + dy, sh[2] + 1.0)
+                tq0 = wp.min(step, nstep_in[worldid] - 1)
+                qr0 = _ref_quat(ref_qpos_in, row, tq0, root_qposadr + 3)
+                Rr = wp.quat_to_matrix(wp.quat(qr0[1], qr0[2], qr0[3], qr0[0]))
+                yaw_ref = wp.atan2(Rr[1, ha], Rr[0, ha]) + xf[0]
+                dyaw = wp.atan2(rm[1, ha], rm[0, ha]) - yaw_ref
+                dyaw = wp.atan2(wp.sin(dyaw), wp.cos(dyaw))
+                # T'(p) = Rz(dyaw) (T(p) - pivot) + root, pivot = T(reference root now)
+                tn = _xf_vec(wp.vec4(dyaw, 0.0, 0.0, 0.0), wp.vec3(xf[1] - ref_root[0], xf[2] - ref_root[1], 0.0))
+                shift_out[worldid] = wp.vec4(xf[0] + dyaw, tn[0] + root[0], tn[1] + root[1], xf[3] + 1.0)
                 last_shift_out[worldid] = step
-                an = anchor_out[worldid]
-                if an[2] != 0.0:
-                    anchor_out[worldid] = wp.vec3(an[0] - dx, an[1] - dy, an[2])
+                anchor_out[worldid] = wp.vec3(0.0)  # the controller starts anew on the new reference
             else:
                 code = FAIL_DRIFT
                 val = wp.vec2(drift, 0.0)
@@ -402,21 +428,22 @@ def _monitor(
         t = wp.min(step, nstep_in[worldid] - 1)
         a = root_qposadr
         dv = root_dofadr
-        shr = shift_out[worldid]
+        xfr = shift_out[worldid]
+        p_ref = _xf_point(xfr, wp.vec3(ref_qpos_in[row, t, a], ref_qpos_in[row, t, a + 1], ref_qpos_in[row, t, a + 2]))
+        v_ref = _xf_vec(xfr, wp.vec3(ref_qvel_in[row, t, dv], ref_qvel_in[row, t, dv + 1], ref_qvel_in[row, t, dv + 2]))
+        ff_lin = _xf_vec(xfr, wp.vec3(ref_ff_in[row, t, dv], ref_ff_in[row, t, dv + 1], ref_ff_in[row, t, dv + 2]))
         e_lin = wp.vec3(
-            ref_qpos_in[row, t, a] + shr[0] - qpos_in[worldid, a],
-            ref_qpos_in[row, t, a + 1] + shr[1] - qpos_in[worldid, a + 1],
-            ref_qpos_in[row, t, a + 2] - qpos_in[worldid, a + 2],
+            p_ref[0] - qpos_in[worldid, a], p_ref[1] - qpos_in[worldid, a + 1], p_ref[2] - qpos_in[worldid, a + 2]
         )
-        e_ang = _quat_err(_ref_quat(ref_qpos_in, row, t, a + 3), _qpos_quat(qpos_in, worldid, a + 3))
+        e_ang = _quat_err(_xf_quat(xfr, _ref_quat(ref_qpos_in, row, t, a + 3)), _qpos_quat(qpos_in, worldid, a + 3))
         f = wp.vec3(0.0)
         tq = wp.vec3(0.0)
         for k in range(3):
             d0 = dv + k
             d1 = dv + 3 + k
-            dv0 = ref_qvel_in[row, t, d0] - qvel_in[worldid, d0]
+            dv0 = v_ref[k] - qvel_in[worldid, d0]
             dv1 = ref_qvel_in[row, t, d1] - qvel_in[worldid, d1]
-            f[k] = ref_ff_in[row, t, d0] + kp_in[row, d0] * e_lin[k] + kd_in[row, d0] * dv0
+            f[k] = ff_lin[k] + kp_in[row, d0] * e_lin[k] + kd_in[row, d0] * dv0
             tq[k] = ref_ff_in[row, t, d1] + kp_in[row, d1] * e_ang[k] + kd_in[row, d1] * dv1
             if residual != 0:
                 qfrc_applied_out[worldid, d0] = f[k]
@@ -427,8 +454,8 @@ def _monitor(
         else:
             qr = _qpos_quat(qpos_in, worldid, a + 3)
             tw = wp.quat_rotate(wp.quat(qr[1], qr[2], qr[3], qr[0]), tq)  # root-local -> world
-            ex = -bal_cd * e_lin[0] + bal_cv * (qvel_in[worldid, dv] - ref_qvel_in[row, t, dv])
-            ey = -bal_cd * e_lin[1] + bal_cv * (qvel_in[worldid, dv + 1] - ref_qvel_in[row, t, dv + 1])
+            ex = -bal_cd * e_lin[0] + bal_cv * (qvel_in[worldid, dv] - v_ref[0])
+            ey = -bal_cd * e_lin[1] + bal_cv * (qvel_in[worldid, dv + 1] - v_ref[1])
             bal_wrench_out[worldid, 0] = f
             bal_wrench_out[worldid, 1] = tw
             bal_wrench_out[worldid, 2] = wp.vec3(ex, ey, 0.0)

@@ -62,7 +62,7 @@ import warp as wp
 
 from mujoco_warp._src.support import jac_dot_dof  # MuJoCo Warp's mj_jacDot per dof (pinned version)
 
-from ._kernels import JNT_BALL, JNT_FREE, _qpos_quat, _quat_err, _ref_quat
+from ._kernels import JNT_BALL, JNT_FREE, _qpos_quat, _quat_err, _ref_quat, _xf_point, _xf_quat, _xf_vec
 
 @wp.func
 def _cholesky(A: wp.array3d(dtype=float), w: int, n: int):
@@ -377,7 +377,7 @@ def _qp_control(
     anchor_gain: float,
     anchor_alpha: float,
     anchor_swing: float,
-    shift_in: wp.array(dtype=wp.vec3),
+    shift_in: wp.array(dtype=wp.vec4),
     # Scratch:
     H: wp.array3d(dtype=float),
     Jp: wp.array3d(dtype=float),
@@ -429,8 +429,7 @@ def _qp_control(
     NB = 4 * P
     kc = wp.min(step // ctrl_every, ref_com_in.shape[1] - 1)
     NBODY = cb_body_in.shape[1]
-    shr = shift_in[w]
-    shv = wp.vec3(shr[0], shr[1], 0.0)  # re-anchoring of the reference (the monitor's re-plans)
+    xf = shift_in[w]  # re-anchoring of the reference (the monitor's re-plans): yaw, tx, ty
     # ---- support points in contact (scheduled or landing soon, within contact_tol of the floor)
     sbits = sup_bits_in[row, t]
     stance = int(0)
@@ -465,7 +464,7 @@ def _qp_control(
             continue
         nvalid += 1
         if (ab >> k) & 1 != 0:
-            meas += xpos_in[w, b] - ref_body_in[row, kc, k, 0] - shv
+            meas += xpos_in[w, b] - _xf_point(xf, ref_body_in[row, kc, k, 0])
             nm += 1
     an = anchor_out[w]
     if nm > 0:
@@ -490,8 +489,10 @@ def _qp_control(
             wp.spatial_bottom(sv) + wp.cross(wp.spatial_top(sv), xipos_in[w, b] - subtree_com_in[w, body_rootid[b]])
         )
     cv = cv / m
-    com_ref = ref_com_in[row, kc, 0] + shv + wp.vec3(offx, offy, 0.0)
-    a_com = ref_com_in[row, kc, 2] + com_kp * (com_ref - com) + com_kd * (ref_com_in[row, kc, 1] - cv)
+    com_ref0 = _xf_point(xf, ref_com_in[row, kc, 0])
+    comvel_ref = _xf_vec(xf, ref_com_in[row, kc, 1])
+    com_ref = com_ref0 + wp.vec3(offx, offy, 0.0)
+    a_com = _xf_vec(xf, ref_com_in[row, kc, 2]) + com_kp * (com_ref - com) + com_kd * (comvel_ref - cv)
     need = (a_com - wp.vec3(0.0, 0.0, -9.81)) * m  # total contact force the CoM task asks for
     # ---- foot placement: the capture-point error shifts the swing-foot targets
     shx = float(0.0)
@@ -506,8 +507,8 @@ def _qp_control(
             zs = zsum / float(nact)
         hh = wp.max(com[2] - zs, 0.1)
         w0 = wp.sqrt(9.81 / hh)
-        ex = (com[0] - ref_com_in[row, kc, 0][0] - shv[0] - offx) + (cv[0] - ref_com_in[row, kc, 1][0]) / w0
-        ey = (com[1] - ref_com_in[row, kc, 0][1] - shv[1] - offy) + (cv[1] - ref_com_in[row, kc, 1][1]) / w0
+        ex = (com[0] - com_ref0[0] - offx) + (cv[0] - comvel_ref[0]) / w0
+        ey = (com[1] - com_ref0[1] - offy) + (cv[1] - comvel_ref[1]) / w0
         rm = xmat_in[w, root_body]
         ax = fwd_axis_in[row]
         fx = fwd_sign_in[row] * rm[0, ax]
@@ -534,11 +535,12 @@ def _qp_control(
         qa = jnt_qposadr[jn]
         da = jnt_dofadr[jn]
         if jt == JNT_FREE:
+            pref = _xf_point(xf, wp.vec3(ref_qpos_in[row, t, qa], ref_qpos_in[row, t, qa + 1], ref_qpos_in[row, t, qa + 2]))
             for k in range(3):
-                U[0, da + k, w] = ref_qpos_in[row, t, qa + k] - qpos_in[w, qa + k]
-            U[0, da, w] += offx + shv[0]
-            U[0, da + 1, w] += offy + shv[1]
-            er = _quat_err(_ref_quat(ref_qpos_in, row, t, qa + 3), _qpos_quat(qpos_in, w, qa + 3))
+                U[0, da + k, w] = pref[k] - qpos_in[w, qa + k]
+            U[0, da, w] += offx
+            U[0, da + 1, w] += offy
+            er = _quat_err(_xf_quat(xf, _ref_quat(ref_qpos_in, row, t, qa + 3)), _qpos_quat(qpos_in, w, qa + 3))
             for k in range(3):
                 U[0, da + 3 + k, w] = er[k]
         elif jt == JNT_BALL:
@@ -547,12 +549,16 @@ def _qp_control(
                 U[0, da + k, w] = er[k]
         else:
             U[0, da, w] = ref_qpos_in[row, t, qa] - qpos_in[w, qa]
+    rdl = root_dofadr  # the free joint's linear rows are world-frame: turned with the reference
+    vr_lin = _xf_vec(xf, wp.vec3(ref_qvel_in[row, t, rdl], ref_qvel_in[row, t, rdl + 1], ref_qvel_in[row, t, rdl + 2]))
+    ar_lin = _xf_vec(xf, wp.vec3(ref_qacc_in[row, t, rdl], ref_qacc_in[row, t, rdl + 1], ref_qacc_in[row, t, rdl + 2]))
     for d in range(nv):
-        a_star = (
-            pose_ff * ref_qacc_in[row, t, d]
-            + kp_dof_in[row, d] * U[0, d, w]
-            + kd_dof_in[row, d] * (ref_qvel_in[row, t, d] - qvel_in[w, d])
-        )
+        vr = ref_qvel_in[row, t, d]
+        ar = ref_qacc_in[row, t, d]
+        if d >= rdl and d < rdl + 3:
+            vr = vr_lin[d - rdl]
+            ar = ar_lin[d - rdl]
+        a_star = pose_ff * ar + kp_dof_in[row, d] * U[0, d, w] + kd_dof_in[row, d] * (vr - qvel_in[w, d])
         wd = w_dof_in[row, d]
         H[d, d, w] = wd + w_qacc
         U[0, d, w] = wd * a_star
@@ -614,16 +620,16 @@ def _qp_control(
                 Jb[3 + i, d, w] = jl[i]
             va += ja * qvel_in[w, d]
             vl += jl * qvel_in[w, d]
-        pr = ref_body_in[row, kc, k, 0] + shv
+        pr = _xf_point(xf, ref_body_in[row, kc, k, 0])
         low = ref_low_in[row, t, k]
         dz = wp.min(low, 0.0)
         if (sbits >> k) & 1 != 0:
             dz = low + 0.002  # a scheduled foot goes 2 mm into the floor, so that it lands
         pr = wp.vec3(pr[0] + shx + anchor_swing * offx, pr[1] + shy + anchor_swing * offy, pr[2] - dz)
         qb = xquat_in[w, b]
-        e_rot = xmat_in[w, b] * _quat_err(ref_quat_in[row, kc, k], wp.vec4(qb[0], qb[1], qb[2], qb[3]))
-        t_ang = ref_body_in[row, kc, k, 3] + sw_kp * e_rot + sw_kd * (ref_body_in[row, kc, k, 1] - va) - ba
-        t_lin = ref_body_in[row, kc, k, 4] + sw_kp * (pr - x) + sw_kd * (ref_body_in[row, kc, k, 2] - vl) - bl
+        e_rot = xmat_in[w, b] * _quat_err(_xf_quat(xf, ref_quat_in[row, kc, k]), wp.vec4(qb[0], qb[1], qb[2], qb[3]))
+        t_ang = _xf_vec(xf, ref_body_in[row, kc, k, 3]) + sw_kp * e_rot + sw_kd * (_xf_vec(xf, ref_body_in[row, kc, k, 1]) - va) - ba
+        t_lin = _xf_vec(xf, ref_body_in[row, kc, k, 4]) + sw_kp * (pr - x) + sw_kd * (_xf_vec(xf, ref_body_in[row, kc, k, 2]) - vl) - bl
         for i in range(6):
             ti = float(0.0)
             if i < 3:

@@ -348,7 +348,7 @@ def _run_group(
         bal_w = wp.array(_pad([c.bal_w for c in clips], T, True).astype(f32), dtype=float)
         bal_wrench = wp.zeros((nworld, 3), dtype=wp.vec3)
         dqp = None if qp is None else DeviceQP([c.qp for c in clips], nworld, T, qp)
-        shift = wp.zeros(nworld, dtype=wp.vec3)  # re-anchoring offset (x, y) and re-plan count (z)
+        shift = wp.zeros(nworld, dtype=wp.vec4)  # re-anchoring transform (yaw, tx, ty) and re-plan count
         last_shift = wp.zeros(nworld, dtype=int)
         anchor = dqp.anchor if dqp is not None else wp.zeros(nworld, dtype=wp.vec3)
         # ---- per-world state and recordings
@@ -476,7 +476,7 @@ def _run_group(
             stop_code=stop_code.numpy(),
             stop_step=stop_step.numpy(),
             stop_val=stop_val.numpy(),
-            replans=shift.numpy()[:, 2].astype(np.int64),
+            replans=shift.numpy()[:, 3].astype(np.int64),
             batched_fields=batched,
             timings=tim,
             steps_launched=launched,

@@ -284,7 +284,8 @@ class DeviceQP:
     def launch(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force, shift=None) -> None:  # noqa: ANN001
         """One :func:`._qp_control` launch (one thread per world) on MuJoCo Warp model ``dm`` /
         data ``dd`` after ``step1``; the other arguments are the batch tracker's tables
-        (``shift (nworld,) vec3``: the monitor's re-anchoring offsets, zero if ``None``)."""
+        (``shift (nworld,) vec4``: the monitor's re-anchoring transforms (yaw, tx, ty, count), none if
+        ``None``)."""
         import warp as wp
 
         from . import _qp_kernels as QK
@@ -307,7 +308,7 @@ class DeviceQP:
                 float(w.qacc), float(g.pose_ff), float(o.contact_tol), int(o.ctrl_every), int(o.iters),
                 float(w.swing), float(ksp), float(ksd), float(g.step_adjust), float(g.step_adjust_forward),
                 float(g.step_adjust_max), int(bool(g.flight_adjust)), float(g.anchor), float(self.anchor_alpha),
-                float(g.anchor_swing), shift if shift is not None else wp.zeros(dd.nworld, dtype=wp.vec3), self.H,
+                float(g.anchor_swing), shift if shift is not None else wp.zeros(dd.nworld, dtype=wp.vec4), self.H,
                 self.Jp, self.U, self.Ae, self.Yt, self.De, self.Zt, self.Ls, self.ev, self.tq, self.erow, self.R,
                 self.rl, self.act, self.free, self.idx, self.Lf, self.z, self.Jb,
             ],
