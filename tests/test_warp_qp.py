@@ -309,3 +309,39 @@ def test_device_replanning_after_drift():
     step = np.linalg.norm(np.diff(r.qpos[:, :3], axis=0), axis=1)
     assert step.max() < 0.02  # 2 ms steps of a walk: millimetres, never a re-anchoring jump
     assert r.residual_force_max == 0.0
+
+
+def test_ddim_hook_projects_batch_with_the_warp_qp():
+    """The DDIM hook with the Warp default (WarpMotionProjector(), method qp): two HumanML3D joint
+    clips (shared MDM outputs, first 0.8 s) in one Warp run, tensor in / tensor out, both tracked.
+    Against physproj.project(method="qp") on the CPU: the same deviation from the input within
+    15 % (measured 90.9 vs 89.6 mm and 90.5 vs 91.0 mm), decoded positions within 40 mm mean of
+    each other (measured 31.8 and 13.6 mm, max 113 mm: on these jittery samples the two QPs, which
+    agree to 5 mm on a procedural walk, take visibly different but equally close paths)."""
+    from pathlib import Path
+
+    import torch
+
+    import physproj
+    from physproj.diffusion import JointPositionCodec, MotionTensorProjector
+    from physproj.warp.motions import WarpMotionProjector
+
+    d = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mdm" / "rhythmic_joints"
+    names = ["v2_pca__balanced_2.5_2.5__sample_mBR0_00.npy", "v2_pca__balanced_2.5_2.5__sample_mHO0_01.npy"]
+    if not all((d / n).exists() for n in names):
+        pytest.skip(f"{d} not found: shared data absent")
+    x = torch.tensor(np.stack([np.load(d / n)[:16] for n in names]), dtype=torch.float32)
+    codec = JointPositionCodec()
+    mp = WarpMotionProjector(device=DEV)
+    assert mp.method == "qp"
+    y = MotionTensorProjector(codec, mp)(x, 10)
+    assert y.shape == x.shape and y.dtype == x.dtype
+    assert mp.calls == 1 and mp.clips == 2 and mp.failures == 0, mp.reasons
+    for m, o in zip(codec.decode(x), codec.decode(y)):
+        cpu = physproj.project(m, method="qp", metrics=False)
+        assert cpu.success and cpu.motion.num_frames == o.num_frames
+        e = np.linalg.norm(cpu.motion.positions - o.positions, axis=-1)
+        assert e.mean() < 40e-3, (e.mean(), e.max())
+        dev_w = 1e3 * np.linalg.norm(o.positions - m.positions, axis=-1).mean()
+        assert abs(dev_w - cpu.deviation_mm) < 0.15 * cpu.deviation_mm, (dev_w, cpu.deviation_mm)
+        assert dev_w > 5.0  # the projection moved it
