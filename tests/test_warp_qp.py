@@ -315,8 +315,8 @@ def test_ddim_hook_projects_batch_with_the_warp_qp():
     """The DDIM hook with the Warp default (WarpMotionProjector(), method qp): two HumanML3D joint
     clips (shared MDM outputs, first 0.8 s) in one Warp run, tensor in / tensor out, both tracked.
     Against physproj.project(method="qp") on the CPU: the same deviation from the input within
-    15 % (measured 90.9 vs 89.6 mm and 90.5 vs 91.0 mm), decoded positions within 40 mm mean of
-    each other (measured 31.8 and 13.6 mm, max 113 mm: on these jittery samples the two QPs, which
+    15 % (measured 90.9 vs 87.6 mm and 90.5 vs 89.0 mm), decoded positions within 40 mm mean of
+    each other (measured 17.8 and 6.9 mm, max 81 mm: on these jittery samples the two QPs, which
     agree to 5 mm on a procedural walk, take visibly different but equally close paths)."""
     from pathlib import Path
 

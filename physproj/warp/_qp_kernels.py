@@ -15,16 +15,15 @@ of operations. Every ``ctrl_every`` steps, per world, over
                lo <= tau_a(qacc, beta) <= hi                     actuator limits (below)
 
 (``a* = a_ref + Kp e + Kd e_dot``; ``c = qfrc_bias - qfrc_passive``; ``P`` support points: the sole
-corners of the contact bodies that are scheduled down or landing within ``early_contact`` and
-are within ``contact_tol`` of the floor). As in the CPU QP: the CoM and root targets move by the
+corners of the contact bodies that are scheduled down or landing within ``early_contact``, that
+MuJoCo has touching the floor (:func:`_touching`) and are within ``contact_tol`` of it). As in the CPU QP: the CoM and root targets move by the
 low-passed offset of the stance feet from their reference positions (support anchoring, state
 ``anchor``); the swing targets by ``anchor_swing`` of it plus the capture-point shift (sideways
 ``step_adjust``, forward ``step_forward``, capped at ``step_max``; also in flight with
 ``flight_adjust``), grounded (a scheduled foot 2 mm into the floor). The joint torques follow from
 the joint rows, ``tau = (M qacc + c - sum_p J_p^T f_p)_joints``. ``Jdot qvel`` is MuJoCo Warp's
 ``jac_dot_dof``. Not modelled: the CPU QP's weak angular-momentum task (weight 0.05), its torque
-regularisation (1e-8 per (N m)^2), the convex-hull reduction of the support points and the
-"MuJoCo has the body touching" test (here: within ``contact_tol``).
+regularisation (1e-8 per (N m)^2) and the convex-hull reduction of the support points.
 
 Solve, exactly for the qacc part: with ``H = diag(w) + w_q I + w_st sum J_p^T J_p`` (Cholesky) and
 the equality rows ``A qacc - D beta = -c`` (first the 6 root rows: ``A = M_r``, ``D = [J_p,r^T G]``,
@@ -291,6 +290,49 @@ def _act_ctrl(
 
 
 @wp.kernel
+def _touching(
+    # Model:
+    geom_bodyid: wp.array(dtype=int),
+    body_weldid: wp.array(dtype=int),
+    # Data in:
+    naconmax_in: int,
+    nacon_in: wp.array(dtype=int),
+    contact_dist_in: wp.array(dtype=float),
+    contact_geom_in: wp.array(dtype=wp.vec2i),
+    contact_worldid_in: wp.array(dtype=int),
+    # In:
+    ref_row_in: wp.array(dtype=int),
+    body_col_in: wp.array2d(dtype=int),
+    # Out:
+    touch_out: wp.array2d(dtype=int),
+):
+    """Which contact bodies MuJoCo has touching the floor (a contact closer than 1 mm, the body or
+    a descendant in its group), as the CPU QP's ``_touching``: ``touch[col, world] = 1``. One
+    thread per contact; ``touch`` is zeroed before the launch."""
+    conid = wp.tid()
+    if conid >= wp.min(nacon_in[0], naconmax_in):
+        return
+    if contact_dist_in[conid] >= 1.0e-3:
+        return
+    g = contact_geom_in[conid]
+    if g[0] < 0 or g[1] < 0:
+        return
+    b0 = geom_bodyid[g[0]]
+    b1 = geom_bodyid[g[1]]
+    floor0 = body_weldid[b0] == 0
+    floor1 = body_weldid[b1] == 0
+    if floor0 == floor1:
+        return
+    other = b0
+    if floor0:
+        other = b1
+    w = contact_worldid_in[conid]
+    col = body_col_in[ref_row_in[w], other]
+    if col >= 0 and col < touch_out.shape[0]:
+        touch_out[col, w] = 1
+
+
+@wp.kernel
 def _qp_control(
     # Model:
     jnt_type: wp.array(dtype=int),
@@ -378,6 +420,7 @@ def _qp_control(
     anchor_alpha: float,
     anchor_swing: float,
     shift_in: wp.array(dtype=wp.vec4),
+    touch_in: wp.array2d(dtype=int),
     # Scratch:
     H: wp.array3d(dtype=float),
     Jp: wp.array3d(dtype=float),
@@ -441,7 +484,7 @@ def _qp_control(
         if b < 0:
             continue
         col = pts_col_in[row, k]
-        if (sbits >> col) & 1 == 0:
+        if (sbits >> col) & 1 == 0 or touch_in[col, w] == 0:
             continue
         p = _support_point(w, row, k, b, xpos_in, xmat_in, pts_local_in, pts_kind_in, pts_geom_in, geom_xpos_in, geom_xmat_in)
         Jp[3 * k, 0, w] = p[0]  # kept for the Jacobian pass below (overwritten there)

@@ -425,7 +425,10 @@ def _run_group(
                 ],
             )
             if dqp is not None:
-                dqp.launch(dm, dd, mjm, root_body, root_d, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, fpc, rec_force, shift)
+                dqp.launch(
+                    dm, dd, mjm, root_body, root_d, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo,
+                    ctrl_hi, fpc, rec_force, shift, body_col,
+                )
             else:
                 wp.launch(
                     K._pd_control,

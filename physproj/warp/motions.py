@@ -53,18 +53,15 @@ class MotionProjection:
 
 
 def prepare_motion(motion: Motion, *, ground: bool = True) -> tuple[Any, Motion, Any]:
-    """``(humanoid, motion on the humanoid's skeleton, Reference)``: steps 1-3 of ``project``."""
-    from physproj.preprocess import ground_reference
-    from physproj.projection import retarget_to_humanoid
+    """``(humanoid, motion on the humanoid's skeleton, Reference)``: steps 1-3 of ``project``, through
+    its own :func:`~physproj.projection.prepare_reference` (held leading glitch frames, grounding with
+    the HumanML3D stance floor; an earlier copy of those steps here had neither, and the Warp path
+    tracked MDM samples on a differently grounded reference)."""
+    from physproj.projection import prepare_reference
     from physproj.trackers import Reference
 
-    hum, mo, ref_qpos = retarget_to_humanoid(motion)
-    model = hum.model
-    feet = [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms]
-    g = ground_reference(
-        model, ref_qpos, mo.fps, feet, root_qpos=int(model.jnt_qposadr[0]), fix_floor=ground, fix_skate=ground
-    )
-    ref = Reference.from_qpos(model, g.qpos, mo.fps, duration=mo.num_frames / mo.fps)
+    hum, mo, _, _, grounded = prepare_reference(motion, ground=ground)
+    ref = Reference.from_qpos(hum.model, grounded.qpos, mo.fps, duration=mo.num_frames / mo.fps)
     return hum, mo, ref
 
 

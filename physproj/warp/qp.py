@@ -236,6 +236,7 @@ class DeviceQP:
         self.fwd_axis = wp.array(np.array([t.fwd_axis for t in tables], np.int32), dtype=int)
         self.fwd_sign = wp.array(np.array([t.fwd_sign for t in tables], f32), dtype=float)
         self.anchor = wp.zeros(nworld, dtype=wp.vec3)
+        self.touch = wp.zeros((B, nworld), dtype=int)
         self.Jb = wp.zeros((6, nv, nworld), dtype=float)
         self.w_dof = wp.array(np.stack([t.w_dof for t in tables]).astype(f32), dtype=float)
         self.kp_dof = wp.array(np.stack([t.kp_dof for t in tables]).astype(f32), dtype=float)
@@ -281,14 +282,28 @@ class DeviceQP:
         self.beta.zero_()
         self.anchor.zero_()
 
-    def launch(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force, shift=None) -> None:  # noqa: ANN001
-        """One :func:`._qp_control` launch (one thread per world) on MuJoCo Warp model ``dm`` /
-        data ``dd`` after ``step1``; the other arguments are the batch tracker's tables
-        (``shift (nworld,) vec4``: the monitor's re-anchoring transforms (yaw, tx, ty, count), none if
-        ``None``)."""
+    def launch(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force, shift=None, body_col=None) -> None:  # noqa: ANN001
+        """:func:`._touching` (one thread per contact), then one :func:`._qp_control` launch (one
+        thread per world) on MuJoCo Warp model ``dm`` / data ``dd`` after ``step1``; the other
+        arguments are the batch tracker's tables (``shift (nworld,) vec4``: the monitor's
+        re-anchoring transforms (yaw, tx, ty, count), none if ``None``; ``body_col (nrow, nbody)``:
+        each body's contact-body column or -1, the monitor's; ``None``: every contact body counts
+        as touching)."""
         import warp as wp
 
         from . import _qp_kernels as QK
+
+        if body_col is None:
+            self.touch.fill_(1)
+        else:
+            self.touch.zero_()
+            wp.launch(
+                QK._touching,
+                dim=dd.naconmax,
+                inputs=[dm.geom_bodyid, dm.body_weldid, dd.naconmax, dd.nacon, dd.contact.dist, dd.contact.geom,
+                        dd.contact.worldid, ref_row, body_col],
+                outputs=[self.touch],
+            )
 
         o, g, w = self.opts, self.opts.gains, self.opts.weights
         ksp, ksd = g.kp_kd(g.swing)
@@ -308,7 +323,7 @@ class DeviceQP:
                 float(w.qacc), float(g.pose_ff), float(o.contact_tol), int(o.ctrl_every), int(o.iters),
                 float(w.swing), float(ksp), float(ksd), float(g.step_adjust), float(g.step_adjust_forward),
                 float(g.step_adjust_max), int(bool(g.flight_adjust)), float(g.anchor), float(self.anchor_alpha),
-                float(g.anchor_swing), shift if shift is not None else wp.zeros(dd.nworld, dtype=wp.vec4), self.H,
+                float(g.anchor_swing), shift if shift is not None else wp.zeros(dd.nworld, dtype=wp.vec4), self.touch, self.H,
                 self.Jp, self.U, self.Ae, self.Yt, self.De, self.Zt, self.Ls, self.ev, self.tq, self.erow, self.R,
                 self.rl, self.act, self.free, self.idx, self.Lf, self.z, self.Jb,
             ],
