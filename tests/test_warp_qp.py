@@ -232,9 +232,9 @@ def test_qp_tracks_stand_and_walks_longer_than_pd():
 def test_qp_tracking_agrees_with_cpu_qp():
     """The same 1 s procedural walk through the CPU QP (trackers.track, method qp) and the Warp QP:
     both tracked to the end; body positions of the two outputs within 10 mm mean and 40 mm max
-    (measured 5.4 / 26 mm: float32, no angular-momentum task, a different support test), mean
-    vertical contact force within 2 % (0.05 %), mean |torque| within 15 % (7 %), worst deviation
-    from the reference within 10 mm (73 vs 71 mm)."""
+    (measured 5.0 / 23 mm: float32, no angular-momentum task), mean vertical contact force within
+    2 % (0.06 %), mean |torque| within 15 % (8 %), worst deviation from the reference within 10 mm
+    (72 vs 71 mm)."""
     from physproj.trackers import track
 
     hum, ref = _clip("walk", 1.0)
