@@ -380,10 +380,11 @@ def _monitor(
         if root[2] < min_height_ratio * ref_root[2] and ref_root[2] - root[2] > min_fall_drop:
             code = FAIL_FALL
             val = wp.vec2(root[2], ref_root[2])
-        elif drift > max_root_drift:
+        elif drift > max_root_drift or pose > max_pose_error:
             # re-plan (project's re-planning, on the device): an upright humanoid that has drifted
-            # gets the rest of its reference turned about the vertical to its heading and moved on
-            # the floor to where it is (track_with_replanning's _reanchored), and goes on
+            # or lost the reference's posture gets the rest of its reference turned about the
+            # vertical to its heading and moved on the floor to where it is (track_with_replanning's
+            # _reanchored), and goes on; a posture that stays off fails at a later check (< 25 steps)
             if (
                 int(xf[3]) < max_replans
                 and step - last_shift_out[worldid] >= replan_min_steps
@@ -400,12 +401,12 @@ def _monitor(
                 shift_out[worldid] = wp.vec4(xf[0] + dyaw, tn[0] + root[0], tn[1] + root[1], xf[3] + 1.0)
                 last_shift_out[worldid] = step
                 anchor_out[worldid] = wp.vec3(0.0)  # the controller starts anew on the new reference
-            else:
+            elif drift > max_root_drift:
                 code = FAIL_DRIFT
                 val = wp.vec2(drift, 0.0)
-        elif pose > max_pose_error:
-            code = FAIL_POSE
-            val = wp.vec2(pose, 0.0)
+            else:
+                code = FAIL_POSE
+                val = wp.vec2(pose, 0.0)
         elif bad != _NO_BODY:
             code = FAIL_CONTACT
             val = wp.vec2(float(bad), 0.0)

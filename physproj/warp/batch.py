@@ -579,11 +579,12 @@ def track_batch_warp(
             defaults, the CPU QP's gains and weights); the PD options then only set the failure
             criteria and contact bodies.
         max_replans: re-plans per world on the device (0: none, as ``track_pd``): a world whose
-            root drifts past ``criteria.max_root_drift`` while upright (root at least 0.8 x the
-            reference's height, 25 steps or more since the last re-plan) gets the rest of its
-            reference moved on the floor to where it stands and goes on -- the translation part of
-            :func:`physproj.projection.track_with_replanning` (which also turns the reference and
-            re-plans after pose errors), in one continuous simulation. ``info["replans"]``.
+            root drifts past ``criteria.max_root_drift`` or whose posture error passes
+            ``criteria.max_pose_error`` while upright (root at least 0.8 x the reference's height,
+            25 steps or more since the last re-plan) gets the rest of its reference turned to its
+            heading and moved on the floor to where it stands and goes on, as
+            :func:`physproj.projection.track_with_replanning` does, but in one continuous
+            simulation. ``info["replans"]``.
 
     Returns:
         One :class:`~physproj.trackers.TrackResult` per input, in order, with ``info["backend"]
