@@ -500,12 +500,10 @@ def _qp_control(
     ab = stance & sched_bits_in[row, t]
     meas = wp.vec3(0.0)
     nm = int(0)
-    nvalid = int(0)
     for k in range(NBODY):
         b = cb_body_in[row, k]
         if b < 0:
             continue
-        nvalid += 1
         if (ab >> k) & 1 != 0:
             meas += xpos_in[w, b] - _xf_point(xf, ref_body_in[row, kc, k, 0])
             nm += 1
