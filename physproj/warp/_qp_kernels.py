@@ -16,8 +16,10 @@ of operations. Every ``ctrl_every`` steps, per world, over
 
 (``a* = a_ref + Kp e + Kd e_dot``; ``c = qfrc_bias - qfrc_passive``; ``P`` support points: the sole
 corners of the contact bodies that are scheduled down or landing within ``early_contact``, that
-MuJoCo has touching the floor (:func:`_touching`) and are within ``contact_tol`` of it). As in the CPU QP: the CoM and root targets move by the
-low-passed offset of the stance feet from their reference positions (support anchoring, state
+MuJoCo has touching the floor (:func:`_touching`) and are within ``contact_tol`` of it). Every
+reference quantity is read through the world's re-anchoring transform ``shift`` (yaw, tx, ty; the
+monitor's re-plans, :func:`._kernels._xf_point`). As in the CPU QP: the CoM and root targets move by
+the low-passed offset of the stance feet from their reference positions (support anchoring, state
 ``anchor``); the swing targets by ``anchor_swing`` of it plus the capture-point shift (sideways
 ``step_adjust``, forward ``step_forward``, capped at ``step_max``; also in flight with
 ``flight_adjust``), grounded (a scheduled foot 2 mm into the floor). The joint torques follow from
@@ -25,7 +27,8 @@ the joint rows, ``tau = (M qacc + c - sum_p J_p^T f_p)_joints``. ``Jdot qvel`` i
 ``jac_dot_dof``. Not modelled: the CPU QP's weak angular-momentum task (weight 0.05), its torque
 regularisation (1e-8 per (N m)^2) and the convex-hull reduction of the support points.
 
-Solve, exactly for the qacc part: with ``H = diag(w) + w_q I + w_st sum J_p^T J_p`` (Cholesky) and
+Solve, exactly for the qacc part: with ``H = diag(w) + w_q I + w_st sum J_p^T J_p + w_sw sum J_b^T
+J_b`` (Cholesky) and
 the equality rows ``A qacc - D beta = -c`` (first the 6 root rows: ``A = M_r``, ``D = [J_p,r^T G]``,
 ``c = c_r``), ``u = H^-1 h``, ``Y = H^-1 A^T``, ``S = A Y`` (Cholesky), ``e = c + A u``, the best
 ``qacc`` for given forces is ``u - Y S^-1 (e - D beta)`` and the problem reduces to
