@@ -189,6 +189,32 @@ def _record_state(
         nrows_out[worldid] = step + 1
 
 
+@wp.func
+def _floor_touch_body(
+    conid: int,
+    geom_bodyid: wp.array(dtype=int),
+    body_weldid: wp.array(dtype=int),
+    contact_dist_in: wp.array(dtype=float),
+    contact_geom_in: wp.array(dtype=wp.vec2i),
+) -> int:
+    """The body that contact ``conid`` has touching the floor (dist < 1 mm, one side static), or -1
+    (no touch, body-body or floor-floor)."""
+    if contact_dist_in[conid] >= _TOUCH_DIST:
+        return -1
+    g = contact_geom_in[conid]
+    if g[0] < 0 or g[1] < 0:
+        return -1
+    b0 = geom_bodyid[g[0]]
+    b1 = geom_bodyid[g[1]]
+    floor0 = body_weldid[b0] == 0
+    floor1 = body_weldid[b1] == 0
+    if floor0 == floor1:
+        return -1
+    if floor0:
+        return b1
+    return b0
+
+
 @wp.kernel
 def _contact_check(
     # Model:
@@ -222,20 +248,9 @@ def _contact_check(
     step = step_in[worldid]
     if done_in[worldid] != 0 or step >= nstep_in[worldid] or step % check_every != 0:
         return
-    if contact_dist_in[conid] >= _TOUCH_DIST:
-        return
-    g = contact_geom_in[conid]
-    if g[0] < 0 or g[1] < 0:
-        return
-    b0 = geom_bodyid[g[0]]
-    b1 = geom_bodyid[g[1]]
-    floor0 = body_weldid[b0] == 0
-    floor1 = body_weldid[b1] == 0
-    if floor0 == floor1:
-        return  # body-body or floor-floor: not this rule's business
-    other = b0
-    if floor0:
-        other = b1
+    other = _floor_touch_body(conid, geom_bodyid, body_weldid, contact_dist_in, contact_geom_in)
+    if other < 0:
+        return  # no touch, body-body or floor-floor: not this rule's business
     row = ref_row_in[worldid]
     ok = body_ok_in[row, other]
     col = body_col_in[row, other]

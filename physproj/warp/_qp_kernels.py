@@ -64,7 +64,17 @@ import warp as wp
 
 from mujoco_warp._src.support import jac_dot_dof  # MuJoCo Warp's mj_jacDot per dof (pinned version)
 
-from ._kernels import JNT_BALL, JNT_FREE, _qpos_quat, _quat_err, _ref_quat, _xf_point, _xf_quat, _xf_vec
+from ._kernels import (
+    JNT_BALL,
+    JNT_FREE,
+    _floor_touch_body,
+    _qpos_quat,
+    _quat_err,
+    _ref_quat,
+    _xf_point,
+    _xf_quat,
+    _xf_vec,
+)
 
 @wp.func
 def _cholesky(A: wp.array3d(dtype=float), w: int, n: int):
@@ -227,6 +237,27 @@ def _support_point(
 
 
 @wp.func
+def _add_task_row(
+    H: wp.array3d(dtype=float),
+    U: wp.array3d(dtype=float),
+    J: wp.array3d(dtype=float),
+    r: int,
+    w: int,
+    nv: int,
+    weight: float,
+    target: float,
+):
+    """Task row ``J[r] qacc = target`` with ``weight``: ``H += weight J_r^T J_r`` (lower triangle),
+    ``h += weight J_r^T target`` (``h`` in ``U[0]``); zero Jacobian entries skipped."""
+    for d in range(nv):
+        jd = J[r, d, w]
+        if jd != 0.0:
+            U[0, d, w] += weight * jd * target
+            for c2 in range(d + 1):
+                H[d, c2, w] += weight * jd * J[r, c2, w]
+
+
+@wp.func
 def _gen(mu: float, j: int) -> wp.vec3:
     """Generator ``j`` of :func:`physproj.trackers.pd.pyramid` (columns of ``G``)."""
     if j == 0:
@@ -304,32 +335,26 @@ def _touching(
     contact_geom_in: wp.array(dtype=wp.vec2i),
     contact_worldid_in: wp.array(dtype=int),
     # In:
+    step_in: wp.array(dtype=int),
+    ctrl_every: int,
     ref_row_in: wp.array(dtype=int),
     body_col_in: wp.array2d(dtype=int),
     # Out:
     touch_out: wp.array2d(dtype=int),
 ):
     """Which contact bodies MuJoCo has touching the floor (a contact closer than 1 mm, the body or
-    a descendant in its group), as the CPU QP's ``_touching``: ``touch[col, world] = 1``. One
-    thread per contact; ``touch`` is zeroed before the launch."""
+    a descendant in its group), as the CPU QP's ``_touching``: ``touch[col, world] = 1``, at the
+    worlds' control steps (the only ones :func:`_qp_control` reads it). One thread per contact;
+    ``touch`` is zeroed before the launch."""
     conid = wp.tid()
     if conid >= wp.min(nacon_in[0], naconmax_in):
         return
-    if contact_dist_in[conid] >= 1.0e-3:
-        return
-    g = contact_geom_in[conid]
-    if g[0] < 0 or g[1] < 0:
-        return
-    b0 = geom_bodyid[g[0]]
-    b1 = geom_bodyid[g[1]]
-    floor0 = body_weldid[b0] == 0
-    floor1 = body_weldid[b1] == 0
-    if floor0 == floor1:
-        return
-    other = b0
-    if floor0:
-        other = b1
     w = contact_worldid_in[conid]
+    if step_in[w] % ctrl_every != 0:
+        return
+    other = _floor_touch_body(conid, geom_bodyid, body_weldid, contact_dist_in, contact_geom_in)
+    if other < 0:
+        return
     col = body_col_in[ref_row_in[w], other]
     if col >= 0 and col < touch_out.shape[0]:
         touch_out[col, w] = 1
@@ -629,12 +654,7 @@ def _qp_control(
                 Jp[3 * k + i, d, w] = jp[i]
             vp += jp * qvel_in[w, d]
         for i in range(3):
-            for d in range(nv):
-                jd = Jp[3 * k + i, d, w]
-                if jd != 0.0:
-                    U[0, d, w] += w_stance * jd * (-k_stance * vp[i] - jdv[i])
-                    for c2 in range(d + 1):
-                        H[d, c2, w] += w_stance * jd * Jp[3 * k + i, c2, w]
+            _add_task_row(H, U, Jp, 3 * k + i, w, nv, w_stance, -k_stance * vp[i] - jdv[i])
     # ---- swing bodies: 6-D pose toward the grounded, shifted reference pose
     for k in range(NBODY):
         b = cb_body_in[row, k]
@@ -680,12 +700,7 @@ def _qp_control(
                 ti = t_ang[i]
             else:
                 ti = t_lin[i - 3]
-            for d in range(nv):
-                jd = Jb[i, d, w]
-                if jd != 0.0:
-                    U[0, d, w] += w_swing * jd * ti
-                    for c2 in range(d + 1):
-                        H[d, c2, w] += w_swing * jd * Jb[i, c2, w]
+            _add_task_row(H, U, Jb, i, w, nv, w_swing, ti)
     # ---- exact elimination of qacc
     _cholesky(H, w, nv)
     _chol_solve(H, w, nv, U, 0)

@@ -301,7 +301,7 @@ class DeviceQP:
                 QK._touching,
                 dim=dd.naconmax,
                 inputs=[dm.geom_bodyid, dm.body_weldid, dd.naconmax, dd.nacon, dd.contact.dist, dd.contact.geom,
-                        dd.contact.worldid, ref_row, body_col],
+                        dd.contact.worldid, step, int(self.opts.ctrl_every), ref_row, body_col],
                 outputs=[self.touch],
             )
 
