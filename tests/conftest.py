@@ -10,3 +10,17 @@ def shared_data() -> Path:
     if not DATA.is_dir():
         pytest.skip(f"{DATA} not found: shared data absent")
     return DATA
+
+
+@pytest.fixture(scope="session")
+def mdm_joint_batch():
+    """``(2, 16, 22, 3)`` float32 torch tensor: the first 0.8 s of two shared MDM joint samples (the
+    DDIM-hook tests' batch)."""
+    import numpy as np
+    import torch
+
+    d = DATA / "mdm" / "rhythmic_joints"
+    names = ["v2_pca__balanced_2.5_2.5__sample_mBR0_00.npy", "v2_pca__balanced_2.5_2.5__sample_mHO0_01.npy"]
+    if not all((d / n).exists() for n in names):
+        pytest.skip(f"{d} not found: shared data absent")
+    return torch.tensor(np.stack([np.load(d / n)[:16] for n in names]), dtype=torch.float32)

@@ -266,24 +266,16 @@ def test_residual_matches_cpu(clips):
     assert abs(r.residual_torque_max - cpu.residual_torque_max) < 0.02 * cpu.residual_torque_max
 
 
-def test_ddim_hook_projects_batch_like_cpu_project():
+def test_ddim_hook_projects_batch_like_cpu_project(mdm_joint_batch):
     """The DDIM hook on this backend: MotionTensorProjector(JointPositionCodec(), WarpMotionProjector)
     projects a batch of two HumanML3D joint clips (shared MDM outputs, first 0.8 s) in one Warp run;
     the decoded result equals physproj.project(method="pd") of each clip on the CPU backend within
     the tracker tolerances (mean 2 mm, max 10 mm) and comes back as a tensor shaped like the input."""
-    from pathlib import Path
-
-    import torch
-
     import physproj
     from physproj.diffusion import JointPositionCodec, MotionTensorProjector
     from physproj.warp.motions import WarpMotionProjector
 
-    d = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mdm" / "rhythmic_joints"
-    names = ["v2_pca__balanced_2.5_2.5__sample_mBR0_00.npy", "v2_pca__balanced_2.5_2.5__sample_mHO0_01.npy"]
-    if not all((d / n).exists() for n in names):
-        pytest.skip(f"{d} not found: shared data absent")
-    x = torch.tensor(np.stack([np.load(d / n)[:16] for n in names]), dtype=torch.float32)
+    x = mdm_joint_batch
     codec = JointPositionCodec()
     mp = WarpMotionProjector(method="pd", device=DEV)
     y = MotionTensorProjector(codec, mp)(x, 10)

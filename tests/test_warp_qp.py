@@ -311,26 +311,18 @@ def test_device_replanning_after_drift():
     assert r.residual_force_max == 0.0
 
 
-def test_ddim_hook_projects_batch_with_the_warp_qp():
+def test_ddim_hook_projects_batch_with_the_warp_qp(mdm_joint_batch):
     """The DDIM hook with the Warp default (WarpMotionProjector(), method qp): two HumanML3D joint
     clips (shared MDM outputs, first 0.8 s) in one Warp run, tensor in / tensor out, both tracked.
     Against physproj.project(method="qp") on the CPU: the same deviation from the input within
     15 % (measured 90.9 vs 87.6 mm and 90.5 vs 89.0 mm), decoded positions within 40 mm mean of
     each other (measured 17.8 and 6.9 mm, max 81 mm: on these jittery samples the two QPs, which
     agree to 5 mm on a procedural walk, take visibly different but equally close paths)."""
-    from pathlib import Path
-
-    import torch
-
     import physproj
     from physproj.diffusion import JointPositionCodec, MotionTensorProjector
     from physproj.warp.motions import WarpMotionProjector
 
-    d = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mdm" / "rhythmic_joints"
-    names = ["v2_pca__balanced_2.5_2.5__sample_mBR0_00.npy", "v2_pca__balanced_2.5_2.5__sample_mHO0_01.npy"]
-    if not all((d / n).exists() for n in names):
-        pytest.skip(f"{d} not found: shared data absent")
-    x = torch.tensor(np.stack([np.load(d / n)[:16] for n in names]), dtype=torch.float32)
+    x = mdm_joint_batch
     codec = JointPositionCodec()
     mp = WarpMotionProjector(device=DEV)
     assert mp.method == "qp"
