@@ -64,6 +64,8 @@ def parse_args(argv=None):
     ap.add_argument("--method", default=None, help="physproj.project method (default: its own)")
     ap.add_argument("--qp-gains", nargs="*", default=[], metavar="NAME=VALUE",
                     help="QP tracker gains (physproj.trackers.QPGains fields), e.g. pose_ff=0 for generated motion")
+    ap.add_argument("--smooth", type=float, default=0.0, metavar="HZ",
+                    help="low-pass the decoded motion at HZ before tracking (physproj.project's smooth_hz; 0: off)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: on a shared 2-core machine more threads oversubscribe and run slower)")
     ap.add_argument("--stand-in", choices=["floor-snap"], default=None, help="replace the physics projection by a kinematic stand-in (NOT physics), to exercise the plumbing")
@@ -215,11 +217,13 @@ class PhysicsProjector:
     """``project`` on each motion. A projection that fails (the humanoid falls, an error, fewer
     frames back) keeps the input clip, and is counted: the table reports the failures."""
 
-    def __init__(self, project, method, seed, gains=None):
+    def __init__(self, project, method, seed, gains=None, smooth_hz=0.0):
         import inspect
 
         self.project = project
         self.kwargs = {"seed": seed} if method is None else {"method": method, "seed": seed}
+        if smooth_hz:
+            self.kwargs["smooth_hz"] = smooth_hz
         if gains:
             from physproj.trackers import QPGains
 
@@ -371,8 +375,9 @@ def main(argv=None) -> int:
         proj_label = "floor-snap stand-in (kinematic, NOT physics)"
     elif project is not None:
         gains = {k: float(v) for k, v in (g.split("=", 1) for g in args.qp_gains)}
-        motion_projector = PhysicsProjector(project, args.method, args.seed, gains)
+        motion_projector = PhysicsProjector(project, args.method, args.seed, gains, args.smooth)
         extra = f", gains=QPGains({', '.join(f'{k}={v:g}' for k, v in gains.items())})" if gains else ""
+        extra += f", smooth_hz={args.smooth:g}" if args.smooth else ""
         proj_label = f"{project_name}(method={args.method or 'default'}, seed={args.seed}{extra})"
     else:
         motion_projector = None

@@ -46,6 +46,7 @@ class _TrajAsTrack:
         self.success = bool(traj.success)
         self.frames_tracked = frames if traj.success else 0
         self.fail_reason = None if traj.success else f"ipopt: {traj.status}"
+        self.fail_step = None  # an optimum is all or nothing: no step where it failed
         self.residual_force_max = 0.0
         self.residual_torque_max = 0.0
         self.num_steps = len(traj.qpos)
@@ -459,14 +460,17 @@ def _foot_schedule(model: Any, qpos: np.ndarray, bodies: tuple[str, ...], height
     return out
 
 
-def _trajopt(model: Any, ref_qpos: np.ndarray, fps: float) -> Any:
-    """The spacetime optimum (:mod:`physproj.solvers`) near ``ref_qpos`` at :data:`TRAJOPT_FPS`."""
-    from .solvers import default_contact_bodies, optimise_clip
+def _trajopt(model: Any, ref_qpos: np.ndarray, fps: float, options: Any = None) -> Any:
+    """The spacetime optimum (:mod:`physproj.solvers`) near ``ref_qpos`` at :data:`TRAJOPT_FPS`
+    (``options``: a :class:`~physproj.solvers.SpacetimeOptions`, None for its defaults)."""
+    from .solvers import SpacetimeOptions, default_contact_bodies, optimise_clip
 
+    if options is not None and not isinstance(options, SpacetimeOptions):
+        raise UsageError(f"spacetime must be a physproj.solvers.SpacetimeOptions, got {type(options).__name__}")
     q = resample_qpos(model, ref_qpos, fps, TRAJOPT_FPS)
     bodies = default_contact_bodies(model)
     sched = _foot_schedule(model, q, bodies)
-    return optimise_clip(model, q, TRAJOPT_FPS, sched, contact_bodies=bodies)
+    return optimise_clip(model, q, TRAJOPT_FPS, sched, contact_bodies=bodies, options=options)
 
 
 def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True, ground: bool = True, smooth_hz: float = 0.0, **options: Any) -> ProjectionResult:
@@ -487,7 +491,8 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
             mocap it measured worse (50-clip set: 16/50 tracked at 8 Hz vs 20/50 unsmoothed; sharp
             heel strikes matter) and on MDM outputs it changed nothing (12 clips, tracked fraction
             0.37 vs 0.38); on the procedural walk with 4 mm jitter it makes the walk trackable.
-        **options: passed to the tracker.
+        **options: passed to the tracker; for ``trajopt`` and ``trajopt+track``, ``spacetime=``
+            a :class:`~physproj.solvers.SpacetimeOptions` (Ipopt limits, weights) for the solve.
     """
     if method not in METHODS:
         raise UsageError(f"unknown method {method!r}; choose one of: {', '.join(METHODS)}")
@@ -508,6 +513,9 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     model = hum.model
     ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
     chain = AUTO_CHAIN if method == "auto" else (method,)
+    spacetime = options.pop("spacetime", None)
+    if spacetime is not None and method not in ("trajopt", "trajopt+track"):
+        raise UsageError(f"spacetime= is an option of the methods trajopt and trajopt+track, not {method!r}")
     if backend == "mujoco" and method not in ("trajopt",):
         check_options(("qp",) if method == "trajopt+track" else chain, options)
     if method != "trajopt" and options.get("contact_bodies") is None:
@@ -522,7 +530,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     traj = None
     if method in ("trajopt", "trajopt+track"):
         t1 = time.perf_counter()
-        traj = _trajopt(model, grounded.qpos, motion.fps)
+        traj = _trajopt(model, grounded.qpos, motion.fps, spacetime)
         attempts.append(Attempt("trajopt", bool(traj.success), motion.num_frames if traj.success else 0, None if traj.success else f"ipopt: {traj.status}", time.perf_counter() - t1))
         if method == "trajopt+track":
             ref = Reference.from_qpos(model, traj.qpos, traj.qpos_fps, duration=motion.num_frames / motion.fps)

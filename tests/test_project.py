@@ -172,3 +172,20 @@ def test_trajopt_track_counts_input_frames():
     assert 0 < bad.frames_tracked == bad.attempts[-1].frames_tracked == expect < bad.frames
     assert bad.frames_tracked < int(np.ceil(step * 0.002 * 30 - 1e-9))  # not the 30 Hz count
     assert bad.motion.num_frames == expect
+
+
+def test_trajopt_failure_is_reported_not_raised():
+    """A solve that stops short of an optimum (Ipopt capped at 2 iterations through
+    ``spacetime=``) is a failed projection with Ipopt's status as the reason, nothing tracked and
+    no output beyond the first frame; ``spacetime=`` belongs to the trajopt methods only."""
+    from physproj.solvers import SpacetimeOptions
+
+    clip = generate("stand", duration=0.6, fps=20)
+    res = project(clip.motion, method="trajopt", metrics=False, spacetime=SpacetimeOptions(max_iter=2))
+    assert not res.success and res.frames_tracked == 0 and res.motion.num_frames == 1
+    assert res.fail_reason.startswith("ipopt: ") and "Maximum_Iterations" in res.fail_reason
+    assert [(a.method, a.success) for a in res.attempts] == [("trajopt", False)]
+    with pytest.raises(UsageError, match="spacetime= is an option of the methods trajopt"):
+        project(clip.motion, method="qp", spacetime=SpacetimeOptions())
+    with pytest.raises(UsageError, match="spacetime must be a physproj.solvers.SpacetimeOptions"):
+        project(clip.motion, method="trajopt", spacetime={"max_iter": 2})
