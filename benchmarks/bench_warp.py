@@ -96,13 +96,15 @@ def _device_label(wp, dev) -> str:
     return f"{dev.alias}: {name}"
 
 
-def bare_step(wp, mjw, model, ref, nworld: int, nsteps: int, dev, *, graph: bool, nconmax, njmax):
-    """World-steps per second of ``mujoco_warp.step`` alone; ``(steps_per_s, contacts per world)``."""
+def bare_step(wp, mjw, model, ref, nworld: int, nsteps: int, dev, *, graph: bool, nconmax, njmax, deterministic: bool = True):
+    """World-steps per second of ``mujoco_warp.step`` alone; ``(steps_per_s, contacts per world)``
+    (``deterministic``: MuJoCo Warp's ``opt.deterministic``, as the tracker sets it by default)."""
     from physproj.warp.backend import make_batch_data
 
     with wp.ScopedDevice(dev):
         m = mjw.put_model(model)
         m.opt.warn_overflow = 0
+        m.opt.deterministic = bool(deterministic)
         d = make_batch_data(model, nworld, nconmax=nconmax, njmax=njmax)
         q0 = np.tile(ref.qpos[0].astype(np.float32), (nworld, 1))
         v0 = np.tile(ref.qvel[0].astype(np.float32), (nworld, 1))

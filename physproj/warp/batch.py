@@ -299,6 +299,7 @@ def _run_group(
     bal_cv: float = 0.0,
     qp: QPOptions | None = None,
     max_replans: int = 0,
+    deterministic: bool = True,
 ) -> _GroupOut:
     """Track the clips of one structure group: world ``w`` follows ``clips[world_rows[w]]``."""
     import mujoco_warp as mjw
@@ -319,6 +320,9 @@ def _run_group(
     with wp.ScopedDevice(device):
         dm, batched = put_batched_model([clips[r].model for r in world_rows])
         dm.opt.warn_overflow = 0  # overflow is reported per world by the monitor instead
+        # MuJoCo Warp's own switch: sorted contacts, canonical constraint rows, order-invariant
+        # reductions (without it the GPU's atomic accumulation order varies from run to run)
+        dm.opt.deterministic = bool(deterministic)
         dm.opt.run_rne_postconstraint = bool(record_contacts) or bool(dm.opt.run_rne_postconstraint)
         dd = make_batch_data(mjm, nworld, nconmax=nconmax, njmax=njmax)
         # ---- per-clip tables (rows)
@@ -549,6 +553,7 @@ def track_batch_warp(
     workers: int = 1,
     qp_options: QPOptions | None = None,
     max_replans: int = 0,
+    deterministic: bool = True,
 ) -> list[TrackResult]:
     """Track ``references[k]`` with ``models[k]`` for every ``k`` at once on a Warp device.
 
@@ -562,8 +567,7 @@ def track_batch_warp(
     Args:
         method: ``"pd"`` (no root actuation), ``"pd+residual"`` (root residual wrench) or ``"qp"``
             (the reduced whole-body QP, no root actuation: :mod:`physproj.warp._qp_kernels`).
-        seed: accepted for the common interface; the method is deterministic up to float32
-            reduction order on the GPU.
+        seed: accepted for the common interface (the methods draw no random numbers).
         device: Warp device (``None``: ``cuda:0`` if present, else ``cpu``).
         freq, zeta, support_freq, root_freq, ff_every, contact_bodies, criteria,
         stop_on_failure, record_contacts, balance, balance_freq, balance_weights, balance_cd,
@@ -585,6 +589,13 @@ def track_batch_warp(
             heading and moved on the floor to where it stands and goes on, as
             :func:`physproj.projection.track_with_replanning` does, but in one continuous
             simulation. ``info["replans"]``.
+        deterministic: MuJoCo Warp's deterministic mode (``opt.deterministic``: contacts sorted
+            after the narrow phase, canonical constraint rows, order-invariant reductions). Off,
+            a CUDA run accumulates in whatever order the GPU's atomics land: measured on an H200,
+            two worlds holding the same clip differed by 1.7e-6 in qpos after one step and by the
+            outcome after seconds of a walk (29 of 32 identical worlds tracked to the end).
+            Physproj's own kernels are order-invariant either way. On Warp's CPU device the
+            results are reproducible in both modes.
 
     Returns:
         One :class:`~physproj.trackers.TrackResult` per input, in order, with ``info["backend"]
@@ -649,7 +660,7 @@ def track_batch_warp(
             gclips, np.array([local[int(world_row[w])] for w in worlds]), dev, residual=residual, criteria=crit,
             stop_on_failure=stop_on_failure, record_contacts=record_contacts, nconmax=nconmax, njmax=njmax,
             graph=graph, chunk=chunk, bal_cd=float(gains["balance_cd"]), bal_cv=float(gains["balance_cv"]), qp=qp,
-            max_replans=int(max_replans),
+            max_replans=int(max_replans), deterministic=bool(deterministic),
         )
         gouts.append((g, worlds, gclips, [local[int(world_row[w])] for w in worlds], out))
     wall = time.perf_counter() - t_start

@@ -1,0 +1,103 @@
+"""MuJoCo Warp's deterministic mode in the Warp backend: what it buys and what it costs.
+
+``track_batch_warp(deterministic=True)`` (the default) sets MuJoCo Warp's ``opt.deterministic``
+(contacts sorted after the narrow phase, canonical constraint rows, order-invariant reductions).
+Without it, a CUDA run accumulates in the order the GPU's atomics land, so worlds holding the
+same clip drift apart and a rerun differs. For each mode this measures, on one device:
+
+* ``--worlds`` copies of one procedural walk (``--duration`` s) tracked with ``--method``: the
+  largest qpos difference between any world and world 0 (identical inputs), the same against a
+  second run (run to run), worlds tracked to the end, the step loop's time;
+* bare ``mujoco_warp.step`` world-steps / s at ``--bare-worlds`` worlds (same humanoid, CUDA graph
+  replay as benchmarks/bench_warp.py).
+
+GPU host (docs/warp.md for the staging)::
+
+    python3 benchmarks/bench_determinism.py --out $OUT/determinism.md
+
+Smoke test on Warp's CPU device (where both modes are reproducible)::
+
+    python benchmarks/bench_determinism.py --device cpu --worlds 2 --duration 0.3 --bare-worlds 4 --bare-steps 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu)")
+    ap.add_argument("--method", default="pd", help="pd, pd+residual or qp")
+    ap.add_argument("--worlds", type=int, default=64)
+    ap.add_argument("--duration", type=float, default=2.0, help="walk length, s")
+    ap.add_argument("--bare-worlds", type=int, default=1024)
+    ap.add_argument("--bare-steps", type=int, default=500)
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args(argv)
+
+    import mujoco_warp as mjw
+    import warp as wp
+
+    from bench_warp import bare_step
+    from physproj.humanoid import build_humanoid
+    from physproj.procedural import generate
+    from physproj.trackers import Reference
+    from physproj.warp import track_batch_warp
+    from physproj.warp.backend import resolve_device
+
+    wp.config.log_level = wp.LOG_WARNING
+    dev = resolve_device(a.device)
+    graph = dev.is_cuda
+    mo = generate("walk", duration=a.duration).motion
+    hum = build_humanoid(mo.skeleton, reference=mo)
+    ref = Reference.from_qpos(hum.model, hum.qpos_from_motion(mo), mo.fps, duration=mo.num_frames / mo.fps)
+    B = a.worlds
+    rows = []
+    for det in (False, True):
+        runs = []
+        for _ in range(2):
+            res = track_batch_warp([hum.model] * B, [ref] * B, method=a.method, device=dev, graph=graph, deterministic=det)
+            runs.append(res)
+        n = min(r.num_steps for r in runs[0] + runs[1])
+        q0 = runs[0][0].qpos[:n]
+        spread = max(float(np.abs(r.qpos[:n] - q0).max()) for r in runs[0])
+        first = max(float(np.abs(r.qpos[1] - q0[1]).max()) for r in runs[0])
+        rerun = max(float(np.abs(b.qpos[:n] - x.qpos[:n]).max()) for x, b in zip(runs[0], runs[1]))
+        ok = sum(r.success for r in runs[1])
+        loop = runs[1][0].info["loop_s"]
+        sps, _ = bare_step(wp, mjw, hum.model, ref, a.bare_worlds, a.bare_steps, dev, graph=graph, nconmax=None, njmax=None, deterministic=det)
+        rows.append((det, first, spread, rerun, ok, loop, sps))
+        print(f"deterministic={det}: step-1 spread {first:.2e}, spread {spread:.2e}, rerun {rerun:.2e}, ok {ok}/{B}, "
+              f"loop {loop:.2f} s, bare {sps:,.0f} st/s", file=sys.stderr)
+    name = dev.name if hasattr(dev, "name") else str(dev)
+    lines = [
+        "# MuJoCo Warp deterministic mode in the Warp backend", "",
+        f"- date: {_dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; device {dev}: {name} ({platform.machine()})",
+        f"- warp-lang {wp.__version__}; `{a.method}` on {B} copies of a {a.duration:g} s procedural walk (2 ms steps), two runs per mode; "
+        f"bare `mujoco_warp.step` at {a.bare_worlds} worlds, {a.bare_steps} steps",
+        "", "| opt.deterministic | max qpos difference to world 0 after 1 step | ... over the clip | run to run | tracked to the end | step loop s | bare world-steps / s |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for det, first, spread, rerun, ok, loop, sps in rows:
+        lines.append(f"| {'on' if det else 'off'} | {first:.2e} | {spread:.2e} | {rerun:.2e} | {ok}/{B} | {loop:.2f} | {sps:,.0f} |")
+    lines += ["", f"Bare-step cost of the mode: {rows[0][6] / rows[1][6]:.2f}x."]
+    text = "\n".join(lines) + "\n"
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
