@@ -1,6 +1,6 @@
 """MuJoCo Warp's deterministic mode in the Warp backend: what it buys and what it costs.
 
-``track_batch_warp(deterministic=True)`` (the default) sets MuJoCo Warp's ``opt.deterministic``
+``track_batch_warp(deterministic=True)`` (opt-in) sets MuJoCo Warp's ``opt.deterministic``
 (contacts sorted after the narrow phase, canonical constraint rows, order-invariant reductions).
 Without it, a CUDA run accumulates in the order the GPU's atomics land, so worlds holding the
 same clip drift apart and a rerun differs. For each mode this measures, on one device:
@@ -75,10 +75,15 @@ def main(argv: list[str] | None = None) -> int:
         rerun = max(float(np.abs(b.qpos[:n] - x.qpos[:n]).max()) for x, b in zip(runs[0], runs[1]))
         ok = sum(r.success for r in runs[1])
         loop = runs[1][0].info["loop_s"]
-        sps, _ = bare_step(wp, mjw, hum.model, ref, a.bare_worlds, a.bare_steps, dev, graph=graph, nconmax=None, njmax=None, deterministic=det)
-        rows.append((det, first, spread, rerun, ok, loop, sps))
         print(f"deterministic={det}: step-1 spread {first:.2e}, spread {spread:.2e}, rerun {rerun:.2e}, ok {ok}/{B}, "
-              f"loop {loop:.2f} s, bare {sps:,.0f} st/s", file=sys.stderr)
+              f"loop {loop:.2f} s", file=sys.stderr)
+        try:  # mujoco-warp 4.0.0 on an H200: deterministic at 1024 worlds asked for an 11 GB workspace
+            sps, _ = bare_step(wp, mjw, hum.model, ref, a.bare_worlds, a.bare_steps, dev, graph=graph, nconmax=None, njmax=None, deterministic=det)
+            bare = f"{sps:,.0f}"
+        except Exception as e:  # noqa: BLE001 -- a failed mode is a result of this benchmark
+            sps, bare = float("nan"), f"failed: {type(e).__name__}: {str(e).splitlines()[0][:120]}"
+        print(f"  bare step at {a.bare_worlds} worlds: {bare}", file=sys.stderr)
+        rows.append((det, first, spread, rerun, ok, loop, sps, bare))
     name = dev.name if hasattr(dev, "name") else str(dev)
     lines = [
         "# MuJoCo Warp deterministic mode in the Warp backend", "",
@@ -88,8 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         "", "| opt.deterministic | max qpos difference to world 0 after 1 step | ... over the clip | run to run | tracked to the end | step loop s | bare world-steps / s |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
-    for det, first, spread, rerun, ok, loop, sps in rows:
-        lines.append(f"| {'on' if det else 'off'} | {first:.2e} | {spread:.2e} | {rerun:.2e} | {ok}/{B} | {loop:.2f} | {sps:,.0f} |")
+    for det, first, spread, rerun, ok, loop, sps, bare in rows:
+        lines.append(f"| {'on' if det else 'off'} | {first:.2e} | {spread:.2e} | {rerun:.2e} | {ok}/{B} | {loop:.2f} | {bare} |")
     lines += ["", f"Bare-step cost of the mode: {rows[0][6] / rows[1][6]:.2f}x."]
     text = "\n".join(lines) + "\n"
     if a.out:

@@ -96,9 +96,9 @@ def _device_label(wp, dev) -> str:
     return f"{dev.alias}: {name}"
 
 
-def bare_step(wp, mjw, model, ref, nworld: int, nsteps: int, dev, *, graph: bool, nconmax, njmax, deterministic: bool = True):
+def bare_step(wp, mjw, model, ref, nworld: int, nsteps: int, dev, *, graph: bool, nconmax, njmax, deterministic: bool = False):
     """World-steps per second of ``mujoco_warp.step`` alone; ``(steps_per_s, contacts per world)``
-    (``deterministic``: MuJoCo Warp's ``opt.deterministic``, as the tracker sets it by default)."""
+    (``deterministic``: MuJoCo Warp's ``opt.deterministic``, off by default as in the tracker)."""
     from physproj.warp.backend import make_batch_data
 
     with wp.ScopedDevice(dev):

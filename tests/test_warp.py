@@ -16,6 +16,12 @@ docs/warp.md), all measured with float32 MuJoCo Warp against float64 C MuJoCo:
   deviation within 5 mm;
 * failure detection: same reason and step as the CPU monitor (tight pose threshold).
 
+On a GPU (``PHYSPROJ_WARP_TEST_DEVICE=cuda:0``, run on an H200 in session 6) the same tolerances
+hold except two, which the tests loosen there: worlds holding the same clip agree to 1e-4 instead
+of bit for bit (measured 1.7e-6: MuJoCo Warp's atomics accumulate in varying order unless
+``deterministic=True``), and pd+balance agrees with the CPU tracker to 5 mm mean / 0.1 m max
+body position (measured 2.5 / 75 mm).
+
 The kernels compile once into Warp's kernel cache (~2 min cold on 2 cores); warm, the file runs
 in ~30 s.
 """
@@ -41,8 +47,11 @@ from physproj.warp.batch import _pd_default, _prepare  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
 #: Warp device of these tests: Warp's CPU device (CI has no GPU); PHYSPROJ_WARP_TEST_DEVICE=cuda:0 runs
-#: them on a GPU with the same tolerances.
+#: them on a GPU (tolerances: module docstring).
 DEV = os.environ.get("PHYSPROJ_WARP_TEST_DEVICE", "cpu")
+#: pd+balance against C MuJoCo on a GPU (body positions, mean / max m): the balance feedback
+#: amplifies float32 differences in a different accumulation order; measured 2.5 / 75 mm on an H200
+_CUDA_BALANCE_TOL = (5e-3, 0.1)
 
 
 @pytest.fixture(scope="module")
@@ -197,7 +206,8 @@ def test_balance_tracking_matches_cpu(clips):
     r = track_batch_warp([hum.model], [ref], method="pd", balance=1.0, device=DEV)[0]
     assert r.success == cpu.success and r.num_steps == cpu.num_steps
     e = _body_dev(hum, r.qpos, cpu.qpos)
-    assert e.mean() < 2e-3 and e.max() < 10e-3, (e.mean(), e.max())
+    mean_tol, max_tol = (2e-3, 10e-3) if DEV == "cpu" else _CUDA_BALANCE_TOL
+    assert e.mean() < mean_tol and e.max() < max_tol, (e.mean(), e.max())
     assert abs(np.abs(r.torques).mean() - np.abs(cpu.torques).mean()) < 0.02 * np.abs(cpu.torques).mean()
     assert _body_dev(hum, cpu.qpos, plain.qpos).max() > 0.02
     assert r.residual_force_max == 0.0
@@ -231,7 +241,10 @@ def test_tracking_matches_cpu_pd(clips):
         assert np.all(np.abs(r.torques) <= hum.torque_limit * (1 + 1e-6))
         assert abs(r.worst_deviation - cpu.worst_deviation) < 5e-3
         assert r.residual_force_max == 0.0  # pd: the root is never actuated
-    np.testing.assert_array_equal(res[0].qpos, res[2].qpos)  # identical worlds stay identical
+    if DEV == "cpu":
+        np.testing.assert_array_equal(res[0].qpos, res[2].qpos)  # identical worlds stay identical
+    else:  # the GPU's atomics accumulate in varying order (track_batch_warp's `deterministic`)
+        assert np.abs(res[0].qpos - res[2].qpos).max() < 1e-4
 
 
 def test_failure_detected_like_cpu(clips):

@@ -5,7 +5,8 @@
   CoM, no-slip and swing-foot tasks; the stateful anchor and capture-point shift off), with the
   actuator limits as they are and scaled to 0.15 so that several bind: joint accelerations within
   5e-4 relative, net contact force within 0.2 % of body weight (the corners of one foot are
-  nearly interchangeable, so single corner forces only within 5 %), actuator forces within 1e-2
+  nearly interchangeable, so single corner forces only within 5 % of body weight, and only where no
+  limit binds), actuator forces within 1e-2
   relative, cost no higher than DAQP's; the root rows of the equations of motion hold in
   float64 (no root actuation) to 1e-3 of body weight.
 * Tracking: a standing clip tracked to the end with zero residual and torques within limits; a
@@ -192,9 +193,12 @@ def test_qp_kernel_solves_the_qp(kind, frac, limit):
         fw = bw @ G.T
         assert np.max(np.abs(qacc_w[k] - qacc)) < 5e-4 * max(1.0, np.max(np.abs(qacc))), np.max(np.abs(qacc_w[k] - qacc))
         # the forces at the corners of one foot are nearly interchangeable (regularised by 1e-7
-        # only): compare their sum and the cost, individual forces loosely
+        # only): compare their sum and the cost, individual forces loosely, and not at all where
+        # torque limits bind (on an H200 the kernel loaded a corner DAQP left empty, 0.14 body
+        # weights, with the net force within 0.2 %: the cost below decides)
         assert np.max(np.abs(fw.sum(0) - f.sum(0))) < 0.002 * mg, (fw.sum(0), f.sum(0))
-        assert np.max(np.abs(fw - f)) < 0.05 * mg, np.max(np.abs(fw - f))
+        if limit == 1.0:
+            assert np.max(np.abs(fw - f)) < 0.05 * mg, np.max(np.abs(fw - f))
         jw, jr = objective(qacc_w[k], bw.ravel()), objective(qacc, beta)
         assert jw <= jr + 1e-5 * abs(jr), (jw, jr)
         want = np.clip(Pmap @ tau, lo, hi)

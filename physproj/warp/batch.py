@@ -299,7 +299,7 @@ def _run_group(
     bal_cv: float = 0.0,
     qp: QPOptions | None = None,
     max_replans: int = 0,
-    deterministic: bool = True,
+    deterministic: bool = False,
 ) -> _GroupOut:
     """Track the clips of one structure group: world ``w`` follows ``clips[world_rows[w]]``."""
     import mujoco_warp as mjw
@@ -320,8 +320,7 @@ def _run_group(
     with wp.ScopedDevice(device):
         dm, batched = put_batched_model([clips[r].model for r in world_rows])
         dm.opt.warn_overflow = 0  # overflow is reported per world by the monitor instead
-        # MuJoCo Warp's own switch: sorted contacts, canonical constraint rows, order-invariant
-        # reductions (without it the GPU's atomic accumulation order varies from run to run)
+        # MuJoCo Warp's own switch (track_batch_warp's docstring says what it costs)
         dm.opt.deterministic = bool(deterministic)
         dm.opt.run_rne_postconstraint = bool(record_contacts) or bool(dm.opt.run_rne_postconstraint)
         dd = make_batch_data(mjm, nworld, nconmax=nconmax, njmax=njmax)
@@ -553,7 +552,7 @@ def track_batch_warp(
     workers: int = 1,
     qp_options: QPOptions | None = None,
     max_replans: int = 0,
-    deterministic: bool = True,
+    deterministic: bool = False,
 ) -> list[TrackResult]:
     """Track ``references[k]`` with ``models[k]`` for every ``k`` at once on a Warp device.
 
@@ -590,12 +589,16 @@ def track_batch_warp(
             :func:`physproj.projection.track_with_replanning` does, but in one continuous
             simulation. ``info["replans"]``.
         deterministic: MuJoCo Warp's deterministic mode (``opt.deterministic``: contacts sorted
-            after the narrow phase, canonical constraint rows, order-invariant reductions). Off,
-            a CUDA run accumulates in whatever order the GPU's atomics land: measured on an H200,
-            two worlds holding the same clip differed by 1.7e-6 in qpos after one step and by the
-            outcome after seconds of a walk (29 of 32 identical worlds tracked to the end).
-            Physproj's own kernels are order-invariant either way. On Warp's CPU device the
-            results are reproducible in both modes.
+            after the narrow phase, canonical constraint rows, order-invariant reductions). Off
+            (the default), a CUDA run accumulates in the order the GPU's atomics land: measured
+            on an H200 (benchmarks/results/warp_h100.md), 64 worlds holding the same 2 s walk
+            differed by 3.7e-9 in qpos after one step and 1.6e-5 over the clip (a rerun likewise),
+            and in a 10 s QP walk by the outcome (29 of 32 identical worlds tracked to the end).
+            On, with mujoco-warp 4.0.0 on the same GPU, the bare step at 1024 worlds failed: its
+            order-invariant reductions asked for an 11 GB workspace (beyond a 32-bit array);
+            smaller batches were not measured, hence opt-in. Physproj's own kernels are
+            order-invariant either way; on Warp's CPU device both modes give identical,
+            reproducible results.
 
     Returns:
         One :class:`~physproj.trackers.TrackResult` per input, in order, with ``info["backend"]
