@@ -61,10 +61,13 @@ VARIANTS = {
     # not model options: backend capacities and the CUDA graph length
     "cap16x64": ("nconmax 32 -> 16, njmax 128 -> 64", {"nconmax": 16, "njmax": 64}),
     "chunk100": ("CUDA graph of 20 -> 100 steps", {"chunk": 100}),
+    "qpblock8": ("QP kernel 8 threads per block (QPOptions.block_dim; qp rows only)", {"qp_block": 8}),
+    "qpblock32": ("QP kernel 32 threads per block (the default)", {"qp_block": 32}),
+    "qpblock256": ("QP kernel 256 threads per block (Warp's default block)", {"qp_block": 256}),
 }
 
 #: keys of VARIANTS that are track_batch_warp arguments rather than model options
-_RUN_KEYS = ("nconmax", "njmax", "chunk")
+_RUN_KEYS = ("nconmax", "njmax", "chunk", "qp_block")
 
 #: row labels -> (track_batch_warp method, extra options)
 LABELS = {"qp": ("qp", {}), "pd": ("pd", {}), "pd+balance": ("pd", {"balance": 1.0}), "pd+residual": ("pd+residual", {})}
@@ -248,6 +251,11 @@ def main(argv: list[str] | None = None) -> int:
         r = ref_for(kind, model)
         ro = _run_opts(variant, a)
         meth, extra = LABELS[m]
+        block = ro.pop("qp_block", None)
+        if block is not None:
+            from physproj.warp.qp import QPOptions
+
+            extra = {**extra, "qp_options": QPOptions(block_dim=int(block))}
         t0 = time.perf_counter()
         res = pw.track_batch_warp([model] * B, [r] * B, method=meth, device=dev, graph=graph, **ro, **extra)
         wall = time.perf_counter() - t0
@@ -337,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
             measure(m, kind, B)
     for v in variants:
         for m, kind in rows_wanted:
-            if (m, kind) in TRACKING_ROWS:
+            if (m, kind) in TRACKING_ROWS and (m == "qp" or "qp_block" not in VARIANTS[v][1]):
                 measure(m, kind, max(batches), v)
 
     text = render(rows, cpu_rows)

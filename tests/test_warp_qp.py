@@ -262,6 +262,8 @@ def test_qp_options_are_checked():
         track_batch_warp([hum.model], [ref], method="pd", qp_options=QPOptions(), device=DEV)
     with pytest.raises(UsageError, match="iters"):
         QPOptions(iters=0)
+    with pytest.raises(UsageError, match="block_dim must be in 1..1024"):
+        QPOptions(block_dim=0)
 
 
 def test_round_support_points_match_cpu_lowest_points():

@@ -56,7 +56,13 @@ class QPOptions:
     an iteration frees or bounds one coefficient);
     ``contact_tol``: support points below this height (m) carry force; ``mu_scale``: fraction of
     MuJoCo's friction coefficient the pyramids use (both the CPU QP's); ``max_saturated``: most
-    actuators held at their torque limit as equality rows per solve (the rest are clipped)."""
+    actuators held at their torque limit as equality rows per solve (the rest are clipped);
+    ``block_dim``: CUDA threads per block of the QP kernel (one thread per world). Warp's default
+    block of 256 puts 256 worlds on one streaming multiprocessor and 1024 worlds on 4 of an
+    H100's 132; the QP thread is long and serial (~5 ms a solve measured on an H200), so worlds
+    are spread thin instead: 32 (one warp) puts 1024 worlds on 32 multiprocessors. Results do
+    not depend on it. Not yet measured against 256 (benchmarks/bench_warp.py ``--variants
+    qpblock8,qpblock32,qpblock256``); ignored on Warp's CPU device."""
 
     gains: QPGains = QPGains()
     weights: QPWeights = QPWeights(force=1.0e-5)
@@ -65,8 +71,11 @@ class QPOptions:
     contact_tol: float = 0.005
     mu_scale: float = 0.8
     max_saturated: int = 12
+    block_dim: int = 32
 
     def __post_init__(self) -> None:
+        if not 1 <= int(self.block_dim) <= 1024:
+            raise UsageError(f"block_dim must be in 1..1024, got {self.block_dim}")
         if int(self.ctrl_every) < 1:
             raise UsageError(f"ctrl_every must be >= 1, got {self.ctrl_every}")
         if int(self.iters) < 1:
@@ -328,4 +337,5 @@ class DeviceQP:
                 self.rl, self.act, self.free, self.idx, self.Lf, self.z, self.Jb,
             ],
             outputs=[dd.ctrl, self.beta, self.qacc, self.iters, self.nsat, self.anchor, rec_force],
+            block_dim=int(o.block_dim),
         )
