@@ -233,6 +233,7 @@ class PhysicsProjector:
         self.calls = self.failures = 0
         self.seconds = 0.0
         self.reasons: dict[str, int] = {}
+        self.tracked: list[bool] = []  # per projected clip, in call order
 
     def __call__(self, motions):
         out = []
@@ -247,6 +248,7 @@ class PhysicsProjector:
             except Exception as e:  # a projection error must not end the benchmark: count it
                 ok, reason, p = False, type(e).__name__, m
             self.seconds += time.time() - t0
+            self.tracked.append(bool(ok))
             if not ok:
                 self.failures += 1
                 kind = str(reason).split(":")[0]
@@ -405,6 +407,7 @@ def main(argv=None) -> int:
         t0 = time.time()
         post = [m.positions for m in motion_projector(codec.decode(x_plain[:P]))]
         c1 = counts()
+        post_ok = list(getattr(motion_projector, "tracked", [])[-P:]) if isinstance(motion_projector, PhysicsProjector) else []
         failed["post"] = f"{c1[1] - c0[1]}/{c1[0] - c0[0]}" if isinstance(motion_projector, PhysicsProjector) else None
         t_post = time.time() - t0 + t_plain * P / args.num_samples
         log(f"post-hoc projection of {P} clips: {time.time() - t0:.1f} s")
@@ -444,6 +447,15 @@ def main(argv=None) -> int:
         post, t_post = results["post"]
         pd, t_pd = results["pd"]
         row("post-hoc projection", post, embed(encoder, post, mean, std), t_post, P, mpjpe_mm(post, plain[:P]), failed["post"])
+        ok_idx = [k for k, good in enumerate(post_ok) if good]
+        if ok_idx:  # where the humanoid tracked the clip: what the projection itself changed
+            sub_plain, sub_post = [plain[k] for k in ok_idx], [post[k] for k in ok_idx]
+            n_ok = len(ok_idx)
+            row(f"no projection, the {n_ok} clips tracked post hoc", sub_plain, e_plain[ok_idx], None, n_ok)
+            row(f"post-hoc projection, the {n_ok} tracked clips", sub_post, embed(encoder, sub_post, mean, std), None, n_ok,
+                mpjpe_mm(sub_post, sub_plain), "0/" + str(n_ok))
+            for name in (f"no projection, the {n_ok} clips tracked post hoc", f"post-hoc projection, the {n_ok} tracked clips"):
+                rows[name]["fid"] = None  # a handful of clips: no distribution distance
         row(f"PhysDiff: {PHYSDIFF_END} projections at the end of {DDIM_STEPS} DDIM steps", pd, embed(encoder, pd, mean, std), t_pd, P, mpjpe_mm(pd, plain[:P]), failed["pd"])
     else:
         rows["post-hoc projection"] = None
@@ -560,6 +572,10 @@ How to read it:
 - penetrate / float / skate / phys_err (mm) and skate_ratio: `physproj.metrics.pooled_joint_metrics`
   (PhysDiff/CLoSD and GMD formulas) on the decoded joints, 20 fps, feet = HumanML3D joints 10, 11.
 - deviation: MPJPE (mm) to the unprojected sample from the same noise.
+- "the N clips tracked post hoc": the unprojected samples the humanoid tracked to the end, and their
+  projections: what the physics changed where it worked (a failed projection keeps its input, so
+  the full rows dilute it). Their deviation includes where the tracker re-planned (a humanoid that
+  drifted has the rest of its reference moved to where it stands), hence global offsets.
 - FID (n): Frechet distance between Gaussian fits of a 32-d embedding (a 1-D conv autoencoder trained
   here on the training windows) of n clips and of the {n_held_windows} held-out real windows (every 5th
   clip of each source held out: {n_held} clips; windows of 64 frames, stride 16, not mirrored). All
