@@ -68,6 +68,8 @@ def main() -> int:
     ap.add_argument("--no-track", action="store_true", help="skip trajopt+track and qp")
     ap.add_argument("--out", default=None)
     ap.add_argument("--note", default="", help="timing-noise note for the table (other processes on the machine)")
+    ap.add_argument("--spacetime", nargs="*", default=[], metavar="NAME=VALUE",
+                    help="SpacetimeOptions fields for both trajopt methods, e.g. w_dforce=10")
     a = ap.parse_args()
     if not DATA.is_dir():
         print(f"{DATA} not found: shared data absent; nothing to benchmark")
@@ -78,11 +80,15 @@ def main() -> int:
     memo: dict[str, tuple] = {}
     orig = P._trajopt
 
-    def cached(model, ref_qpos, fps):
-        key = hashlib.sha1(np.ascontiguousarray(ref_qpos).tobytes() + repr(float(fps)).encode()).hexdigest()
+    from physproj.solvers import SpacetimeOptions
+
+    st = SpacetimeOptions(**{k: float(v) for k, v in (x.split("=", 1) for x in a.spacetime)})
+
+    def cached(model, ref_qpos, fps, options=None):
+        key = hashlib.sha1(np.ascontiguousarray(ref_qpos).tobytes() + repr(float(fps)).encode() + repr(options).encode()).hexdigest()
         if key not in memo:
             c0, t0 = time.process_time(), time.perf_counter()
-            r = orig(model, ref_qpos, fps)
+            r = orig(model, ref_qpos, fps, options)
             memo[key] = (r, time.process_time() - c0, time.perf_counter() - t0)
         memo["last"] = memo[key]
         return memo[key][0]
@@ -99,7 +105,7 @@ def main() -> int:
             m = m.slice(i0, i1)
         dur = m.num_frames / m.fps
         w0 = time.perf_counter()
-        r = P.project(m, method="trajopt")
+        r = P.project(m, method="trajopt", spacetime=st)
         traj, cpu, wall = memo["last"]
         row = {
             "clip": label,
@@ -117,7 +123,7 @@ def main() -> int:
             "dev": r.deviation_mm,
         }
         if not a.no_track:
-            rt = P.project(m, method="trajopt+track")
+            rt = P.project(m, method="trajopt+track", spacetime=st)
             rq = P.project(m, method="qp", metrics=False)
             row.update(tt=rt.success, tt_frames=rt.frames_tracked, tt_dev=rt.deviation_mm, qp=rq.success, qp_frames=rq.frames_tracked, frames=m.num_frames)
         row["wall"] = time.perf_counter() - w0

@@ -154,6 +154,8 @@ class SpacetimeOptions:
         fps: solver frame rate (Hz); the reference is resampled to it.
         friction: Coulomb coefficient ``mu`` of the cone the forces must lie in.
         w_pose, w_root_pos, w_root_rot, w_feet, w_tau, w_dtau, w_force, w_vel: objective weights.
+        w_dforce: weight of the change of the friction-pyramid coefficients (body weights) from
+            frame to frame, ``w_dforce |lambda_{k+1} - lambda_k|^2`` (0: off).
         torque_scale: N m used to normalise torques of unlimited actuators.
         joint_limits: enforce joint ranges of limited joints.
         torque_limits: enforce actuator force ranges.
@@ -181,6 +183,7 @@ class SpacetimeOptions:
     w_tau: float = 1e-3
     w_dtau: float = 1e-2
     w_force: float = 1e-4
+    w_dforce: float = 0.0
     torque_scale: float = 100.0
     joint_limits: bool = True
     torque_limits: bool = True
@@ -795,17 +798,21 @@ class SpacetimeProblem:
         term_h = ca.Function("term_h", [x, pt, sig, lamt], [Htnz])
         xT = (N - 1) * nx + np.arange(nx)
 
-        # torque smoothness: J_d = c |D th|^2, constant Hessian 2 c D^T D on the tau entries
+        # torque (and force-coefficient) smoothness: J_d = c |D th|^2 + c_f |D lambda|^2, constant
+        # Hessian 2 c D^T D on the tau entries, 2 c_f D^T D on the pyramid coefficients
         c_d = opt.w_dtau / (N - 2) if (N > 2 and opt.w_dtau > 0) else 0.0
-        tau_idx = np.array([N * nx + k * nuu + np.arange(nu) for k in range(N - 1)])  # (N - 1, nu)
+        c_f = opt.w_dforce / (N - 2) if (N > 2 and opt.w_dforce > 0) else 0.0
+        u_idx = np.array([N * nx + k * nuu + np.arange(nuu) for k in range(N - 1)])  # (N - 1, nuu)
         Dr, Dc, Dv = [], [], []
-        if c_d and nu:
+        for c_w, cols in ((c_d, range(nu)), (c_f, range(nu, nuu))):
+            if not c_w:
+                continue
             for k in range(N - 2):
-                for i in range(nu):
-                    a_, b_ = tau_idx[k, i], tau_idx[k + 1, i]
+                for i in cols:
+                    a_, b_ = u_idx[k, i], u_idx[k + 1, i]
                     Dr += [a_, b_, a_]
                     Dc += [a_, b_, b_]
-                    Dv += [2 * c_d, 2 * c_d, -2 * c_d]
+                    Dv += [2 * c_w, 2 * c_w, -2 * c_w]
         Dr, Dc, Dv = np.asarray(Dr, int), np.asarray(Dc, int), np.asarray(Dv, float)
 
         # ---- symbols
@@ -828,6 +835,9 @@ class SpacetimeProblem:
         PT = ca.vertcat(QB[:, N - 1], TG[:, N - 1], VR[:, N - 1])
         Th = U[:nu, :]
         J_d = c_d * ca.sumsqr(Th[:, 1:] - Th[:, :-1]) if c_d and nu else 0
+        if c_f and nuu > nu:
+            Lm = U[nu:, :]
+            J_d = J_d + c_f * ca.sumsqr(Lm[:, 1:] - Lm[:, :-1])
 
         g_all, Js_all = self.F_stage.map(N - 1, "serial")(Z, PS)
         gT, JT = self.F_term(X[:, N - 1], PT)
@@ -874,7 +884,7 @@ class SpacetimeProblem:
         rows = np.concatenate([gidx(k) for k in range(N - 1)] + [xT, ends[0][3], ends[1][3]])
         A_g = _scatter(rows, self.nw)
         grad = ca.mtimes(A_g, ca.vertcat(ca.vec(grs), grT, end_gr[0], end_gr[1]))
-        if c_d and nu:
+        if (c_d and nu) or (c_f and nuu > nu):
             grad = grad + ca.gradient(J_d, w)
 
         # Jacobian of g: every nonzero has one source

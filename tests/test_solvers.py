@@ -391,6 +391,27 @@ def test_hop_solves_with_ballistic_flight(model):
     print(f"hop 0.75 s: {r.iterations} iterations, {r.solve_s:.2f} s ({per_s:.2f} s per clip-second), {nums}")
 
 
+def test_force_smoothness_weight_smooths_the_contact_forces(model):
+    """``SpacetimeOptions.w_dforce`` penalises the frame-to-frame change of the force coefficients:
+    on the hop the summed squared change of the contact forces falls (by more than half at
+    w_dforce = 10), and the output still passes the independent feasibility check."""
+    from physproj.metrics import contact_feasibility
+
+    q, c, fps = hop_reference(model)
+    rough = spacetime(model, q, fps, c)
+    smooth = spacetime(model, q, fps, c, options=SpacetimeOptions(w_dforce=10.0))
+    assert rough.success and smooth.success, (rough.status, smooth.status)
+
+    def change(r):
+        f = r.contact_forces.sum(axis=1)  # (N - 1, 3) net force per frame
+        return float(np.sum(np.diff(f, axis=0) ** 2))
+
+    print(f"net contact force change: {change(rough):.4g} -> {change(smooth):.4g}")
+    assert change(smooth) < 0.5 * change(rough), (change(smooth), change(rough))
+    fe = contact_feasibility(model, smooth.qpos, smooth.qpos_fps, mu=1.0)
+    assert fe.force_per_frame.max() < 1e-5 and fe.torque_per_frame.max() < 1e-5
+
+
 def test_windows_stitch_continuously(model):
     q, c, fps = hop_reference(model)
     r = optimise_clip(model, q, fps, c, window_s=0.4, overlap_s=0.1)
