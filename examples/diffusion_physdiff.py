@@ -62,8 +62,9 @@ def parse_args(argv=None):
     ap.add_argument("--num-samples", type=int, default=None, help="unprojected samples, for FID (default 256, quick 64)")
     ap.add_argument("--projected-samples", type=int, default=None, help="samples drawn with each projection (default 64, quick 8)")
     ap.add_argument("--method", default=None, help="physproj.project method (default: its own)")
-    ap.add_argument("--qp-gains", nargs="*", default=[], metavar="NAME=VALUE",
-                    help="QP tracker gains (physproj.trackers.QPGains fields), e.g. pose_ff=0 for generated motion")
+    ap.add_argument("--qp-gains", nargs="*", default=None, metavar="NAME=VALUE",
+                    help="QP tracker gains (physproj.trackers.QPGains fields, over its defaults); not given: "
+                         "QPGains.generated(), the preset for generated motion (pose_ff=0, swing=8); --qp-gains alone: the defaults")
     ap.add_argument("--smooth", type=float, default=0.0, metavar="HZ",
                     help="low-pass the decoded motion at HZ before tracking (physproj.project's smooth_hz; 0: off)")
     ap.add_argument("--seed", type=int, default=0)
@@ -376,7 +377,13 @@ def main(argv=None) -> int:
         motion_projector = floor_snap
         proj_label = "floor-snap stand-in (kinematic, NOT physics)"
     elif project is not None:
-        gains = {k: float(v) for k, v in (g.split("=", 1) for g in args.qp_gains)}
+        if args.qp_gains is None:  # the generated-motion preset
+            from physproj.trackers import QPGains
+
+            pre = QPGains.generated()
+            gains = {"pose_ff": pre.pose_ff, "swing": pre.swing}
+        else:
+            gains = {k: float(v) for k, v in (g.split("=", 1) for g in args.qp_gains)}
         motion_projector = PhysicsProjector(project, args.method, args.seed, gains, args.smooth)
         extra = f", gains=QPGains({', '.join(f'{k}={v:g}' for k, v in gains.items())})" if gains else ""
         extra += f", smooth_hz={args.smooth:g}" if args.smooth else ""

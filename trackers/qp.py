@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -201,6 +202,19 @@ class QPGains:
     def kp_kd(self, f: float) -> tuple[float, float]:
         w = 2 * np.pi * f
         return w * w, 2 * self.zeta * w
+
+    @classmethod
+    def generated(cls, **changes: Any) -> "QPGains":
+        """Gains for generated (diffusion) motion: ``pose_ff=0`` (its reference accelerations are
+        noise) and swing feet at 8 Hz instead of 4 (a generated stance foot often hovers a
+        centimetre or two up and slides; landing it fast keeps the body from falling over the
+        other foot). Session 6, the 64 samples of ``examples/diffusion_physdiff.py``, tracked to
+        the end post hoc: 9 with ``pose_ff=0`` alone, 17 / 27 / 24 with swing 6 / 8 / 10 Hz; the
+        PhysDiff schedule's Phys-Err -9.3 % instead of -6.9 %. On mocap the default stays: swing
+        8 Hz tracked 28/50 + 25/34 sweep clips against 27/50 + 24/34 but moved the tracked clips'
+        mean deviation from 89 / 89 to 142 / 128 mm; on the shared MDM outputs (48 clips of up
+        to 6 s) 1 against 0 tracked. ``changes`` override fields."""
+        return dataclasses.replace(cls(pose_ff=0.0, swing=8.0), **changes)
 
 
 @dataclass(frozen=True, eq=False)
