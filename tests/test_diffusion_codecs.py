@@ -245,3 +245,22 @@ def test_mdm_denoised_fn_in_a_guided_diffusion_loop():
     codec = HumanML3DCodec(mean, std, "mdm")
     for m in codec.decode(x0s[-1], lengths):
         assert np.abs(m.positions[:, :, 2].min(axis=1)).max() < 1e-9
+
+
+def test_project_each_uses_the_generated_motion_gains():
+    """``project_each`` is made for a sampler's output: the QP methods get
+    ``QPGains.generated()`` unless ``gains=`` is given (the same motion as project() with those
+    gains, and not the one with the mocap defaults: the preset changes the result)."""
+    import physproj
+    from physproj.diffusion.codecs import project_each
+    from physproj.procedural import generate
+    from physproj.trackers import QPGains
+
+    m = generate("walk", duration=1.0).motion
+    got = project_each(method="qp")([m])[0].positions
+    want = physproj.project(m, method="qp", metrics=False, gains=QPGains.generated()).motion.positions
+    mocap = physproj.project(m, method="qp", metrics=False).motion.positions
+    np.testing.assert_array_equal(got, want)
+    assert np.abs(got - mocap).max() > 1e-3
+    explicit = project_each(method="qp", gains=QPGains())([m])[0].positions
+    np.testing.assert_array_equal(explicit, mocap)

@@ -318,12 +318,14 @@ def test_device_replanning_after_drift():
 
 
 def test_ddim_hook_projects_batch_with_the_warp_qp(mdm_joint_batch):
-    """The DDIM hook with the Warp default (WarpMotionProjector(), method qp): two HumanML3D joint
-    clips (shared MDM outputs, first 0.8 s) in one Warp run, tensor in / tensor out, both tracked.
-    Against physproj.project(method="qp") on the CPU: the same deviation from the input within
-    15 % (measured 90.9 vs 87.6 mm and 90.5 vs 89.0 mm), decoded positions within 40 mm mean of
-    each other (measured 17.8 and 6.9 mm, max 81 mm: on these jittery samples the two QPs, which
-    agree to 5 mm on a procedural walk, take visibly different but equally close paths)."""
+    """The DDIM hook with the Warp default (WarpMotionProjector(), method qp with the
+    generated-motion gains QPGains.generated()): two HumanML3D joint clips (shared MDM outputs,
+    first 0.8 s) in one Warp run, tensor in / tensor out, both tracked. Against
+    physproj.project(method="qp", gains=QPGains.generated()) on the CPU: the same deviation from the
+    input within 15 % (measured 96.3 vs 89.1 mm and 88.8 vs 91.1 mm), decoded positions within 40 mm
+    mean of each other (measured 30.8 and 7.4 mm, max 145 mm: on these jittery samples the two QPs,
+    which agree to 5 mm on a procedural walk, take visibly different but equally close paths; with
+    the mocap gains 17.8 and 6.9 mm)."""
     import physproj
     from physproj.diffusion import JointPositionCodec, MotionTensorProjector
     from physproj.warp.motions import WarpMotionProjector
@@ -336,7 +338,7 @@ def test_ddim_hook_projects_batch_with_the_warp_qp(mdm_joint_batch):
     assert y.shape == x.shape and y.dtype == x.dtype
     assert mp.calls == 1 and mp.clips == 2 and mp.failures == 0, mp.reasons
     for m, o in zip(codec.decode(x), codec.decode(y)):
-        cpu = physproj.project(m, method="qp", metrics=False)
+        cpu = physproj.project(m, method="qp", metrics=False, gains=QPGains.generated())  # the projector's preset
         assert cpu.success and cpu.motion.num_frames == o.num_frames
         e = np.linalg.norm(cpu.motion.positions - o.positions, axis=-1)
         assert e.mean() < 40e-3, (e.mean(), e.max())

@@ -483,7 +483,16 @@ def _mean_mpjpe_mm(a: Sequence[Motion], b: Sequence[Motion]) -> float:
 
 def project_each(**project_kwargs: Any) -> MotionProjector:
     """A motion projector that runs :func:`physproj.project` on each motion (``project_kwargs``:
-    ``method=``, ``seed=``, ...) and returns the projected motions (``ProjectionResult.motion``)."""
+    ``method=``, ``seed=``, ...) and returns the projected motions (``ProjectionResult.motion``).
+
+    Made for a sampler's generated motion: for the QP methods (``auto``, ``qp``, ``qp+mpc``) without
+    ``gains=`` it passes :meth:`physproj.trackers.QPGains.generated` (27 of 64 diffusion samples
+    tracked against 9 with the mocap defaults, ``examples/diffusion_physdiff.py``)."""
+    kwargs = dict(project_kwargs)
+    if kwargs.get("method", "auto") in ("auto", "qp", "qp+mpc") and "gains" not in kwargs:
+        from ..trackers import QPGains
+
+        kwargs["gains"] = QPGains.generated()
 
     def projector(motions: list[Motion]) -> list[Motion]:
         import physproj
@@ -491,6 +500,6 @@ def project_each(**project_kwargs: Any) -> MotionProjector:
         project = getattr(physproj, "project", None)
         if project is None:
             raise UsageError("physproj.project is not available in this installation")
-        return [project(m, **project_kwargs).motion for m in motions]
+        return [project(m, **kwargs).motion for m in motions]
 
     return projector

@@ -140,6 +140,11 @@ class WarpMotionProjector:
     Counts what happened: ``calls`` (batches), ``clips``, ``failures`` and their ``reasons`` (first
     word of ``fail_reason``), and the summed ``timings`` (``prepare_s``, ``track_s``, ``map_s``,
     ``loop_s`` = device step loop).
+
+    Made for a sampler's generated motion: with method ``qp`` and no ``qp_options`` in ``options``
+    it tracks with :meth:`physproj.trackers.QPGains.generated` (no reference-acceleration
+    feed-forward, swing feet at 8 Hz; measured with the CPU QP: 27 of 64 diffusion samples tracked
+    against 9 with the mocap defaults); ``options={"qp_options": QPOptions()}`` restores those.
     """
 
     method: str = "qp"
@@ -155,9 +160,16 @@ class WarpMotionProjector:
 
     def __call__(self, motions: list[Motion]) -> list[Motion]:
         tim: dict[str, float] = {}
+        opts = dict(self.options)
+        if self.method == "qp" and "qp_options" not in opts:
+            from physproj.trackers import QPGains
+
+            from .qp import QPOptions
+
+            opts["qp_options"] = QPOptions(gains=QPGains.generated())
         res = project_motions_warp(
             motions, method=self.method, device=self.device, ground=self.ground, workers=self.workers, timings=tim,
-            **self.options,
+            **opts,
         )
         self.calls += 1
         self.clips += len(res)
