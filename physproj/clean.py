@@ -46,6 +46,7 @@ class CleanOptions:
     progress: bool = False
     window_s: float | None = None
     smooth_hz: float = 0.0
+    gains: str = "mocap"
 
 
 @dataclass(frozen=True)
@@ -115,12 +116,44 @@ def plan_jobs(inputs: Sequence[str | Path], output: str | Path, options: CleanOp
     return jobs, target, failed
 
 
+#: ``--gains`` presets of the QP tracker: the defaults (tuned on mocap) or
+#: :meth:`~physproj.trackers.QPGains.generated` (diffusion output)
+GAIN_PRESETS = ("mocap", "generated")
+#: the methods whose QP the preset tunes (``auto`` starts with the QP)
+GAIN_METHODS = ("auto", "qp", "qp+mpc", "trajopt+track")
+
+
+def check_gains(preset: str, method: str, backend: str) -> None:
+    """UsageError unless ``--gains preset`` applies to ``method`` on ``backend``."""
+    if preset not in GAIN_PRESETS:
+        raise UsageError(f"unknown --gains {preset!r}; choose one of: {', '.join(GAIN_PRESETS)}")
+    if preset != "mocap":
+        ok = ("auto", "qp") if backend == "warp" else GAIN_METHODS
+        if method not in ok:
+            raise UsageError(f"--gains {preset} tunes the QP tracker: methods {', '.join(ok)} on the {backend} backend, not {method!r}")
+
+
+def _gain_options(options: CleanOptions) -> dict[str, Any]:
+    """The tracker options of ``options.gains`` (none for ``mocap``, the defaults)."""
+    if options.gains == "mocap":
+        return {}
+    from .trackers import QPGains
+
+    gains = QPGains.generated()
+    if options.backend == "warp":
+        from .warp.qp import QPOptions
+
+        return {"qp_options": QPOptions(gains=gains)}
+    return {"gains": gains}
+
+
 def _project_clip(motion: Any, options: CleanOptions) -> Any:
     from .projection import project
 
     extra: dict[str, Any] = {} if options.window_s is None else {"window_s": options.window_s}
     if options.smooth_hz:
         extra["smooth_hz"] = options.smooth_hz
+    extra.update(_gain_options(options))
     return project(motion, method=options.method, seed=options.seed, backend=options.backend, **extra)
 
 
@@ -199,10 +232,11 @@ def _read_manifest(path: Path | None) -> dict[tuple[str, int], dict[str, Any]]:
 
 def _settings(options: CleanOptions) -> dict[str, Any]:
     """The options that decide a clip's output, kept in the manifest: on resume a clip cleaned
-    with other settings (another ``--method``, ``--seed``, ``--smooth``...) is redone, not skipped."""
+    with other settings (another ``--method``, ``--seed``, ``--smooth``, ``--gains``...) is redone, not skipped."""
     return {
         "method": options.method, "seed": options.seed, "backend": options.backend, "to": options.to,
         "window_s": options.window_s, "smooth_hz": options.smooth_hz, "keep_failed": options.keep_failed,
+        "gains": options.gains,
     }
 
 

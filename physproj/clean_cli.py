@@ -49,6 +49,11 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
         help="low-pass the input at this cut-off before tracking, for jittery clips (default 0: off; "
         "it measured worse on real mocap)",
     )
+    c.add_argument(
+        "--gains", default="mocap", choices=("mocap", "generated"),
+        help="QP tracker gains: mocap (default) or generated, for diffusion output (no reference-acceleration "
+        "feed-forward, faster swing feet: 27 of 64 generated samples tracked against 9)",
+    )
     _add_read_options(c)
     c.set_defaults(func=cmd_clean)
 
@@ -73,6 +78,9 @@ def cmd_clean(a: argparse.Namespace) -> int:
     from .projection import smooth_option
 
     smooth_option(a.smooth)  # likewise --smooth
+    from .clean import check_gains
+
+    check_gains(a.gains, a.method, a.backend)  # and --gains
     report = Path(a.report) if a.report else None
     if report is not None and not (report.parent if str(report.parent) else Path(".")).is_dir():
         raise UsageError(f"{report}: report folder {report.parent} does not exist")
@@ -91,6 +99,7 @@ def cmd_clean(a: argparse.Namespace) -> int:
         progress=sys.stderr.isatty(),
         window_s=a.window,
         smooth_hz=a.smooth,
+        gains=a.gains,
     )
     summary = clean(a.inputs, a.output, opts, log=lambda s: print(s, file=sys.stderr) if sys.stderr.isatty() else None)
     if report is not None:

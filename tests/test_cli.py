@@ -152,6 +152,28 @@ def test_clean_window_option(tmp_path, walk_npz, capsys):
     assert len(err) == 1 and "window" in err[0] and not bad.exists()
 
 
+def test_clean_gains_option(tmp_path, walk_npz, capsys):
+    """``--gains generated`` reaches the QP (the output is project()'s with QPGains.generated(),
+    not the default one's); a method it does not tune is one line, exit 2, nothing written."""
+    from physproj.io import load
+    from physproj.projection import project
+    from physproj.trackers import QPGains
+
+    g = tmp_path / "g.npz"
+    assert main(["clean", str(walk_npz), "-o", str(g), "--method", "qp", "--gains", "generated"]) == 0
+    m = load(walk_npz)[0]
+    want = project(m, method="qp", metrics=False, gains=QPGains.generated())
+    mocap = project(m, method="qp", metrics=False)
+    q = np.load(g)["qpos"]
+    np.testing.assert_allclose(q, want.qpos, atol=1e-9)
+    assert np.abs(q[: len(mocap.qpos)] - mocap.qpos[: len(q)]).max() > 1e-3
+    capsys.readouterr()
+    bad = tmp_path / "bad.npz"
+    assert main(["clean", str(walk_npz), "-o", str(bad), "--method", "pd", "--gains", "generated"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--gains generated tunes the QP tracker" in err[0] and not bad.exists()
+
+
 def test_clean_smooth_option(tmp_path, walk_npz, capsys):
     """``--smooth HZ`` reaches the projection (the low-passed reference is tracked: the output
     differs from the unsmoothed one) and a bad value is one line, exit 2, nothing written."""
