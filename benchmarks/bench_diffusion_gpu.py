@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import math
+import os
 import platform
 import sys
 import time
@@ -154,7 +155,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--d", type=int, default=192)
     ap.add_argument("--layers", type=int, default=5)
     ap.add_argument("--mix", type=float, default=1e-3)
-    ap.add_argument("--workers", type=int, default=1, help="processes for the per-clip host preparation")
+    ap.add_argument("--workers", type=int, default=max(1, min(12, (os.cpu_count() or 1) - 2)),
+                    help="processes for the per-clip host preparation (default: the cores less two, at most 12; "
+                    "on the 16-core GPU host one process took 39 s of host preparation for 4 projections, 12 took 3.8 s)")
     ap.add_argument("--repeats", type=int, default=1, help="timed sampling runs per mode (the best is reported)")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
