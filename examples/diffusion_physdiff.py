@@ -225,10 +225,8 @@ class PhysicsProjector:
         self.kwargs = {"seed": seed} if method is None else {"method": method, "seed": seed}
         if smooth_hz:
             self.kwargs["smooth_hz"] = smooth_hz
-        if gains:
-            from physproj.trackers import QPGains
-
-            self.kwargs["gains"] = QPGains(**gains)
+        if gains is not None:
+            self.kwargs["gains"] = gains
         if "metrics" in inspect.signature(project).parameters:
             self.kwargs["metrics"] = False  # before/after scores: not needed here, they cost time
         self.calls = self.failures = 0
@@ -377,15 +375,17 @@ def main(argv=None) -> int:
         motion_projector = floor_snap
         proj_label = "floor-snap stand-in (kinematic, NOT physics)"
     elif project is not None:
-        if args.qp_gains is None:  # the generated-motion preset
-            from physproj.trackers import QPGains
+        import dataclasses
 
-            pre = QPGains.generated()
-            gains = {"pose_ff": pre.pose_ff, "swing": pre.swing}
+        from physproj.trackers import QPGains
+
+        if args.qp_gains is None:  # the generated-motion preset
+            gains = QPGains.generated()
         else:
-            gains = {k: float(v) for k, v in (g.split("=", 1) for g in args.qp_gains)}
+            gains = QPGains(**{k: float(v) for k, v in (g.split("=", 1) for g in args.qp_gains)})
         motion_projector = PhysicsProjector(project, args.method, args.seed, gains, args.smooth)
-        extra = f", gains=QPGains({', '.join(f'{k}={v:g}' for k, v in gains.items())})" if gains else ""
+        changed = {f.name: getattr(gains, f.name) for f in dataclasses.fields(gains) if getattr(gains, f.name) != getattr(QPGains(), f.name)}
+        extra = f", gains=QPGains({', '.join(f'{k}={v:g}' for k, v in changed.items())})" if changed else ""
         extra += f", smooth_hz={args.smooth:g}" if args.smooth else ""
         proj_label = f"{project_name}(method={args.method or 'default'}, seed={args.seed}{extra})"
     else:
@@ -414,7 +414,7 @@ def main(argv=None) -> int:
         t0 = time.time()
         post = [m.positions for m in motion_projector(codec.decode(x_plain[:P]))]
         c1 = counts()
-        post_ok = list(getattr(motion_projector, "tracked", [])[-P:]) if isinstance(motion_projector, PhysicsProjector) else []
+        post_ok = motion_projector.tracked[-P:] if isinstance(motion_projector, PhysicsProjector) else []
         failed["post"] = f"{c1[1] - c0[1]}/{c1[0] - c0[0]}" if isinstance(motion_projector, PhysicsProjector) else None
         t_post = time.time() - t0 + t_plain * P / args.num_samples
         log(f"post-hoc projection of {P} clips: {time.time() - t0:.1f} s")
@@ -438,7 +438,7 @@ def main(argv=None) -> int:
     def row(name, pos, emb, seconds, n_fid, dev=None, fails=None):
         r = {"n": len(pos), **physical(pos), "failed": fails}
         r["deviation_mm"] = dev
-        r["fid"] = fid(emb[:n_fid], e_held)
+        r["fid"] = fid(emb[:n_fid], e_held) if n_fid else None  # None: too few clips for a distance
         r["n_fid"] = n_fid
         r["diversity"] = diversity(emb, rng)
         r["s_per_clip"] = seconds / len(pos) if seconds is not None else None
@@ -458,11 +458,10 @@ def main(argv=None) -> int:
         if ok_idx:  # where the humanoid tracked the clip: what the projection itself changed
             sub_plain, sub_post = [plain[k] for k in ok_idx], [post[k] for k in ok_idx]
             n_ok = len(ok_idx)
-            row(f"no projection, the {n_ok} clips tracked post hoc", sub_plain, e_plain[ok_idx], None, n_ok)
-            row(f"post-hoc projection, the {n_ok} tracked clips", sub_post, embed(encoder, sub_post, mean, std), None, n_ok,
+            # a handful of clips: no distribution distance (n_fid None)
+            row(f"no projection, the {n_ok} clips tracked post hoc", sub_plain, e_plain[ok_idx], None, None)
+            row(f"post-hoc projection, the {n_ok} tracked clips", sub_post, embed(encoder, sub_post, mean, std), None, None,
                 mpjpe_mm(sub_post, sub_plain), "0/" + str(n_ok))
-            for name in (f"no projection, the {n_ok} clips tracked post hoc", f"post-hoc projection, the {n_ok} tracked clips"):
-                rows[name]["fid"] = None  # a handful of clips: no distribution distance
         row(f"PhysDiff: {PHYSDIFF_END} projections at the end of {DDIM_STEPS} DDIM steps", pd, embed(encoder, pd, mean, std), t_pd, P, mpjpe_mm(pd, plain[:P]), failed["pd"])
     else:
         rows["post-hoc projection"] = None

@@ -15,6 +15,7 @@ __all__ = ["add_clean_parser"]
 
 def add_clean_parser(sub: argparse._SubParsersAction) -> None:
     from .cli import _add_read_options
+    from .clean import GAIN_PRESETS
     from .projection import METHODS
 
     c = sub.add_parser(
@@ -50,7 +51,7 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
         "it measured worse on real mocap)",
     )
     c.add_argument(
-        "--gains", default="mocap", choices=("mocap", "generated"),
+        "--gains", default="mocap", choices=GAIN_PRESETS,
         help="QP tracker gains: mocap (default) or generated, for diffusion output (no reference-acceleration "
         "feed-forward, faster swing feet: 27 of 64 generated samples tracked against 9)",
     )

@@ -69,8 +69,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import mujoco
@@ -214,7 +213,7 @@ class QPGains:
         8 Hz tracked 28/50 + 25/34 sweep clips against 27/50 + 24/34 but moved the tracked clips'
         mean deviation from 89 / 89 to 142 / 128 mm; on the shared MDM outputs (48 clips of up
         to 6 s) 1 against 0 tracked. ``changes`` override fields."""
-        return dataclasses.replace(cls(pose_ff=0.0, swing=8.0), **changes)
+        return replace(cls(pose_ff=0.0, swing=8.0), **changes)
 
 
 @dataclass(frozen=True, eq=False)
