@@ -61,13 +61,18 @@ VARIANTS = {
     # not model options: backend capacities and the CUDA graph length
     "cap16x64": ("nconmax 32 -> 16, njmax 128 -> 64", {"nconmax": 16, "njmax": 64}),
     "chunk100": ("CUDA graph of 20 -> 100 steps", {"chunk": 100}),
-    "qpblock8": ("QP kernel 8 threads per block (QPOptions.block_dim; qp rows only)", {"qp_block": 8}),
-    "qpblock32": ("QP kernel 32 threads per block (the default)", {"qp_block": 32}),
-    "qpblock256": ("QP kernel 256 threads per block (Warp's default block)", {"qp_block": 256}),
+    # QPOptions fields (qp rows only)
+    "qpblock1": ("QP kernel 1 thread per block (QPOptions.block_dim)", {"qp": {"block_dim": 1}}),
+    "qpblock4": ("QP kernel 4 threads per block", {"qp": {"block_dim": 4}}),
+    "qpblock8": ("QP kernel 8 threads per block", {"qp": {"block_dim": 8}}),
+    "qpblock32": ("QP kernel 32 threads per block (the default)", {"qp": {"block_dim": 32}}),
+    "qpblock256": ("QP kernel 256 threads per block (Warp's default block)", {"qp": {"block_dim": 256}}),
+    "qpctrl6": ("QP solved every 6 steps instead of 3 (QPOptions.ctrl_every)", {"qp": {"ctrl_every": 6}}),
+    "qpsat4": ("at most 4 torque-limit rows instead of 12 (QPOptions.max_saturated)", {"qp": {"max_saturated": 4}}),
 }
 
 #: keys of VARIANTS that are track_batch_warp arguments rather than model options
-_RUN_KEYS = ("nconmax", "njmax", "chunk", "qp_block")
+_RUN_KEYS = ("nconmax", "njmax", "chunk", "qp")
 
 #: row labels -> (track_batch_warp method, extra options)
 LABELS = {"qp": ("qp", {}), "pd": ("pd", {}), "pd+balance": ("pd", {"balance": 1.0}), "pd+residual": ("pd+residual", {})}
@@ -251,11 +256,11 @@ def main(argv: list[str] | None = None) -> int:
         r = ref_for(kind, model)
         ro = _run_opts(variant, a)
         meth, extra = LABELS[m]
-        block = ro.pop("qp_block", None)
-        if block is not None:
+        qp_fields = ro.pop("qp", None)
+        if qp_fields is not None:
             from physproj.warp.qp import QPOptions
 
-            extra = {**extra, "qp_options": QPOptions(block_dim=int(block))}
+            extra = {**extra, "qp_options": QPOptions(**qp_fields)}
         t0 = time.perf_counter()
         res = pw.track_batch_warp([model] * B, [r] * B, method=meth, device=dev, graph=graph, **ro, **extra)
         wall = time.perf_counter() - t0
@@ -270,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
                 k = str(x.fail_reason).split(":")[0]
                 stops[k] = stops.get(k, 0) + 1
         first_fail = next((x.fail_reason for x in res if not x.success), None)
-        key = (kind, B, variant)
+        # the QP's own options leave the model and the bare step as they are
+        key = (kind, B, None if variant and set(VARIANTS[variant][1]) == {"qp"} else variant)
         if key not in bare_cache:
             bare_cache[key] = bare_step(
                 wp, mjw, model, r, B, a.bare_steps, dev, graph=graph, nconmax=ro["nconmax"], njmax=ro["njmax"]
@@ -345,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
             measure(m, kind, B)
     for v in variants:
         for m, kind in rows_wanted:
-            if (m, kind) in TRACKING_ROWS and (m == "qp" or "qp_block" not in VARIANTS[v][1]):
+            if (m, kind) in TRACKING_ROWS and (m == "qp" or "qp" not in VARIANTS[v][1]):
                 measure(m, kind, max(batches), v)
 
     text = render(rows, cpu_rows)

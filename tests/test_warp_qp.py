@@ -29,6 +29,7 @@ from physproj.humanoid import build_humanoid  # noqa: E402
 from physproj.procedural import generate  # noqa: E402
 from physproj.trackers import FailureCriteria, Reference  # noqa: E402
 from physproj.trackers.qp import QPGains  # noqa: E402
+from physproj.warp import _qp_kernels as QK  # noqa: E402
 from physproj.warp import track_batch_warp  # noqa: E402
 from physproj.warp.backend import make_batch_data, put_batched_model  # noqa: E402
 from physproj.warp.batch import _pd_default, _prepare  # noqa: E402
@@ -252,6 +253,57 @@ def test_qp_tracking_agrees_with_cpu_qp():
     assert abs(np.abs(r.torques).mean() - np.abs(cpu.torques).mean()) < 0.15 * np.abs(cpu.torques).mean()
     assert abs(r.worst_deviation - cpu.worst_deviation) < 0.010
     assert r.residual_force_max == 0.0
+
+
+@wp.kernel
+def _tree_factor_solve_kernel(H: wp.array3d(dtype=float), X: wp.array3d(dtype=float), parent: wp.array(dtype=int)):
+    w = wp.tid()
+    nv = H.shape[0]
+    QK._tree_factor(H, w, nv, parent)
+    for r in range(X.shape[0]):
+        QK._tree_solve(H, w, nv, parent, X, r)
+
+
+def test_tree_factorisation_solves_like_numpy():
+    """The QP's ``L^T D L`` factor on the kinematic tree's sparsity (``_tree_factor`` /
+    ``_tree_solve``) against ``numpy.linalg.solve`` on matrices built as the QP builds its
+    Hessian (diagonal + weighted outer products of body Jacobians from C MuJoCo), for the
+    procedural humanoid's 60 dofs: relative error within float32 round-off."""
+    hum, ref = _clip("walk", 0.2)
+    m = hum.model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(3)
+    nw = 3
+    Hs, Xs = [], []
+    for w in range(nw):
+        d.qpos[:] = ref.qpos_frames[0]
+        d.qpos[7:] += rng.normal(0, 0.2, m.nq - 7)
+        mujoco.mj_forward(m, d)
+        Hm = np.diag(rng.uniform(0.5, 5.0, m.nv))
+        for b in rng.choice(np.arange(1, m.nbody), 6, replace=False):
+            jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+            mujoco.mj_jacBody(m, d, jp, jr, int(b))
+            J = np.vstack([jp, jr])
+            Hm += rng.uniform(1.0, 10.0) * J.T @ J
+        Hs.append(Hm)
+        Xs.append(rng.normal(size=(4, m.nv)))
+    H = wp.array(np.stack(Hs, -1).astype(np.float32), dtype=float, device=DEV)
+    X = wp.array(np.stack(Xs, -1).astype(np.float32), dtype=float, device=DEV)
+    parent = wp.array(m.dof_parentid.astype(np.int32), dtype=int, device=DEV)
+    wp.launch(_tree_factor_solve_kernel, dim=nw, inputs=[H, X, parent], device=DEV)
+    got = X.numpy()
+    for w in range(nw):
+        want = np.linalg.solve(Hs[w], Xs[w].T).T
+        err = np.abs(got[:, :, w] - want).max() / np.abs(want).max()
+        assert err < 2e-3, (w, err)
+    # the pattern claim itself: fill outside ancestor chains would make the factor wrong
+    anc = np.zeros((m.nv, m.nv), bool)
+    for k in range(m.nv):
+        i = k
+        while i >= 0:
+            anc[k, i] = True
+            i = m.dof_parentid[i]
+    assert not np.any(np.abs(np.tril(Hs[0])[~anc]) > 1e-9)
 
 
 def test_qp_options_are_checked():

@@ -28,7 +28,9 @@ the joint rows, ``tau = (M qacc + c - sum_p J_p^T f_p)_joints``. ``Jdot qvel`` i
 regularisation (1e-8 per (N m)^2) and the convex-hull reduction of the support points.
 
 Solve, exactly for the qacc part: with ``H = diag(w) + w_q I + w_st sum J_p^T J_p + w_sw sum J_b^T
-J_b`` (Cholesky) and
+J_b`` (factored ``L^T D L`` on the kinematic tree's sparsity, as MuJoCo factors ``M``:
+:func:`_tree_factor`; every task row is one body's Jacobian, so ``H`` has ``M``'s pattern and
+the factor no fill-in) and
 the equality rows ``A qacc - D beta = -c`` (first the 6 root rows: ``A = M_r``, ``D = [J_p,r^T G]``,
 ``c = c_r``), ``u = H^-1 h``, ``Y = H^-1 A^T``, ``S = A Y`` (Cholesky), ``e = c + A u``, the best
 ``qacc`` for given forces is ``u - Y S^-1 (e - D beta)`` and the problem reduces to
@@ -48,7 +50,7 @@ the formulation in float64 on C MuJoCo lost a 3 s procedural walk at 2.2 s with 
 tracked it with the limits as constraints (DAQP), as the CPU QP does.
 
 Scratch (per world, global memory), **world index last** so that the threads of a warp (consecutive
-worlds) read consecutive addresses: ``H (nv, nv, nworld)`` (its Cholesky factor in place), ``U (1,
+worlds) read consecutive addresses: ``H (nv, nv, nworld)`` (its tree factor in place; only the tree pattern is touched), ``U (1,
 nv, nworld)`` (``h``, then ``u``), ``Jp (3 P, nv, nworld)``, ``Ae, Yt (NE, nv, nworld)``, ``De (NE,
 4 P, nworld)``, ``Zt (4 P, NE, nworld)``, ``Ls (NE, NE, nworld)``, ``ev (3, NE, nworld)`` (``c``,
 ``e``, ``lambda``), ``tq (1, nv, nworld)`` (joint torques), ``erow (NE, nworld)`` (actuator of each
@@ -106,6 +108,61 @@ def _chol_solve(L: wp.array3d(dtype=float), w: int, n: int, X: wp.array3d(dtype=
         for k in range(i + 1, n):
             s -= L[k, i, w] * X[r, k, w]
         X[r, i, w] = s / L[i, i, w]
+
+
+@wp.func
+def _tree_zero(H: wp.array3d(dtype=float), w: int, nv: int, dof_parentid: wp.array(dtype=int)):
+    """Zero the tree pattern of ``H[w]``: ``H[k, i]`` for ``i`` = ``k`` and its ancestor dofs."""
+    for k in range(nv):
+        i = k
+        while i >= 0:
+            H[k, i, w] = 0.0
+            i = dof_parentid[i]
+
+
+@wp.func
+def _tree_factor(H: wp.array3d(dtype=float), w: int, nv: int, dof_parentid: wp.array(dtype=int)):
+    """In-place ``H = L^T D L`` of a matrix with the kinematic tree's sparsity (``H[k, i] != 0``
+    only for ``i`` an ancestor dof of ``k`` or ``k`` itself; lower triangle stored), as MuJoCo's
+    ``mj_factorM``: no fill-in, ``sum_k depth_k^2`` operations instead of ``nv^3 / 6``. Afterwards
+    ``H[k, k] = D_k`` and ``H[k, i] = L_ki`` (unit diagonal). Every task Hessian here has this
+    pattern: each task row is one body's Jacobian, non-zero on the body's ancestor dofs only, which
+    lie on one chain of the tree."""
+    for kk in range(nv):
+        k = nv - 1 - kk
+        inv = 1.0 / wp.max(H[k, k, w], 1.0e-12)
+        i = dof_parentid[k]
+        while i >= 0:
+            tmp = H[k, i, w] * inv
+            j = i
+            while j >= 0:
+                H[i, j, w] = H[i, j, w] - tmp * H[k, j, w]
+                j = dof_parentid[j]
+            H[k, i, w] = tmp
+            i = dof_parentid[i]
+        H[k, k, w] = wp.max(H[k, k, w], 1.0e-12)
+
+
+@wp.func
+def _tree_solve(H: wp.array3d(dtype=float), w: int, nv: int, dof_parentid: wp.array(dtype=int), X: wp.array3d(dtype=float), r: int):
+    """``X[r, :nv, w] <- H^-1 X[r, :nv, w]`` with ``H[w]`` factored by :func:`_tree_factor`
+    (as MuJoCo's ``mj_solveM``: ``L^-T``, ``D^-1``, ``L^-1``)."""
+    for kk in range(nv):
+        k = nv - 1 - kk
+        xk = X[r, k, w]
+        i = dof_parentid[k]
+        while i >= 0:
+            X[r, i, w] = X[r, i, w] - H[k, i, w] * xk
+            i = dof_parentid[i]
+    for k in range(nv):
+        X[r, k, w] = X[r, k, w] / H[k, k, w]
+    for k in range(nv):
+        s = X[r, k, w]
+        i = dof_parentid[k]
+        while i >= 0:
+            s -= H[k, i, w] * X[r, i, w]
+            i = dof_parentid[i]
+        X[r, k, w] = s
 
 
 @wp.func
@@ -246,15 +303,19 @@ def _add_task_row(
     nv: int,
     weight: float,
     target: float,
+    dof_parentid: wp.array(dtype=int),
 ):
-    """Task row ``J[r] qacc = target`` with ``weight``: ``H += weight J_r^T J_r`` (lower triangle),
-    ``h += weight J_r^T target`` (``h`` in ``U[0]``); zero Jacobian entries skipped."""
+    """Task row ``J[r] qacc = target`` with ``weight``: ``H += weight J_r^T J_r`` (lower triangle,
+    on the tree pattern of :func:`_tree_factor`: a body's Jacobian row is non-zero on one chain of
+    ancestor dofs only), ``h += weight J_r^T target`` (``h`` in ``U[0]``); zero entries skipped."""
     for d in range(nv):
         jd = J[r, d, w]
         if jd != 0.0:
             U[0, d, w] += weight * jd * target
-            for c2 in range(d + 1):
+            c2 = d
+            while c2 >= 0:
                 H[d, c2, w] += weight * jd * J[r, c2, w]
+                c2 = dof_parentid[c2]
 
 
 @wp.func
@@ -371,6 +432,7 @@ def _qp_control(
     body_parentid: wp.array(dtype=int),
     dof_bodyid: wp.array(dtype=int),
     dof_jntid: wp.array(dtype=int),
+    dof_parentid: wp.array(dtype=int),
     actuator_trnid: wp.array(dtype=wp.vec2i),
     M_mulm_rowadr: wp.array(dtype=int),
     M_mulm_col: wp.array(dtype=int),
@@ -596,9 +658,7 @@ def _qp_control(
             shx = shx * step_max / nrm
             shy = shy * step_max / nrm
     # ---- pose / root tasks: H diagonal, h (in U)
-    for i in range(nv):
-        for j in range(nv):
-            H[i, j, w] = 0.0
+    _tree_zero(H, w, nv, dof_parentid)
     for jn in range(njnt):
         jt = jnt_type[jn]
         qa = jnt_qposadr[jn]
@@ -654,7 +714,7 @@ def _qp_control(
                 Jp[3 * k + i, d, w] = jp[i]
             vp += jp * qvel_in[w, d]
         for i in range(3):
-            _add_task_row(H, U, Jp, 3 * k + i, w, nv, w_stance, -k_stance * vp[i] - jdv[i])
+            _add_task_row(H, U, Jp, 3 * k + i, w, nv, w_stance, -k_stance * vp[i] - jdv[i], dof_parentid)
     # ---- swing bodies: 6-D pose toward the grounded, shifted reference pose
     for k in range(NBODY):
         b = cb_body_in[row, k]
@@ -700,10 +760,10 @@ def _qp_control(
                 ti = t_ang[i]
             else:
                 ti = t_lin[i - 3]
-            _add_task_row(H, U, Jb, i, w, nv, w_swing, ti)
+            _add_task_row(H, U, Jb, i, w, nv, w_swing, ti, dof_parentid)
     # ---- exact elimination of qacc
-    _cholesky(H, w, nv)
-    _chol_solve(H, w, nv, U, 0)
+    _tree_factor(H, w, nv, dof_parentid)
+    _tree_solve(H, w, nv, dof_parentid, U, 0)
     rd = root_dofadr
     mu = mu_in[row]
     for r in range(6):
@@ -714,7 +774,7 @@ def _qp_control(
         ev[0, r, w] = qfrc_bias_in[w, rd + r] - qfrc_passive_in[w, rd + r]
         for d in range(nv):
             Yt[r, d, w] = Ae[r, d, w]
-        _chol_solve(H, w, nv, Yt, r)
+        _tree_solve(H, w, nv, dof_parentid, Yt, r)
     NE = Ae.shape[0]
     ne = int(6)
     nit = int(0)
@@ -856,7 +916,7 @@ def _qp_control(
         erow[ne, w] = code
         for d in range(nv):
             Yt[ne, d, w] = Ae[ne, d, w]
-        _chol_solve(H, w, nv, Yt, ne)
+        _tree_solve(H, w, nv, dof_parentid, Yt, ne)
         ne += 1
     qp_iters_out[w] = nit
     qp_nsat_out[w] = ne - 6

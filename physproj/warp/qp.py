@@ -321,7 +321,7 @@ class DeviceQP:
             dim=dd.nworld,
             inputs=[
                 dm.jnt_type, dm.jnt_qposadr, dm.jnt_dofadr, dm.body_rootid, dm.body_isdofancestor, dm.body_parentid,
-                dm.dof_bodyid, dm.dof_jntid, dm.actuator_trnid,
+                dm.dof_bodyid, dm.dof_jntid, dm.dof_parentid, dm.actuator_trnid,
                 dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, int(mjm.njnt), int(root_body), int(root_dofadr),
                 dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.xipos, dd.subtree_com, dd.cdof, dd.cvel, dd.cdof_dot, dd.M, dd.qfrc_bias,
                 dd.qfrc_passive, dd.xquat, step, nstep, done, ref_row, ref_qpos, self.ref_qvel, self.ref_qacc, self.ref_com,
