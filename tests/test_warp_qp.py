@@ -354,11 +354,11 @@ def test_round_support_points_match_cpu_lowest_points():
 
 
 def test_device_replanning_after_drift():
-    """max_replans: with a tight drift limit (4 cm) the Warp QP fails on drift without re-planning;
+    """max_replans: with a tight drift limit (2 cm) the Warp QP fails on drift without re-planning;
     with it, each drift moves the rest of the reference to the humanoid and the run goes on in one
     continuous simulation (no jump of the root between steps), here to the end of the clip."""
     hum, ref = _clip("walk", 2.0)
-    crit = FailureCriteria(max_root_drift=0.04)
+    crit = FailureCriteria(max_root_drift=0.02)
     plain = track_batch_warp([hum.model], [ref], method="qp", criteria=crit, device=DEV)[0]
     assert not plain.success and plain.fail_reason.startswith("drift"), plain.fail_reason
     r = track_batch_warp([hum.model], [ref], method="qp", criteria=crit, max_replans=25, device=DEV)[0]

@@ -236,7 +236,8 @@ def _nnqp(
             if act[a // 4, w] != 0 and free[a, w] == 0:
                 g = rl[a, w]
                 for b in range(NB):
-                    g -= R[a, b, w] * beta[b, w]
+                    if beta[b, w] != 0.0:
+                        g -= R[a, b, w] * beta[b, w]
                 if g > best:
                     best = g
                     add = a
@@ -793,29 +794,31 @@ def _qp_control(
             ev[1, i, w] = ei
         _cholesky(Ls, w, ne)
         for a in range(NB):
-            for i in range(ne):
-                Zt[a, i, w] = De[i, a, w]
             if act[a // 4, w] != 0:
+                for i in range(ne):
+                    Zt[a, i, w] = De[i, a, w]
                 _chol_solve(Ls, w, ne, Zt, a)
-        # the reduced problem over beta
+        # the reduced problem over beta, on the active points' coefficients only (R symmetric; the
+        # entries of inactive points are never read: their beta is held at 0)
         for a in range(NB):
             ka = a // 4
+            if act[ka, w] == 0:
+                continue
             ga = _gen(mu, a % 4)
-            ra = float(0.0)
-            if act[ka, w] != 0:
-                ra = w_com / (m * m) * wp.dot(ga, need)
-                for i in range(ne):
-                    ra += Zt[a, i, w] * ev[1, i, w]
+            ra = w_com / (m * m) * wp.dot(ga, need)
+            for i in range(ne):
+                ra += Zt[a, i, w] * ev[1, i, w]
             rl[a, w] = ra
-            for bb in range(NB):
-                v = float(0.0)
-                if act[ka, w] != 0 and act[bb // 4, w] != 0:
-                    v = w_com / (m * m) * wp.dot(ga, _gen(mu, bb % 4))
-                    for i in range(ne):
-                        v += De[i, a, w] * Zt[bb, i, w]
+            for bb in range(a + 1):
+                if act[bb // 4, w] == 0:
+                    continue
+                v = w_com / (m * m) * wp.dot(ga, _gen(mu, bb % 4))
+                for i in range(ne):
+                    v += De[i, a, w] * Zt[bb, i, w]
                 if a == bb:
                     v += w_force
                 R[a, bb, w] = v
+                R[bb, a, w] = v
         nit += _nnqp(w, NB, R, rl, act, iters, beta_out, free, idx, Lf, z)
         # back-substitution: lambda = S^-1 (e - D beta), qacc = u - Y lambda, torques
         for i in range(ne):
