@@ -832,16 +832,20 @@ def _qp_control(
             for i in range(ne):
                 q -= Yt[i, d, w] * ev[2, i, w]
             qp_qacc_out[w, d] = q
+        for kp in range(P):  # each active point's force, once (in z: free after the solve)
+            if act[kp, w] != 0:
+                f = wp.vec3(0.0)
+                for j in range(4):
+                    f += _gen(mu, j) * beta_out[4 * kp + j, w]
+                for i in range(3):
+                    z[0, 3 * kp + i, w] = f[i]
         for d in range(nv):
             tau = qfrc_bias_in[w, d] - qfrc_passive_in[w, d]
             for kk in range(M_mulm_rowadr[d], M_mulm_rowadr[d + 1]):
                 tau += M_in[w, M_mulm_madr[kk]] * qp_qacc_out[w, M_mulm_col[kk]]
             for kp in range(P):
                 if act[kp, w] != 0:
-                    f = wp.vec3(0.0)
-                    for j in range(4):
-                        f += _gen(mu, j) * beta_out[4 * kp + j, w]
-                    tau -= Jp[3 * kp, d, w] * f[0] + Jp[3 * kp + 1, d, w] * f[1] + Jp[3 * kp + 2, d, w] * f[2]
+                    tau -= Jp[3 * kp, d, w] * z[0, 3 * kp, w] + Jp[3 * kp + 1, d, w] * z[0, 3 * kp + 1, w] + Jp[3 * kp + 2, d, w] * z[0, 3 * kp + 2, w]
             tq[0, d, w] = tau
         outer += 1
         if outer > 3 * NE:
