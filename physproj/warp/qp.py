@@ -57,12 +57,11 @@ class QPOptions:
     ``contact_tol``: support points below this height (m) carry force; ``mu_scale``: fraction of
     MuJoCo's friction coefficient the pyramids use (both the CPU QP's); ``max_saturated``: most
     actuators held at their torque limit as equality rows per solve (the rest are clipped);
-    ``block_dim``: CUDA threads per block of the QP kernel (one thread per world). Warp's default
-    block of 256 puts 256 worlds on one streaming multiprocessor and 1024 worlds on 4 of an
-    H100's 132; the QP thread is long and serial (~5 ms a solve measured on an H200), so worlds
-    are spread thin instead: 32 (one warp) puts 1024 worlds on 32 multiprocessors. Results do
-    not depend on it. Not yet measured against 256 (benchmarks/bench_warp.py ``--variants
-    qpblock8,qpblock32,qpblock256``); ignored on Warp's CPU device."""
+    ``block_dim``: CUDA threads per block of the QP kernel (one thread per world). The QP thread is
+    long, serial and diverges between worlds (active points, active-set iterations, limit rows),
+    so worlds are spread thin: measured on an H100, 1024 worlds, 2 s walk (benchmarks/results/
+    warp_h100.md, session 7): 129,249 world-steps/s with 1 thread per block, 55,335 with 32,
+    43,414 with Warp's default 256. Results do not depend on it; ignored on Warp's CPU device."""
 
     gains: QPGains = QPGains()
     weights: QPWeights = QPWeights(force=1.0e-5)
@@ -71,7 +70,7 @@ class QPOptions:
     contact_tol: float = 0.005
     mu_scale: float = 0.8
     max_saturated: int = 12
-    block_dim: int = 32
+    block_dim: int = 1
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.block_dim) <= 1024:
