@@ -54,7 +54,7 @@ def clips(name: str) -> list[Path]:
     return [f for f in sel if f.is_file()]
 
 
-_INT_OPTIONS = ("ctrl_every",)
+_INT_OPTIONS = ("ctrl_every", "hull")
 
 
 def _parse(items: list[str]) -> dict[str, float]:
@@ -81,7 +81,7 @@ def _one(args: tuple[Path, dict[str, float], dict[str, float], dict[str, float],
         from physproj.warp.qp import QPOptions
 
         base = QPOptions()
-        qo = {k: (int(v) if k in _INT_OPTIONS else v) for k, v in opts.items() if k in ("ctrl_every", "contact_tol", "mu_scale")}
+        qo = {k: (int(v) if k in _INT_OPTIONS else v) for k, v in opts.items() if k in ("ctrl_every", "contact_tol", "mu_scale", "hull")}
         opts = {k: v for k, v in opts.items() if k not in qo}
         if method in ("qp", "auto"):
             opts["qp_options"] = dataclasses.replace(

@@ -28,6 +28,7 @@ mjw = pytest.importorskip("mujoco_warp")
 from physproj.humanoid import build_humanoid  # noqa: E402
 from physproj.procedural import generate  # noqa: E402
 from physproj.trackers import FailureCriteria, Reference  # noqa: E402
+from physproj.trackers.contacts import _hull_xy  # noqa: E402
 from physproj.trackers.qp import QPGains  # noqa: E402
 from physproj.warp import _qp_kernels as QK  # noqa: E402
 from physproj.warp import track_batch_warp  # noqa: E402
@@ -69,12 +70,20 @@ def _reference_solution(m, c, q, v, t, opts, lo, hi):
     bits = int(qt.sup_bits[t])
     kc = t // opts.ctrl_every
     J, act = [], np.zeros(len(qt.pts_body), bool)
+    pos = np.array([d.xpos[b] + d.xmat[b].reshape(3, 3) @ loc for b, loc in zip(qt.pts_body, qt.pts_local)])
+    for k, col in enumerate(qt.pts_col):
+        act[k] = bool((bits >> int(col)) & 1) and pos[k, 2] <= opts.contact_tol
+    n_touching = int(act.sum())
+    if opts.hull:  # the CPU QP's reduction to each body's floor-plane hull vertices
+        for col in np.unique(qt.pts_col[act]):
+            sel = np.nonzero(act & (qt.pts_col == col))[0]
+            act[sel] = False
+            act[sel[_hull_xy(pos[sel])]] = True
     stance = 0
-    for k, (b, loc, col) in enumerate(zip(qt.pts_body, qt.pts_local, qt.pts_col)):
-        p = d.xpos[b] + d.xmat[b].reshape(3, 3) @ loc
-        if not (bits >> int(col)) & 1 or p[2] > opts.contact_tol:
+    for k, (b, col) in enumerate(zip(qt.pts_body, qt.pts_col)):
+        if not act[k]:
             continue
-        act[k] = True
+        p = pos[k]
         stance |= 1 << int(col)
         jp, jdp = np.zeros((3, nv)), np.zeros((3, nv))
         mujoco.mj_jac(m, d, jp, None, p, int(b))
@@ -139,7 +148,7 @@ def _reference_solution(m, c, q, v, t, opts, lo, hi):
         xx = np.concatenate([qa, be])
         return 0.5 * xx @ Pm @ xx + qv @ xx
 
-    return qacc, f, act, tau, objective, beta, nswing
+    return qacc, f, act, tau, objective, beta, nswing, n_touching
 
 
 @pytest.mark.parametrize("kind,frac,limit", [("stand", 0.5, 1.0), ("walk", 0.3, 1.0), ("walk", 0.3, 0.15)])
@@ -186,8 +195,9 @@ def test_qp_kernel_solves_the_qp(kind, frac, limit):
     mu = c.qp.mu
     G = np.array([[mu, -mu, 0, 0], [0, 0, mu, -mu], [1, 1, 1, 1]], float)
     for k in range(W):
-        qacc, f, act, tau, objective, beta, nswing = _reference_solution(m, c, q[k], v[k], t, opts, lo, hi)
+        qacc, f, act, tau, objective, beta, nswing, n_touching = _reference_solution(m, c, q[k], v[k], t, opts, lo, hi)
         assert (nswing > 0) == (kind == "walk"), nswing  # the walk's step is in single stance: a swing task
+        assert act.sum() < n_touching, (act.sum(), n_touching)  # the hull left interior points out
         assert act.sum() >= 4, "no support points: the test would not exercise the forces"
         np.testing.assert_array_equal(act_w[k].astype(bool)[: len(act)], act)
         bw = beta_w[k].reshape(-1, 4)[: len(act)][act]

@@ -16,7 +16,8 @@ of operations. Every ``ctrl_every`` steps, per world, over
 
 (``a* = a_ref + Kp e + Kd e_dot``; ``c = qfrc_bias - qfrc_passive``; ``P`` support points: the sole
 corners of the contact bodies that are scheduled down or landing within ``early_contact``, that
-MuJoCo has touching the floor (:func:`_touching`) and are within ``contact_tol`` of it). Every
+MuJoCo has touching the floor (:func:`_touching`) and are within ``contact_tol`` of it, reduced to
+each body's floor-plane convex hull vertices as in the CPU QP (:func:`_hull_filter`)). Every
 reference quantity is read through the world's re-anchoring transform ``shift`` (yaw, tx, ty; the
 monitor's re-plans, :func:`._kernels._xf_point`). As in the CPU QP: the CoM and root targets move by
 the low-passed offset of the stance feet from their reference positions (support anchoring, state
@@ -24,8 +25,8 @@ the low-passed offset of the stance feet from their reference positions (support
 ``step_adjust``, forward ``step_forward``, capped at ``step_max``; also in flight with
 ``flight_adjust``), grounded (a scheduled foot 2 mm into the floor). The joint torques follow from
 the joint rows, ``tau = (M qacc + c - sum_p J_p^T f_p)_joints``. ``Jdot qvel`` is MuJoCo Warp's
-``jac_dot_dof``. Not modelled: the CPU QP's weak angular-momentum task (weight 0.05), its torque
-regularisation (1e-8 per (N m)^2) and the convex-hull reduction of the support points.
+``jac_dot_dof``. Not modelled: the CPU QP's weak angular-momentum task (weight 0.05) and its torque
+regularisation (1e-8 per (N m)^2).
 
 Solve, exactly for the qacc part: with ``H = diag(w) + w_q I + w_st sum J_p^T J_p + w_sw sum J_b^T
 J_b`` (factored ``L^T D L`` on the kinematic tree's sparsity, as MuJoCo factors ``M``:
@@ -245,6 +246,65 @@ def _nnqp(
             return it
         free[add, w] = 1
     return it
+
+
+@wp.func
+def _hull_filter(
+    w: int, row: int, col: int, P: int, act: wp.array2d(dtype=int), pts_col_in: wp.array2d(dtype=int), Jp: wp.array3d(dtype=float)
+):
+    """Keep only the vertices of the floor-plane convex hull of contact body ``col``'s active
+    points (positions in ``Jp[3k:3k+3, 0, w]``), as the CPU QP's ``support_points(hull=True)``:
+    pyramids at the hull vertices span the same contact wrenches on a flat floor with fewer
+    variables. Gift wrapping from the lowest-x point (collinear points: the farthest one is the
+    vertex); all points stay when there are fewer than 4 or the hull has fewer than 3 vertices."""
+    n = int(0)
+    start = int(-1)
+    for k in range(P):
+        if act[k, w] != 0 and pts_col_in[row, k] == col:
+            n += 1
+            if start < 0:
+                start = k
+            else:
+                x = Jp[3 * k, 0, w]
+                y = Jp[3 * k + 1, 0, w]
+                sx = Jp[3 * start, 0, w]
+                sy = Jp[3 * start + 1, 0, w]
+                if x < sx or (x == sx and y < sy):
+                    start = k
+    if n < 4:
+        return
+    p = start
+    nh = int(0)
+    for _guard in range(n):
+        act[p, w] = 2
+        nh += 1
+        px = Jp[3 * p, 0, w]
+        py = Jp[3 * p + 1, 0, w]
+        q = int(-1)
+        for r in range(P):
+            if r == p or act[r, w] == 0 or pts_col_in[row, r] != col:
+                continue
+            if q < 0:
+                q = r
+                continue
+            qx = Jp[3 * q, 0, w] - px
+            qy = Jp[3 * q + 1, 0, w] - py
+            rx = Jp[3 * r, 0, w] - px
+            ry = Jp[3 * r + 1, 0, w] - py
+            turn = qx * ry - qy * rx
+            if turn < -1.0e-9 or (turn <= 1.0e-9 and rx * rx + ry * ry > qx * qx + qy * qy):
+                q = r
+        if q < 0 or q == start or act[q, w] == 2:
+            break
+        p = q
+    for k in range(P):
+        if act[k, w] != 0 and pts_col_in[row, k] == col:
+            if nh < 3:
+                act[k, w] = 1
+            elif act[k, w] == 2:
+                act[k, w] = 1
+            else:
+                act[k, w] = 0
 
 
 @wp.func
@@ -498,6 +558,7 @@ def _qp_control(
     w_qacc: float,
     pose_ff: float,
     contact_tol: float,
+    use_hull: int,
     ctrl_every: int,
     iters: int,
     w_swing: float,
@@ -584,9 +645,14 @@ def _qp_control(
         if p[2] > contact_tol:
             continue
         act[k, w] = 1
-        stance = stance | (1 << col)
-        zsum += p[2]
-        nact += 1
+    if use_hull != 0:
+        for col in range(NBODY):
+            _hull_filter(w, row, col, P, act, pts_col_in, Jp)
+    for k in range(P):
+        if act[k, w] != 0:
+            stance = stance | (1 << pts_col_in[row, k])
+            zsum += Jp[3 * k + 2, 0, w]
+            nact += 1
     # ---- support anchoring: low-passed offset of the scheduled stance feet from the reference
     ab = stance & sched_bits_in[row, t]
     meas = wp.vec3(0.0)

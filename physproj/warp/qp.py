@@ -61,7 +61,10 @@ class QPOptions:
     long, serial and diverges between worlds (active points, active-set iterations, limit rows),
     so worlds are spread thin: measured on an H100, 1024 worlds, 2 s walk (benchmarks/results/
     warp_h100.md, session 7): 129,249 world-steps/s with 1 thread per block, 55,335 with 32,
-    43,414 with Warp's default 256. Results do not depend on it; ignored on Warp's CPU device."""
+    43,414 with Warp's default 256. Results do not depend on it; ignored on Warp's CPU device;
+    ``hull``: only the vertices of each contact body's floor-plane convex hull of touching corners
+    carry force, as in the CPU QP (pyramids there span the same wrenches with fewer variables; a
+    2 s walk: 6.3 instead of 8.3 points, 4.9 instead of 5.8 active-set iterations per solve)."""
 
     gains: QPGains = QPGains()
     weights: QPWeights = QPWeights(force=1.0e-5)
@@ -71,6 +74,7 @@ class QPOptions:
     mu_scale: float = 0.8
     max_saturated: int = 12
     block_dim: int = 1
+    hull: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.block_dim) <= 1024:
@@ -328,7 +332,7 @@ class DeviceQP:
                 sched_bits, self.w_dof, self.kp_dof, self.kd_dof, self.pts_body, self.pts_local, self.pts_col, self.pts_kind, self.pts_geom, dd.geom_xpos, dd.geom_xmat, self.mu,
                 self.mass, self.body_mass, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, float(self.com_kp),
                 float(self.com_kd), float(w.com), float(w.stance), float(g.stance_damping), float(w.force),
-                float(w.qacc), float(g.pose_ff), float(o.contact_tol), int(o.ctrl_every), int(o.iters),
+                float(w.qacc), float(g.pose_ff), float(o.contact_tol), int(bool(o.hull)), int(o.ctrl_every), int(o.iters),
                 float(w.swing), float(ksp), float(ksd), float(g.step_adjust), float(g.step_adjust_forward),
                 float(g.step_adjust_max), int(bool(g.flight_adjust)), float(g.anchor), float(self.anchor_alpha),
                 float(g.anchor_swing), shift if shift is not None else wp.zeros(dd.nworld, dtype=wp.vec4), self.touch, self.H,
