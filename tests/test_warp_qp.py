@@ -316,6 +316,56 @@ def test_tree_factorisation_solves_like_numpy():
     assert not np.any(np.abs(np.tril(Hs[0])[~anc]) > 1e-9)
 
 
+@wp.kernel
+def _nnqp_kernel(
+    R: wp.array3d(dtype=float), rl: wp.array2d(dtype=float), act: wp.array2d(dtype=int), beta: wp.array2d(dtype=float),
+    free: wp.array2d(dtype=int), idx: wp.array2d(dtype=int), Lf: wp.array3d(dtype=float), z: wp.array3d(dtype=float),
+    its: wp.array(dtype=int),
+):
+    w = wp.tid()
+    its[w] = QK._nnqp(w, R.shape[0], R, rl, act, 64, beta, free, idx, Lf, z)
+
+
+@pytest.mark.parametrize("warm", [False, True])
+def test_active_set_force_solve_reaches_the_optimum(warm):
+    """The QP's bound-constrained solve over the force coefficients (``_nnqp``, Lawson-Hanson with
+    the factor grown by a row per freed variable) on 64 random problems like the QP's (rank-deficient
+    plus a small ridge, 16 points of which ~60 % active, cold and warm started) against
+    ``scipy.optimize.nnls`` in float64: objective within 1e-5 relative of the optimum, every
+    coefficient >= 0, inactive points' coefficients 0."""
+    from scipy.optimize import nnls
+
+    rng = np.random.default_rng(11)
+    P, NB, nw = 16, 64, 64
+    Rs = np.zeros((NB, NB, nw))
+    rls = rng.normal(size=(NB, nw)) * 3.0
+    acts = (rng.random((P, nw)) < 0.6).astype(np.int32)
+    for w in range(nw):
+        A = rng.normal(size=(12, NB))
+        Rs[:, :, w] = A.T @ A + 1e-2 * np.eye(NB)
+    beta0 = np.abs(rng.normal(size=(NB, nw))) * (rng.random((NB, nw)) < 0.3) if warm else np.zeros((NB, nw))
+    f32 = np.float32
+    beta = wp.array(beta0.astype(f32), dtype=float, device=DEV)
+    its = wp.zeros(nw, dtype=int, device=DEV)
+    wp.launch(
+        _nnqp_kernel, dim=nw, device=DEV,
+        inputs=[wp.array(Rs.astype(f32), dtype=float, device=DEV), wp.array(rls.astype(f32), dtype=float, device=DEV),
+                wp.array(acts, dtype=int, device=DEV), beta, wp.zeros((NB, nw), dtype=int, device=DEV),
+                wp.zeros((NB, nw), dtype=int, device=DEV), wp.zeros((NB, NB, nw), dtype=float, device=DEV),
+                wp.zeros((1, NB, nw), dtype=float, device=DEV), its],
+    )
+    b = beta.numpy().astype(np.float64)
+    assert np.all(its.numpy() < 64)
+    for w in range(nw):
+        a = np.repeat(acts[:, w].astype(bool), 4)
+        L = np.linalg.cholesky(Rs[np.ix_(a, a)][:, :, w])
+        x, _ = nnls(L.T, np.linalg.solve(L, rls[a, w]), maxiter=2000)
+        opt = 0.5 * x @ Rs[np.ix_(a, a)][:, :, w] @ x - rls[a, w] @ x
+        got = 0.5 * b[:, w] @ Rs[:, :, w] @ b[:, w] - rls[:, w] @ b[:, w]
+        assert got <= opt + 1e-5 * abs(opt), (w, got, opt)
+        assert np.all(b[:, w] >= 0.0) and np.all(b[~a, w] == 0.0)
+
+
 def test_qp_options_are_checked():
     from physproj.errors import UsageError
 

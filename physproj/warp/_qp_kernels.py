@@ -183,7 +183,9 @@ def _nnqp(
     """``min 1/2 b^T R b - r^T b`` s.t. ``b >= 0`` (variables of inactive points fixed at 0) by a
     primal active-set method (Lawson-Hanson), warm-started from ``beta``: solve the free
     variables' system (Cholesky); if a variable would turn negative, step to the bound and fix
-    it there; otherwise free the bound variable whose gradient most wants it to grow. Returns the
+    it there; otherwise free the bound variable whose gradient most wants it to grow. The free set
+    is kept in the order freed, so a freed variable extends the factor by one row (O(nf^2)); only a
+    variable leaving the set makes it factor again (O(nf^3)). Returns the
     number of iterations (``max_iter`` if the KKT conditions were not met)."""
     scale = float(0.0)
     for a in range(NB):
@@ -195,20 +197,25 @@ def _nnqp(
             free[a, w] = int(beta[a, w] > 0.0)
             scale = wp.max(scale, wp.abs(rl[a, w]))
     tol = 1.0e-6 * scale
+    # free set in idx[:nf] (in the order freed); Lf[:nf, :nf] its Cholesky factor while ``fresh``
+    nf = int(0)
+    for a in range(NB):
+        if free[a, w] != 0:
+            idx[nf, w] = a
+            nf += 1
+    fresh = int(nf == 0)
     it = int(0)
     while it < max_iter:
         it += 1
-        nf = int(0)
-        for a in range(NB):
-            if free[a, w] != 0:
-                idx[nf, w] = a
-                nf += 1
         if nf > 0:
+            if fresh == 0:
+                for i in range(nf):
+                    for j in range(i + 1):
+                        Lf[i, j, w] = R[idx[i, w], idx[j, w], w]
+                _cholesky(Lf, w, nf)
+                fresh = 1
             for i in range(nf):
-                for j in range(i + 1):
-                    Lf[i, j, w] = R[idx[i, w], idx[j, w], w]
                 z[0, i, w] = rl[idx[i, w], w]
-            _cholesky(Lf, w, nf)
             _chol_solve(Lf, w, nf, z, 0)
             alpha = float(1.0)
             blocked = int(-1)
@@ -221,13 +228,19 @@ def _nnqp(
                         alpha = wp.min(ratio, alpha)
                         blocked = i
             if blocked >= 0:
+                keep = int(0)
                 for i in range(nf):
                     a = idx[i, w]
                     nb = beta[a, w] + alpha * (z[0, i, w] - beta[a, w])
                     if i == blocked or nb <= 0.0:
                         nb = 0.0
                         free[a, w] = 0
+                    else:
+                        idx[keep, w] = a
+                        keep += 1
                     beta[a, w] = nb
+                nf = keep
+                fresh = int(nf == 0)  # variables left the set: factor again
                 continue
             for i in range(nf):
                 beta[idx[i, w], w] = z[0, i, w]
@@ -245,6 +258,18 @@ def _nnqp(
         if add < 0:
             return it
         free[add, w] = 1
+        if fresh != 0:  # one more row of the factor instead of factoring the grown set again
+            for j in range(nf):
+                sj = R[add, idx[j, w], w]
+                for k in range(j):
+                    sj -= Lf[nf, k, w] * Lf[j, k, w]
+                Lf[nf, j, w] = sj / Lf[j, j, w]
+            dd = R[add, add, w]
+            for k in range(nf):
+                dd -= Lf[nf, k, w] * Lf[nf, k, w]
+            Lf[nf, nf, w] = wp.sqrt(wp.max(dd, 1.0e-12))
+        idx[nf, w] = add
+        nf += 1
     return it
 
 
