@@ -183,7 +183,7 @@ def test_qp_kernel_solves_the_qp(kind, frac, limit):
             wp.zeros(W, dtype=int), wp.zeros(W, dtype=int), A1(ref.qpos), A1(c.sched_bits, int), A1(c.act_coef, wp.vec3),
             A1(limit * c.ctrl_lo), A1(limit * c.ctrl_hi), A1(c.force_per_ctrl), rec,
         )
-        qacc_w, beta_w, act_w, force_w = dqp.qacc.numpy(), dqp.beta.numpy().T, dqp.act.numpy().T, rec.numpy()[:, t]  # world-last scratch
+        qacc_w, beta_w, act_w, force_w = dqp.qacc.numpy(), dqp.beta.numpy(), dqp.act.numpy(), rec.numpy()[:, t]  # world-first scratch
         nsat = dqp.nsat.numpy()
     mg = c.qp.mass * 9.81
     Pmap = lay.force_to_dof
@@ -268,9 +268,9 @@ def test_qp_tracking_agrees_with_cpu_qp():
 @wp.kernel
 def _tree_factor_solve_kernel(H: wp.array3d(dtype=float), X: wp.array3d(dtype=float), parent: wp.array(dtype=int)):
     w = wp.tid()
-    nv = H.shape[0]
+    nv = H.shape[1]
     QK._tree_factor(H, w, nv, parent)
-    for r in range(X.shape[0]):
+    for r in range(X.shape[1]):
         QK._tree_solve(H, w, nv, parent, X, r)
 
 
@@ -297,14 +297,14 @@ def test_tree_factorisation_solves_like_numpy():
             Hm += rng.uniform(1.0, 10.0) * J.T @ J
         Hs.append(Hm)
         Xs.append(rng.normal(size=(4, m.nv)))
-    H = wp.array(np.stack(Hs, -1).astype(np.float32), dtype=float, device=DEV)
-    X = wp.array(np.stack(Xs, -1).astype(np.float32), dtype=float, device=DEV)
+    H = wp.array(np.stack(Hs).astype(np.float32), dtype=float, device=DEV)  # world first, as the QP's scratch
+    X = wp.array(np.stack(Xs).astype(np.float32), dtype=float, device=DEV)
     parent = wp.array(m.dof_parentid.astype(np.int32), dtype=int, device=DEV)
     wp.launch(_tree_factor_solve_kernel, dim=nw, inputs=[H, X, parent], device=DEV)
     got = X.numpy()
     for w in range(nw):
         want = np.linalg.solve(Hs[w], Xs[w].T).T
-        err = np.abs(got[:, :, w] - want).max() / np.abs(want).max()
+        err = np.abs(got[w] - want).max() / np.abs(want).max()
         assert err < 2e-3, (w, err)
     # the pattern claim itself: fill outside ancestor chains would make the factor wrong
     anc = np.zeros((m.nv, m.nv), bool)
@@ -323,7 +323,7 @@ def _nnqp_kernel(
     its: wp.array(dtype=int),
 ):
     w = wp.tid()
-    its[w] = QK._nnqp(w, R.shape[0], R, rl, act, 64, beta, free, idx, Lf, z)
+    its[w] = QK._nnqp(w, R.shape[1], R, rl, act, 64, beta, free, idx, Lf, z)
 
 
 @pytest.mark.parametrize("warm", [False, True])
@@ -345,16 +345,16 @@ def test_active_set_force_solve_reaches_the_optimum(warm):
         Rs[:, :, w] = A.T @ A + 1e-2 * np.eye(NB)
     beta0 = np.abs(rng.normal(size=(NB, nw))) * (rng.random((NB, nw)) < 0.3) if warm else np.zeros((NB, nw))
     f32 = np.float32
-    beta = wp.array(beta0.astype(f32), dtype=float, device=DEV)
+    beta = wp.array(beta0.T.astype(f32), dtype=float, device=DEV)  # world-first scratch
     its = wp.zeros(nw, dtype=int, device=DEV)
     wp.launch(
         _nnqp_kernel, dim=nw, device=DEV,
-        inputs=[wp.array(Rs.astype(f32), dtype=float, device=DEV), wp.array(rls.astype(f32), dtype=float, device=DEV),
-                wp.array(acts, dtype=int, device=DEV), beta, wp.zeros((NB, nw), dtype=int, device=DEV),
-                wp.zeros((NB, nw), dtype=int, device=DEV), wp.zeros((NB, NB, nw), dtype=float, device=DEV),
-                wp.zeros((1, NB, nw), dtype=float, device=DEV), its],
+        inputs=[wp.array(np.moveaxis(Rs, -1, 0).astype(f32), dtype=float, device=DEV), wp.array(rls.T.astype(f32), dtype=float, device=DEV),
+                wp.array(np.ascontiguousarray(acts.T), dtype=int, device=DEV), beta, wp.zeros((nw, NB), dtype=int, device=DEV),
+                wp.zeros((nw, NB), dtype=int, device=DEV), wp.zeros((nw, NB, NB), dtype=float, device=DEV),
+                wp.zeros((nw, 1, NB), dtype=float, device=DEV), its],
     )
-    b = beta.numpy().astype(np.float64)
+    b = beta.numpy().T.astype(np.float64)
     assert np.all(its.numpy() < 64)
     for w in range(nw):
         a = np.repeat(acts[:, w].astype(bool), 4)

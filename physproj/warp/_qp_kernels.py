@@ -43,21 +43,24 @@ still left qacc 3e-3 off DAQP's optimum (100 sweeps: 3e-2).
 
 Torque limits: after a solve, the actuator that exceeds its limit most becomes one more equality
 row (its torque at the limit: ``A_i = coef M_j``, ``D_i = coef (J^T G)_j``, ``c_i = coef c_j -
-limit``) and the problem is solved again, up to ``NE - 6`` such rows (``NE = Ae.shape[0]``); a row
+limit``) and the problem is solved again, up to ``NE - 6`` such rows (``NE = Ae.shape[1]``); a row
 whose multiplier says the limit holds the torque back from the optimum is released again (an
 active-set method on the limits, at most ``3 NE`` re-solves); what still exceeds is clipped.
 Clipping alone, without the rows, breaks the root balance the QP planned: without swing tasks
 the formulation in float64 on C MuJoCo lost a 3 s procedural walk at 2.2 s with clipping and
 tracked it with the limits as constraints (DAQP), as the CPU QP does.
 
-Scratch (per world, global memory), **world index last** so that the threads of a warp (consecutive
-worlds) read consecutive addresses: ``H (nv, nv, nworld)`` (its tree factor in place; only the tree pattern is touched), ``U (1,
-nv, nworld)`` (``h``, then ``u``), ``Jp (3 P, nv, nworld)``, ``Ae, Yt (NE, nv, nworld)``, ``De (NE,
-4 P, nworld)``, ``Zt (4 P, NE, nworld)``, ``Ls (NE, NE, nworld)``, ``ev (3, NE, nworld)`` (``c``,
-``e``, ``lambda``), ``tq (1, nv, nworld)`` (joint torques), ``erow (NE, nworld)`` (actuator of each
-limit row), ``R (4 P, 4 P, nworld)``, ``rl (4 P, nworld)``, ``free, idx (4 P, nworld)``, ``Lf (4 P,
-4 P, nworld)``, ``z (1, 4 P, nworld)``, ``Jb (6, nv, nworld)``; state: ``beta (4 P, nworld)``,
-``anchor (nworld,)``; outputs: ``qp_qacc (nworld, nv)`` (the last solution), ``qp_iters``
+Scratch (per world, global memory), **world index first**: each world's scratch is contiguous, so
+the one thread that works on it (``QPOptions.block_dim`` 1: one world per warp) reads neighbouring
+addresses from the same cache sectors; with the world index last (sessions 5-7), consecutive worlds
+were adjacent and each of a thread's accesses touched its own sector. ``H (nworld, nv, nv)`` (its
+tree factor in place; only the tree pattern is touched), ``U (nworld, 1, nv)`` (``h``, then ``u``),
+``Jp (nworld, 3 P, nv)``, ``Ae, Yt (nworld, NE, nv)``, ``De (nworld, NE, 4 P)``, ``Zt (nworld, 4 P,
+NE)``, ``Ls (nworld, NE, NE)``, ``ev (nworld, 3, NE)`` (``c``, ``e``, ``lambda``), ``tq (nworld, 1,
+nv)`` (joint torques), ``erow (nworld, NE)`` (actuator of each limit row), ``R (nworld, 4 P, 4 P)``,
+``rl (nworld, 4 P)``, ``free, idx (nworld, 4 P)``, ``Lf (nworld, 4 P, 4 P)``, ``z (nworld, 1, 4 P)``,
+``Jb (nworld, 6, nv)``, ``touch (nworld, B)``; state: ``beta (nworld, 4 P)``, ``anchor (nworld,)``;
+outputs: ``qp_qacc (nworld, nv)`` (the last solution), ``qp_iters``
 (active-set iterations), ``qp_nsat`` (limit rows added).
 """
 
@@ -81,34 +84,34 @@ from ._kernels import (
 
 @wp.func
 def _cholesky(A: wp.array3d(dtype=float), w: int, n: int):
-    """In-place lower Cholesky factor of ``A[:n, :n, w]`` (only the lower triangle is read)."""
+    """In-place lower Cholesky factor of ``A[w, :n, :n]`` (only the lower triangle is read)."""
     for j in range(n):
-        s = A[j, j, w]
+        s = A[w, j, j]
         for k in range(j):
-            s -= A[j, k, w] * A[j, k, w]
+            s -= A[w, j, k] * A[w, j, k]
         s = wp.sqrt(wp.max(s, 1.0e-12))
-        A[j, j, w] = s
+        A[w, j, j] = s
         for i in range(j + 1, n):
-            a = A[i, j, w]
+            a = A[w, i, j]
             for k in range(j):
-                a -= A[i, k, w] * A[j, k, w]
-            A[i, j, w] = a / s
+                a -= A[w, i, k] * A[w, j, k]
+            A[w, i, j] = a / s
 
 
 @wp.func
 def _chol_solve(L: wp.array3d(dtype=float), w: int, n: int, X: wp.array3d(dtype=float), r: int):
-    """``X[r, :n, w] <- (L L^T)^-1 X[r, :n, w]`` with ``L = L[w]`` from :func:`_cholesky`."""
+    """``X[w, r, :n] <- (L L^T)^-1 X[w, r, :n]`` with ``L = L[w]`` from :func:`_cholesky`."""
     for i in range(n):
-        s = X[r, i, w]
+        s = X[w, r, i]
         for k in range(i):
-            s -= L[i, k, w] * X[r, k, w]
-        X[r, i, w] = s / L[i, i, w]
+            s -= L[w, i, k] * X[w, r, k]
+        X[w, r, i] = s / L[w, i, i]
     for ii in range(n):
         i = n - 1 - ii
-        s = X[r, i, w]
+        s = X[w, r, i]
         for k in range(i + 1, n):
-            s -= L[k, i, w] * X[r, k, w]
-        X[r, i, w] = s / L[i, i, w]
+            s -= L[w, k, i] * X[w, r, k]
+        X[w, r, i] = s / L[w, i, i]
 
 
 @wp.func
@@ -117,7 +120,7 @@ def _tree_zero(H: wp.array3d(dtype=float), w: int, nv: int, dof_parentid: wp.arr
     for k in range(nv):
         i = k
         while i >= 0:
-            H[k, i, w] = 0.0
+            H[w, k, i] = 0.0
             i = dof_parentid[i]
 
 
@@ -131,39 +134,39 @@ def _tree_factor(H: wp.array3d(dtype=float), w: int, nv: int, dof_parentid: wp.a
     lie on one chain of the tree."""
     for kk in range(nv):
         k = nv - 1 - kk
-        inv = 1.0 / wp.max(H[k, k, w], 1.0e-12)
+        inv = 1.0 / wp.max(H[w, k, k], 1.0e-12)
         i = dof_parentid[k]
         while i >= 0:
-            tmp = H[k, i, w] * inv
+            tmp = H[w, k, i] * inv
             j = i
             while j >= 0:
-                H[i, j, w] = H[i, j, w] - tmp * H[k, j, w]
+                H[w, i, j] = H[w, i, j] - tmp * H[w, k, j]
                 j = dof_parentid[j]
-            H[k, i, w] = tmp
+            H[w, k, i] = tmp
             i = dof_parentid[i]
-        H[k, k, w] = wp.max(H[k, k, w], 1.0e-12)
+        H[w, k, k] = wp.max(H[w, k, k], 1.0e-12)
 
 
 @wp.func
 def _tree_solve(H: wp.array3d(dtype=float), w: int, nv: int, dof_parentid: wp.array(dtype=int), X: wp.array3d(dtype=float), r: int):
-    """``X[r, :nv, w] <- H^-1 X[r, :nv, w]`` with ``H[w]`` factored by :func:`_tree_factor`
+    """``X[w, r, :nv] <- H^-1 X[w, r, :nv]`` with ``H[w]`` factored by :func:`_tree_factor`
     (as MuJoCo's ``mj_solveM``: ``L^-T``, ``D^-1``, ``L^-1``)."""
     for kk in range(nv):
         k = nv - 1 - kk
-        xk = X[r, k, w]
+        xk = X[w, r, k]
         i = dof_parentid[k]
         while i >= 0:
-            X[r, i, w] = X[r, i, w] - H[k, i, w] * xk
+            X[w, r, i] = X[w, r, i] - H[w, k, i] * xk
             i = dof_parentid[i]
     for k in range(nv):
-        X[r, k, w] = X[r, k, w] / H[k, k, w]
+        X[w, r, k] = X[w, r, k] / H[w, k, k]
     for k in range(nv):
-        s = X[r, k, w]
+        s = X[w, r, k]
         i = dof_parentid[k]
         while i >= 0:
-            s -= H[k, i, w] * X[r, i, w]
+            s -= H[w, k, i] * X[w, r, i]
             i = dof_parentid[i]
-        X[r, k, w] = s
+        X[w, r, k] = s
 
 
 @wp.func
@@ -189,19 +192,19 @@ def _nnqp(
     number of iterations (``max_iter`` if the KKT conditions were not met)."""
     scale = float(0.0)
     for a in range(NB):
-        if act[a // 4, w] == 0:
-            beta[a, w] = 0.0
-            free[a, w] = 0
+        if act[w, a // 4] == 0:
+            beta[w, a] = 0.0
+            free[w, a] = 0
         else:
-            beta[a, w] = wp.max(beta[a, w], 0.0)
-            free[a, w] = int(beta[a, w] > 0.0)
-            scale = wp.max(scale, wp.abs(rl[a, w]))
+            beta[w, a] = wp.max(beta[w, a], 0.0)
+            free[w, a] = int(beta[w, a] > 0.0)
+            scale = wp.max(scale, wp.abs(rl[w, a]))
     tol = 1.0e-6 * scale
     # free set in idx[:nf] (in the order freed); Lf[:nf, :nf] its Cholesky factor while ``fresh``
     nf = int(0)
     for a in range(NB):
-        if free[a, w] != 0:
-            idx[nf, w] = a
+        if free[w, a] != 0:
+            idx[w, nf] = a
             nf += 1
     fresh = int(nf == 0)
     it = int(0)
@@ -211,18 +214,18 @@ def _nnqp(
             if fresh == 0:
                 for i in range(nf):
                     for j in range(i + 1):
-                        Lf[i, j, w] = R[idx[i, w], idx[j, w], w]
+                        Lf[w, i, j] = R[w, idx[w, i], idx[w, j]]
                 _cholesky(Lf, w, nf)
                 fresh = 1
             for i in range(nf):
-                z[0, i, w] = rl[idx[i, w], w]
+                z[w, 0, i] = rl[w, idx[w, i]]
             _chol_solve(Lf, w, nf, z, 0)
             alpha = float(1.0)
             blocked = int(-1)
             for i in range(nf):
-                zi = z[0, i, w]
+                zi = z[w, 0, i]
                 if zi <= 0.0:
-                    bi = beta[idx[i, w], w]
+                    bi = beta[w, idx[w, i]]
                     ratio = bi / (bi - zi)
                     if ratio < alpha or blocked < 0:
                         alpha = wp.min(ratio, alpha)
@@ -230,45 +233,45 @@ def _nnqp(
             if blocked >= 0:
                 keep = int(0)
                 for i in range(nf):
-                    a = idx[i, w]
-                    nb = beta[a, w] + alpha * (z[0, i, w] - beta[a, w])
+                    a = idx[w, i]
+                    nb = beta[w, a] + alpha * (z[w, 0, i] - beta[w, a])
                     if i == blocked or nb <= 0.0:
                         nb = 0.0
-                        free[a, w] = 0
+                        free[w, a] = 0
                     else:
-                        idx[keep, w] = a
+                        idx[w, keep] = a
                         keep += 1
-                    beta[a, w] = nb
+                    beta[w, a] = nb
                 nf = keep
                 fresh = int(nf == 0)  # variables left the set: factor again
                 continue
             for i in range(nf):
-                beta[idx[i, w], w] = z[0, i, w]
+                beta[w, idx[w, i]] = z[w, 0, i]
         best = tol
         add = int(-1)
         for a in range(NB):
-            if act[a // 4, w] != 0 and free[a, w] == 0:
-                g = rl[a, w]
+            if act[w, a // 4] != 0 and free[w, a] == 0:
+                g = rl[w, a]
                 for b in range(NB):
-                    if beta[b, w] != 0.0:
-                        g -= R[a, b, w] * beta[b, w]
+                    if beta[w, b] != 0.0:
+                        g -= R[w, a, b] * beta[w, b]
                 if g > best:
                     best = g
                     add = a
         if add < 0:
             return it
-        free[add, w] = 1
+        free[w, add] = 1
         if fresh != 0:  # one more row of the factor instead of factoring the grown set again
             for j in range(nf):
-                sj = R[add, idx[j, w], w]
+                sj = R[w, add, idx[w, j]]
                 for k in range(j):
-                    sj -= Lf[nf, k, w] * Lf[j, k, w]
-                Lf[nf, j, w] = sj / Lf[j, j, w]
-            dd = R[add, add, w]
+                    sj -= Lf[w, nf, k] * Lf[w, j, k]
+                Lf[w, nf, j] = sj / Lf[w, j, j]
+            dd = R[w, add, add]
             for k in range(nf):
-                dd -= Lf[nf, k, w] * Lf[nf, k, w]
-            Lf[nf, nf, w] = wp.sqrt(wp.max(dd, 1.0e-12))
-        idx[nf, w] = add
+                dd -= Lf[w, nf, k] * Lf[w, nf, k]
+            Lf[w, nf, nf] = wp.sqrt(wp.max(dd, 1.0e-12))
+        idx[w, nf] = add
         nf += 1
     return it
 
@@ -278,22 +281,22 @@ def _hull_filter(
     w: int, row: int, col: int, P: int, act: wp.array2d(dtype=int), pts_col_in: wp.array2d(dtype=int), Jp: wp.array3d(dtype=float)
 ):
     """Keep only the vertices of the floor-plane convex hull of contact body ``col``'s active
-    points (positions in ``Jp[3k:3k+3, 0, w]``), as the CPU QP's ``support_points(hull=True)``:
+    points (positions in ``Jp[w, 3k:3k+3, 0]``), as the CPU QP's ``support_points(hull=True)``:
     pyramids at the hull vertices span the same contact wrenches on a flat floor with fewer
     variables. Gift wrapping from the lowest-x point (collinear points: the farthest one is the
     vertex); all points stay when there are fewer than 4 or the hull has fewer than 3 vertices."""
     n = int(0)
     start = int(-1)
     for k in range(P):
-        if act[k, w] != 0 and pts_col_in[row, k] == col:
+        if act[w, k] != 0 and pts_col_in[row, k] == col:
             n += 1
             if start < 0:
                 start = k
             else:
-                x = Jp[3 * k, 0, w]
-                y = Jp[3 * k + 1, 0, w]
-                sx = Jp[3 * start, 0, w]
-                sy = Jp[3 * start + 1, 0, w]
+                x = Jp[w, 3 * k, 0]
+                y = Jp[w, 3 * k + 1, 0]
+                sx = Jp[w, 3 * start, 0]
+                sy = Jp[w, 3 * start + 1, 0]
                 if x < sx or (x == sx and y < sy):
                     start = k
     if n < 4:
@@ -301,35 +304,35 @@ def _hull_filter(
     p = start
     nh = int(0)
     for _guard in range(n):
-        act[p, w] = 2
+        act[w, p] = 2
         nh += 1
-        px = Jp[3 * p, 0, w]
-        py = Jp[3 * p + 1, 0, w]
+        px = Jp[w, 3 * p, 0]
+        py = Jp[w, 3 * p + 1, 0]
         q = int(-1)
         for r in range(P):
-            if r == p or act[r, w] == 0 or pts_col_in[row, r] != col:
+            if r == p or act[w, r] == 0 or pts_col_in[row, r] != col:
                 continue
             if q < 0:
                 q = r
                 continue
-            qx = Jp[3 * q, 0, w] - px
-            qy = Jp[3 * q + 1, 0, w] - py
-            rx = Jp[3 * r, 0, w] - px
-            ry = Jp[3 * r + 1, 0, w] - py
+            qx = Jp[w, 3 * q, 0] - px
+            qy = Jp[w, 3 * q + 1, 0] - py
+            rx = Jp[w, 3 * r, 0] - px
+            ry = Jp[w, 3 * r + 1, 0] - py
             turn = qx * ry - qy * rx
             if turn < -1.0e-9 or (turn <= 1.0e-9 and rx * rx + ry * ry > qx * qx + qy * qy):
                 q = r
-        if q < 0 or q == start or act[q, w] == 2:
+        if q < 0 or q == start or act[w, q] == 2:
             break
         p = q
     for k in range(P):
-        if act[k, w] != 0 and pts_col_in[row, k] == col:
+        if act[w, k] != 0 and pts_col_in[row, k] == col:
             if nh < 3:
-                act[k, w] = 1
-            elif act[k, w] == 2:
-                act[k, w] = 1
+                act[w, k] = 1
+            elif act[w, k] == 2:
+                act[w, k] = 1
             else:
-                act[k, w] = 0
+                act[w, k] = 0
 
 
 @wp.func
@@ -395,12 +398,12 @@ def _add_task_row(
     on the tree pattern of :func:`_tree_factor`: a body's Jacobian row is non-zero on one chain of
     ancestor dofs only), ``h += weight J_r^T target`` (``h`` in ``U[0]``); zero entries skipped."""
     for d in range(nv):
-        jd = J[r, d, w]
+        jd = J[w, r, d]
         if jd != 0.0:
-            U[0, d, w] += weight * jd * target
+            U[w, 0, d] += weight * jd * target
             c2 = d
             while c2 >= 0:
-                H[d, c2, w] += weight * jd * J[r, c2, w]
+                H[w, d, c2] += weight * jd * J[w, r, c2]
                 c2 = dof_parentid[c2]
 
 
@@ -429,21 +432,21 @@ def _row_m(
     r: int,
     clear: bool,
 ):
-    """``out[r, :, w] (+)= scale * M[d, :]`` from MuJoCo Warp's gather table of the sparse ``M``."""
+    """``out[w, r, :] (+)= scale * M[d, :]`` from MuJoCo Warp's gather table of the sparse ``M``."""
     if clear:
-        for c in range(out.shape[1]):
-            out[r, c, w] = 0.0
+        for c in range(out.shape[2]):
+            out[w, r, c] = 0.0
     for kk in range(M_mulm_rowadr[d], M_mulm_rowadr[d + 1]):
-        out[r, M_mulm_col[kk], w] += scale * M_in[w, M_mulm_madr[kk]]
+        out[w, r, M_mulm_col[kk]] += scale * M_in[w, M_mulm_madr[kk]]
 
 
 @wp.func
 def _jg(w: int, k: int, d: int, mu: float, j: int, act: wp.array2d(dtype=int), Jp: wp.array3d(dtype=float)) -> float:
     """``(J_k^T g_j)[d]``: dof ``d``'s share of pyramid generator ``j`` at support point ``k``."""
-    if act[k, w] == 0:
+    if act[w, k] == 0:
         return 0.0
     g = _gen(mu, j)
-    return Jp[3 * k, d, w] * g[0] + Jp[3 * k + 1, d, w] * g[1] + Jp[3 * k + 2, d, w] * g[2]
+    return Jp[w, 3 * k, d] * g[0] + Jp[w, 3 * k + 1, d] * g[1] + Jp[w, 3 * k + 2, d] * g[2]
 
 
 @wp.func
@@ -457,7 +460,7 @@ def _act_ctrl(
     tq: wp.array3d(dtype=float),
     w: int,
 ) -> float:
-    """Actuator ``a``'s control for the joint torques ``tq[0, w]`` (its own joint's dofs)."""
+    """Actuator ``a``'s control for the joint torques ``tq[w, 0]`` (its own joint's dofs)."""
     jn = actuator_trnid[a][0]
     da = jnt_dofadr[jn]
     nd = 1
@@ -466,7 +469,7 @@ def _act_ctrl(
     coef = act_coef[row, a]
     out = float(0.0)
     for k in range(nd):
-        out += coef[k] * tq[0, da + k, w]
+        out += coef[k] * tq[w, 0, da + k]
     return out
 
 
@@ -503,8 +506,8 @@ def _touching(
     if other < 0:
         return
     col = body_col_in[ref_row_in[w], other]
-    if col >= 0 and col < touch_out.shape[0]:
-        touch_out[col, w] = 1
+    if col >= 0 and col < touch_out.shape[1]:
+        touch_out[w, col] = 1
 
 
 @wp.kernel
@@ -656,27 +659,27 @@ def _qp_control(
     zsum = float(0.0)
     nact = int(0)
     for k in range(P):
-        act[k, w] = 0
+        act[w, k] = 0
         b = pts_body_in[row, k]
         if b < 0:
             continue
         col = pts_col_in[row, k]
-        if (sbits >> col) & 1 == 0 or touch_in[col, w] == 0:
+        if (sbits >> col) & 1 == 0 or touch_in[w, col] == 0:
             continue
         p = _support_point(w, row, k, b, xpos_in, xmat_in, pts_local_in, pts_kind_in, pts_geom_in, geom_xpos_in, geom_xmat_in)
-        Jp[3 * k, 0, w] = p[0]  # kept for the Jacobian pass below (overwritten there)
-        Jp[3 * k + 1, 0, w] = p[1]
-        Jp[3 * k + 2, 0, w] = p[2]
+        Jp[w, 3 * k, 0] = p[0]  # kept for the Jacobian pass below (overwritten there)
+        Jp[w, 3 * k + 1, 0] = p[1]
+        Jp[w, 3 * k + 2, 0] = p[2]
         if p[2] > contact_tol:
             continue
-        act[k, w] = 1
+        act[w, k] = 1
     if use_hull != 0:
         for col in range(NBODY):
             _hull_filter(w, row, col, P, act, pts_col_in, Jp)
     for k in range(P):
-        if act[k, w] != 0:
+        if act[w, k] != 0:
             stance = stance | (1 << pts_col_in[row, k])
-            zsum += Jp[3 * k + 2, 0, w]
+            zsum += Jp[w, 3 * k + 2, 0]
             nact += 1
     # ---- support anchoring: low-passed offset of the scheduled stance feet from the reference
     ab = stance & sched_bits_in[row, t]
@@ -758,18 +761,18 @@ def _qp_control(
         if jt == JNT_FREE:
             pref = _xf_point(xf, wp.vec3(ref_qpos_in[row, t, qa], ref_qpos_in[row, t, qa + 1], ref_qpos_in[row, t, qa + 2]))
             for k in range(3):
-                U[0, da + k, w] = pref[k] - qpos_in[w, qa + k]
-            U[0, da, w] += offx
-            U[0, da + 1, w] += offy
+                U[w, 0, da + k] = pref[k] - qpos_in[w, qa + k]
+            U[w, 0, da] += offx
+            U[w, 0, da + 1] += offy
             er = _quat_err(_xf_quat(xf, _ref_quat(ref_qpos_in, row, t, qa + 3)), _qpos_quat(qpos_in, w, qa + 3))
             for k in range(3):
-                U[0, da + 3 + k, w] = er[k]
+                U[w, 0, da + 3 + k] = er[k]
         elif jt == JNT_BALL:
             er = _quat_err(_ref_quat(ref_qpos_in, row, t, qa), _qpos_quat(qpos_in, w, qa))
             for k in range(3):
-                U[0, da + k, w] = er[k]
+                U[w, 0, da + k] = er[k]
         else:
-            U[0, da, w] = ref_qpos_in[row, t, qa] - qpos_in[w, qa]
+            U[w, 0, da] = ref_qpos_in[row, t, qa] - qpos_in[w, qa]
     rdl = root_dofadr  # the free joint's linear rows are world-frame: turned with the reference
     vr_lin = _xf_vec(xf, wp.vec3(ref_qvel_in[row, t, rdl], ref_qvel_in[row, t, rdl + 1], ref_qvel_in[row, t, rdl + 2]))
     ar_lin = _xf_vec(xf, wp.vec3(ref_qacc_in[row, t, rdl], ref_qacc_in[row, t, rdl + 1], ref_qacc_in[row, t, rdl + 2]))
@@ -779,16 +782,16 @@ def _qp_control(
         if d >= rdl and d < rdl + 3:
             vr = vr_lin[d - rdl]
             ar = ar_lin[d - rdl]
-        a_star = pose_ff * ar + kp_dof_in[row, d] * U[0, d, w] + kd_dof_in[row, d] * (vr - qvel_in[w, d])
+        a_star = pose_ff * ar + kp_dof_in[row, d] * U[w, 0, d] + kd_dof_in[row, d] * (vr - qvel_in[w, d])
         wd = w_dof_in[row, d]
-        H[d, d, w] = wd + w_qacc
-        U[0, d, w] = wd * a_star
+        H[w, d, d] = wd + w_qacc
+        U[w, 0, d] = wd * a_star
     # ---- no slip of the support points in contact
     for k in range(P):
-        if act[k, w] == 0:
+        if act[w, k] == 0:
             continue
         b = pts_body_in[row, k]
-        p = wp.vec3(Jp[3 * k, 0, w], Jp[3 * k + 1, 0, w], Jp[3 * k + 2, 0, w])
+        p = wp.vec3(Jp[w, 3 * k, 0], Jp[w, 3 * k + 1, 0], Jp[w, 3 * k + 2, 0])
         off = p - subtree_com_in[w, body_rootid[b]]
         vp = wp.vec3(0.0)
         jdv = wp.vec3(0.0)
@@ -803,7 +806,7 @@ def _qp_control(
                 )
                 jdv += jdp * qvel_in[w, d]
             for i in range(3):
-                Jp[3 * k + i, d, w] = jp[i]
+                Jp[w, 3 * k + i, d] = jp[i]
             vp += jp * qvel_in[w, d]
         for i in range(3):
             _add_task_row(H, U, Jp, 3 * k + i, w, nv, w_stance, -k_stance * vp[i] - jdv[i], dof_parentid)
@@ -832,8 +835,8 @@ def _qp_control(
                 ba += jdr * qvel_in[w, d]
                 bl += jdp * qvel_in[w, d]
             for i in range(3):
-                Jb[i, d, w] = ja[i]
-                Jb[3 + i, d, w] = jl[i]
+                Jb[w, i, d] = ja[i]
+                Jb[w, 3 + i, d] = jl[i]
             va += ja * qvel_in[w, d]
             vl += jl * qvel_in[w, d]
         pr = _xf_point(xf, ref_body_in[row, kc, k, 0])
@@ -862,12 +865,12 @@ def _qp_control(
         _row_m(w, rd + r, 1.0, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, Ae, r, True)
         for k in range(P):
             for j in range(4):
-                De[r, 4 * k + j, w] = _jg(w, k, rd + r, mu, j, act, Jp)
-        ev[0, r, w] = qfrc_bias_in[w, rd + r] - qfrc_passive_in[w, rd + r]
+                De[w, r, 4 * k + j] = _jg(w, k, rd + r, mu, j, act, Jp)
+        ev[w, 0, r] = qfrc_bias_in[w, rd + r] - qfrc_passive_in[w, rd + r]
         for d in range(nv):
-            Yt[r, d, w] = Ae[r, d, w]
+            Yt[w, r, d] = Ae[w, r, d]
         _tree_solve(H, w, nv, dof_parentid, Yt, r)
-    NE = Ae.shape[0]
+    NE = Ae.shape[1]
     ne = int(6)
     nit = int(0)
     outer = int(0)
@@ -877,67 +880,67 @@ def _qp_control(
             for j in range(i + 1):
                 sij = float(0.0)
                 for d in range(nv):
-                    sij += Ae[i, d, w] * Yt[j, d, w]
-                Ls[i, j, w] = sij
-            ei = ev[0, i, w]
+                    sij += Ae[w, i, d] * Yt[w, j, d]
+                Ls[w, i, j] = sij
+            ei = ev[w, 0, i]
             for d in range(nv):
-                ei += Ae[i, d, w] * U[0, d, w]
-            ev[1, i, w] = ei
+                ei += Ae[w, i, d] * U[w, 0, d]
+            ev[w, 1, i] = ei
         _cholesky(Ls, w, ne)
         for a in range(NB):
-            if act[a // 4, w] != 0:
+            if act[w, a // 4] != 0:
                 for i in range(ne):
-                    Zt[a, i, w] = De[i, a, w]
+                    Zt[w, a, i] = De[w, i, a]
                 _chol_solve(Ls, w, ne, Zt, a)
         # the reduced problem over beta, on the active points' coefficients only (R symmetric; the
         # entries of inactive points are never read: their beta is held at 0)
         for a in range(NB):
             ka = a // 4
-            if act[ka, w] == 0:
+            if act[w, ka] == 0:
                 continue
             ga = _gen(mu, a % 4)
             ra = w_com / (m * m) * wp.dot(ga, need)
             for i in range(ne):
-                ra += Zt[a, i, w] * ev[1, i, w]
-            rl[a, w] = ra
+                ra += Zt[w, a, i] * ev[w, 1, i]
+            rl[w, a] = ra
             for bb in range(a + 1):
-                if act[bb // 4, w] == 0:
+                if act[w, bb // 4] == 0:
                     continue
                 v = w_com / (m * m) * wp.dot(ga, _gen(mu, bb % 4))
                 for i in range(ne):
-                    v += De[i, a, w] * Zt[bb, i, w]
+                    v += De[w, i, a] * Zt[w, bb, i]
                 if a == bb:
                     v += w_force
-                R[a, bb, w] = v
-                R[bb, a, w] = v
+                R[w, a, bb] = v
+                R[w, bb, a] = v
         nit += _nnqp(w, NB, R, rl, act, iters, beta_out, free, idx, Lf, z)
         # back-substitution: lambda = S^-1 (e - D beta), qacc = u - Y lambda, torques
         for i in range(ne):
-            sl = ev[1, i, w]
+            sl = ev[w, 1, i]
             for a in range(NB):
-                sl -= De[i, a, w] * beta_out[a, w]
-            ev[2, i, w] = sl
+                sl -= De[w, i, a] * beta_out[w, a]
+            ev[w, 2, i] = sl
         _chol_solve(Ls, w, ne, ev, 2)
         for d in range(nv):
-            q = U[0, d, w]
+            q = U[w, 0, d]
             for i in range(ne):
-                q -= Yt[i, d, w] * ev[2, i, w]
+                q -= Yt[w, i, d] * ev[w, 2, i]
             qp_qacc_out[w, d] = q
         for kp in range(P):  # each active point's force, once (in z: free after the solve)
-            if act[kp, w] != 0:
+            if act[w, kp] != 0:
                 f = wp.vec3(0.0)
                 for j in range(4):
-                    f += _gen(mu, j) * beta_out[4 * kp + j, w]
+                    f += _gen(mu, j) * beta_out[w, 4 * kp + j]
                 for i in range(3):
-                    z[0, 3 * kp + i, w] = f[i]
+                    z[w, 0, 3 * kp + i] = f[i]
         for d in range(nv):
             tau = qfrc_bias_in[w, d] - qfrc_passive_in[w, d]
             for kk in range(M_mulm_rowadr[d], M_mulm_rowadr[d + 1]):
                 tau += M_in[w, M_mulm_madr[kk]] * qp_qacc_out[w, M_mulm_col[kk]]
             for kp in range(P):
-                if act[kp, w] != 0:
-                    tau -= Jp[3 * kp, d, w] * z[0, 3 * kp, w] + Jp[3 * kp + 1, d, w] * z[0, 3 * kp + 1, w] + Jp[3 * kp + 2, d, w] * z[0, 3 * kp + 2, w]
-            tq[0, d, w] = tau
+                if act[w, kp] != 0:
+                    tau -= Jp[w, 3 * kp, d] * z[w, 0, 3 * kp] + Jp[w, 3 * kp + 1, d] * z[w, 0, 3 * kp + 1] + Jp[w, 3 * kp + 2, d] * z[w, 0, 3 * kp + 2]
+            tq[w, 0, d] = tau
         outer += 1
         if outer > 3 * NE:
             break
@@ -946,8 +949,8 @@ def _qp_control(
         rel = int(-1)
         wrong = float(0.0)
         for i in range(6, ne):
-            li = ev[2, i, w]
-            if erow[i, w] < 0:
+            li = ev[w, 2, i]
+            if erow[w, i] < 0:
                 li = -li
             if li < wrong:
                 wrong = li
@@ -955,13 +958,13 @@ def _qp_control(
         if rel >= 0:
             ne -= 1
             if rel != ne:
-                erow[rel, w] = erow[ne, w]
-                ev[0, rel, w] = ev[0, ne, w]
+                erow[w, rel] = erow[w, ne]
+                ev[w, 0, rel] = ev[w, 0, ne]
                 for d in range(nv):
-                    Ae[rel, d, w] = Ae[ne, d, w]
-                    Yt[rel, d, w] = Yt[ne, d, w]
+                    Ae[w, rel, d] = Ae[w, ne, d]
+                    Yt[w, rel, d] = Yt[w, ne, d]
                 for a in range(NB):
-                    De[rel, a, w] = De[ne, a, w]
+                    De[w, rel, a] = De[w, ne, a]
             continue
         if ne >= NE:
             break
@@ -973,7 +976,7 @@ def _qp_control(
         for a in range(nu):
             taken = int(0)
             for i in range(6, ne):
-                if erow[i, w] == a or erow[i, w] == -(a + 1):
+                if erow[w, i] == a or erow[w, i] == -(a + 1):
                     taken = 1
             if taken != 0:
                 continue
@@ -1000,20 +1003,20 @@ def _qp_control(
             nd = 3
         coef = act_coef_in[row, wa]
         for d in range(nv):
-            Ae[ne, d, w] = 0.0
+            Ae[w, ne, d] = 0.0
         for a in range(NB):
-            De[ne, a, w] = 0.0
+            De[w, ne, a] = 0.0
         cc = -bound
         for k in range(nd):
             _row_m(w, da + k, coef[k], M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, Ae, ne, False)
             for kp in range(P):
                 for j in range(4):
-                    De[ne, 4 * kp + j, w] += coef[k] * _jg(w, kp, da + k, mu, j, act, Jp)
+                    De[w, ne, 4 * kp + j] += coef[k] * _jg(w, kp, da + k, mu, j, act, Jp)
             cc += coef[k] * (qfrc_bias_in[w, da + k] - qfrc_passive_in[w, da + k])
-        ev[0, ne, w] = cc
-        erow[ne, w] = code
+        ev[w, 0, ne] = cc
+        erow[w, ne] = code
         for d in range(nv):
-            Yt[ne, d, w] = Ae[ne, d, w]
+            Yt[w, ne, d] = Ae[w, ne, d]
         _tree_solve(H, w, nv, dof_parentid, Yt, ne)
         ne += 1
     qp_iters_out[w] = nit
