@@ -266,17 +266,18 @@ def test_qp_tracking_agrees_with_cpu_qp():
 
 
 @wp.kernel
-def _tree_factor_solve_kernel(H: wp.array3d(dtype=float), X: wp.array3d(dtype=float), parent: wp.array(dtype=int)):
+def _tree_factor_solve_kernel(H: wp.array3d(dtype=float), X: wp.array3d(dtype=float), X2: wp.array3d(dtype=float), parent: wp.array(dtype=int)):
     w = wp.tid()
     nv = H.shape[1]
     QK._tree_factor(H, w, nv, parent)
     for r in range(X.shape[1]):
         QK._tree_solve(H, w, nv, parent, X, r)
+    QK._tree_solve_rows(H, w, nv, parent, X2, 0, X2.shape[1])
 
 
 def test_tree_factorisation_solves_like_numpy():
     """The QP's ``L^T D L`` factor on the kinematic tree's sparsity (``_tree_factor`` /
-    ``_tree_solve``) against ``numpy.linalg.solve`` on matrices built as the QP builds its
+    ``_tree_solve``; ``_tree_solve_rows`` bit for bit like row by row) against ``numpy.linalg.solve`` on matrices built as the QP builds its
     Hessian (diagonal + weighted outer products of body Jacobians from C MuJoCo), for the
     procedural humanoid's 60 dofs: relative error within float32 round-off."""
     hum, ref = _clip("walk", 0.2)
@@ -300,8 +301,10 @@ def test_tree_factorisation_solves_like_numpy():
     H = wp.array(np.stack(Hs).astype(np.float32), dtype=float, device=DEV)  # world first, as the QP's scratch
     X = wp.array(np.stack(Xs).astype(np.float32), dtype=float, device=DEV)
     parent = wp.array(m.dof_parentid.astype(np.int32), dtype=int, device=DEV)
-    wp.launch(_tree_factor_solve_kernel, dim=nw, inputs=[H, X, parent], device=DEV)
+    X2 = wp.array(np.stack(Xs).astype(np.float32), dtype=float, device=DEV)
+    wp.launch(_tree_factor_solve_kernel, dim=nw, inputs=[H, X, X2, parent], device=DEV)
     got = X.numpy()
+    np.testing.assert_array_equal(X2.numpy(), got)  # all rows in one pass: the same operations per row
     for w in range(nw):
         want = np.linalg.solve(Hs[w], Xs[w].T).T
         err = np.abs(got[w] - want).max() / np.abs(want).max()

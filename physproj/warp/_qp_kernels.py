@@ -170,6 +170,31 @@ def _tree_solve(H: wp.array3d(dtype=float), w: int, nv: int, dof_parentid: wp.ar
 
 
 @wp.func
+def _tree_solve_rows(H: wp.array3d(dtype=float), w: int, nv: int, dof_parentid: wp.array(dtype=int), X: wp.array3d(dtype=float), r0: int, r1: int):
+    """:func:`_tree_solve` for rows ``r0 <= r < r1`` of ``X[w]`` in one pass over the factor (each
+    factor entry read once for all rows; per row the same operations in the same order)."""
+    for kk in range(nv):
+        k = nv - 1 - kk
+        i = dof_parentid[k]
+        while i >= 0:
+            lki = H[w, k, i]
+            for r in range(r0, r1):
+                X[w, r, i] = X[w, r, i] - lki * X[w, r, k]
+            i = dof_parentid[i]
+    for k in range(nv):
+        dk = H[w, k, k]
+        for r in range(r0, r1):
+            X[w, r, k] = X[w, r, k] / dk
+    for k in range(nv):
+        i = dof_parentid[k]
+        while i >= 0:
+            lki = H[w, k, i]
+            for r in range(r0, r1):
+                X[w, r, k] = X[w, r, k] - lki * X[w, r, i]
+            i = dof_parentid[i]
+
+
+@wp.func
 def _nnqp(
     w: int,
     NB: int,
@@ -869,7 +894,7 @@ def _qp_control(
         ev[w, 0, r] = qfrc_bias_in[w, rd + r] - qfrc_passive_in[w, rd + r]
         for d in range(nv):
             Yt[w, r, d] = Ae[w, r, d]
-        _tree_solve(H, w, nv, dof_parentid, Yt, r)
+    _tree_solve_rows(H, w, nv, dof_parentid, Yt, 0, 6)  # the 6 root rows in one pass over the factor
     NE = Ae.shape[1]
     ne = int(6)
     nit = int(0)
