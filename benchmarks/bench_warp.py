@@ -62,10 +62,10 @@ VARIANTS = {
     "cap16x64": ("nconmax 32 -> 16, njmax 128 -> 64", {"nconmax": 16, "njmax": 64}),
     "chunk100": ("CUDA graph of 20 -> 100 steps", {"chunk": 100}),
     # QPOptions fields (qp rows only)
-    "qpblock1": ("QP kernel 1 thread per block (QPOptions.block_dim)", {"qp": {"block_dim": 1}}),
+    "qpblock1": ("QP kernel 1 thread per block (QPOptions.block_dim; the default since session 7)", {"qp": {"block_dim": 1}}),
     "qpblock4": ("QP kernel 4 threads per block", {"qp": {"block_dim": 4}}),
     "qpblock8": ("QP kernel 8 threads per block", {"qp": {"block_dim": 8}}),
-    "qpblock32": ("QP kernel 32 threads per block (the default)", {"qp": {"block_dim": 32}}),
+    "qpblock32": ("QP kernel 32 threads per block (one warp of worlds)", {"qp": {"block_dim": 32}}),
     "qpblock256": ("QP kernel 256 threads per block (Warp's default block)", {"qp": {"block_dim": 256}}),
     "qpctrl6": ("QP solved every 6 steps instead of 3 (QPOptions.ctrl_every)", {"qp": {"ctrl_every": 6}}),
     "qpsat4": ("at most 4 torque-limit rows instead of 12 (QPOptions.max_saturated)", {"qp": {"max_saturated": 4}}),
