@@ -274,12 +274,21 @@ def _nnqp(
                 beta[w, idx[w, i]] = z[w, 0, i]
         best = tol
         add = int(-1)
-        for a in range(NB):
-            if act[w, a // 4] != 0 and free[w, a] == 0:
+        NP = NB // 4
+        for ka in range(NP):  # only active points' coefficients (the others are held at 0)
+            if act[w, ka] == 0:
+                continue
+            for ja in range(4):
+                a = 4 * ka + ja
+                if free[w, a] != 0:
+                    continue
                 g = rl[w, a]
-                for b in range(NB):
-                    if beta[w, b] != 0.0:
-                        g -= R[w, a, b] * beta[w, b]
+                for kb in range(NP):
+                    if act[w, kb] != 0:
+                        for jb in range(4):
+                            b = 4 * kb + jb
+                            if beta[w, b] != 0.0:
+                                g -= R[w, a, b] * beta[w, b]
                 if g > best:
                     best = g
                     add = a
