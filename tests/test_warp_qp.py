@@ -369,6 +369,57 @@ def test_active_set_force_solve_reaches_the_optimum(warm):
         assert np.all(b[:, w] >= 0.0) and np.all(b[~a, w] == 0.0)
 
 
+@wp.kernel
+def _hull_kernel(act: wp.array2d(dtype=int), col: wp.array2d(dtype=int), Jp: wp.array3d(dtype=float), ncol: int):
+    w = wp.tid()
+    for c in range(ncol):
+        QK._hull_filter(w, w, c, act.shape[1], act, col, Jp)
+
+
+def test_hull_filter_selects_the_cpu_hull_vertices():
+    """The kernel's support-point reduction (``_hull_filter``, gift wrapping) against the CPU QP's
+    ``_hull_xy`` (monotone chain) on point sets like a foot's: random points, the corners of two
+    boxes sharing an edge (collinear and coincident points), three points, all collinear; two
+    contact bodies per world, some points inactive. The same hull points, as many."""
+    rng = np.random.default_rng(2)
+    sets = []
+    for _ in range(40):
+        sets.append(rng.uniform(-0.1, 0.1, (8, 2)))
+    heel = np.array([[0.0, -0.05], [0.0, 0.05], [0.15, -0.05], [0.15, 0.05]])
+    toe = np.array([[0.15, -0.05], [0.15, 0.05], [0.22, -0.04], [0.22, 0.04]])
+    sets.append(np.vstack([heel, toe]))  # shared edge: coincident corners
+    sets.append(np.vstack([heel, heel[:, ::-1] * 0.5 + 0.3]))
+    sets.append(rng.uniform(-0.1, 0.1, (3, 2)))  # fewer than 4: all stay
+    sets.append(np.c_[np.linspace(0, 0.2, 6), np.zeros(6)])  # collinear: all stay
+    nw, P = len(sets), 16
+    act = np.zeros((nw, P), np.int32)
+    col = np.zeros((nw, P), np.int32)
+    pos = np.zeros((nw, 3 * P, 1), np.float32)
+    want = np.zeros((nw, P), bool)
+    for w, pts in enumerate(sets):
+        n = len(pts)
+        both = np.vstack([pts, pts[::-1] + 0.5])  # body 1: a shifted copy, in the other order
+        c = np.r_[np.zeros(n, np.int32), np.ones(n, np.int32)]
+        on = rng.random(2 * n) < 0.85 if w < 40 else np.ones(2 * n, bool)
+        act[w, : 2 * n] = on
+        col[w, : 2 * n] = c
+        pos[w, 0 : 6 * n : 3, 0] = both[:, 0]
+        pos[w, 1 : 6 * n : 3, 0] = both[:, 1]
+        for k in (0, 1):
+            sel = np.nonzero(on & (c == k))[0]
+            want[w, sel[_hull_xy(both[sel].astype(np.float32).astype(np.float64))] if len(sel) else sel] = True
+    a = wp.array(act, dtype=int, device=DEV)
+    wp.launch(_hull_kernel, dim=nw, inputs=[a, wp.array(col, dtype=int, device=DEV), wp.array(pos, dtype=float, device=DEV), 2], device=DEV)
+    got = a.numpy().astype(bool)
+    xy = np.stack([pos[:, 0::3, 0], pos[:, 1::3, 0]], -1)
+    for w in range(nw):
+        for k in (0, 1):  # the same hull points (of two coincident corners either may stand for both)
+            g = {tuple(p) for p in xy[w][got[w] & (col[w] == k)]}
+            r = {tuple(p) for p in xy[w][want[w] & (col[w] == k)]}
+            assert g == r and (got[w] & (col[w] == k)).sum() == (want[w] & (col[w] == k)).sum(), (w, k)
+    assert got.sum() < act.sum()  # points were left out
+
+
 def test_qp_options_are_checked():
     from physproj.errors import UsageError
 
