@@ -148,31 +148,11 @@ def _tree_factor(H: wp.array3d(dtype=float), w: int, nv: int, dof_parentid: wp.a
 
 
 @wp.func
-def _tree_solve(H: wp.array3d(dtype=float), w: int, nv: int, dof_parentid: wp.array(dtype=int), X: wp.array3d(dtype=float), r: int):
-    """``X[w, r, :nv] <- H^-1 X[w, r, :nv]`` with ``H[w]`` factored by :func:`_tree_factor`
-    (as MuJoCo's ``mj_solveM``: ``L^-T``, ``D^-1``, ``L^-1``)."""
-    for kk in range(nv):
-        k = nv - 1 - kk
-        xk = X[w, r, k]
-        i = dof_parentid[k]
-        while i >= 0:
-            X[w, r, i] = X[w, r, i] - H[w, k, i] * xk
-            i = dof_parentid[i]
-    for k in range(nv):
-        X[w, r, k] = X[w, r, k] / H[w, k, k]
-    for k in range(nv):
-        s = X[w, r, k]
-        i = dof_parentid[k]
-        while i >= 0:
-            s -= H[w, k, i] * X[w, r, i]
-            i = dof_parentid[i]
-        X[w, r, k] = s
-
-
-@wp.func
 def _tree_solve_rows(H: wp.array3d(dtype=float), w: int, nv: int, dof_parentid: wp.array(dtype=int), X: wp.array3d(dtype=float), r0: int, r1: int):
-    """:func:`_tree_solve` for rows ``r0 <= r < r1`` of ``X[w]`` in one pass over the factor (each
-    factor entry read once for all rows; per row the same operations in the same order)."""
+    """``X[w, r, :nv] <- H^-1 X[w, r, :nv]`` for rows ``r0 <= r < r1``, with ``H[w]`` factored by
+    :func:`_tree_factor` (as MuJoCo's ``mj_solveM``: ``L^-T``, ``D^-1``, ``L^-1``), in one pass over
+    the factor: each factor entry is read once for all rows, each row sees the same operations in
+    the same order as alone."""
     for kk in range(nv):
         k = nv - 1 - kk
         i = dof_parentid[k]
@@ -232,6 +212,7 @@ def _nnqp(
             idx[w, nf] = a
             nf += 1
     fresh = int(nf == 0)
+    NP = NB // 4
     it = int(0)
     while it < max_iter:
         it += 1
@@ -274,7 +255,6 @@ def _nnqp(
                 beta[w, idx[w, i]] = z[w, 0, i]
         best = tol
         add = int(-1)
-        NP = NB // 4
         for ka in range(NP):  # only active points' coefficients (the others are held at 0)
             if act[w, ka] == 0:
                 continue
@@ -892,7 +872,7 @@ def _qp_control(
             _add_task_row(H, U, Jb, i, w, nv, w_swing, ti, dof_parentid)
     # ---- exact elimination of qacc
     _tree_factor(H, w, nv, dof_parentid)
-    _tree_solve(H, w, nv, dof_parentid, U, 0)
+    _tree_solve_rows(H, w, nv, dof_parentid, U, 0, 1)
     rd = root_dofadr
     mu = mu_in[row]
     for r in range(6):
@@ -1051,7 +1031,7 @@ def _qp_control(
         erow[w, ne] = code
         for d in range(nv):
             Yt[w, ne, d] = Ae[w, ne, d]
-        _tree_solve(H, w, nv, dof_parentid, Yt, ne)
+        _tree_solve_rows(H, w, nv, dof_parentid, Yt, ne, ne + 1)
         ne += 1
     qp_iters_out[w] = nit
     qp_nsat_out[w] = ne - 6
