@@ -119,16 +119,16 @@ def plan_jobs(inputs: Sequence[str | Path], output: str | Path, options: CleanOp
 #: ``--gains`` presets of the QP tracker: the defaults (tuned on mocap) or
 #: :meth:`~physproj.trackers.QPGains.generated` (diffusion output)
 GAIN_PRESETS = ("mocap", "generated")
-#: the methods whose QP the preset tunes (``auto`` starts with the QP)
-GAIN_METHODS = ("auto", "qp", "qp+mpc", "trajopt+track")
 
 
 def check_gains(preset: str, method: str, backend: str) -> None:
     """UsageError unless ``--gains preset`` applies to ``method`` on ``backend``."""
+    from .projection import GAIN_METHODS
+
     if preset not in GAIN_PRESETS:
         raise UsageError(f"unknown --gains {preset!r}; choose one of: {', '.join(GAIN_PRESETS)}")
     if preset != "mocap":
-        ok = ("auto", "qp") if backend == "warp" else GAIN_METHODS
+        ok = GAIN_METHODS["warp" if backend == "warp" else "mujoco"]
         if method not in ok:
             raise UsageError(f"--gains {preset} tunes the QP tracker: methods {', '.join(ok)} on the {backend} backend, not {method!r}")
 
@@ -137,14 +137,9 @@ def _gain_options(options: CleanOptions) -> dict[str, Any]:
     """The tracker options of ``options.gains`` (none for ``mocap``, the defaults)."""
     if options.gains == "mocap":
         return {}
-    from .trackers import QPGains
+    from .projection import generated_gain_options
 
-    gains = QPGains.generated()
-    if options.backend == "warp":
-        from .warp.qp import QPOptions
-
-        return {"qp_options": QPOptions(gains=gains)}
-    return {"gains": gains}
+    return generated_gain_options(options.backend)
 
 
 def _project_clip(motion: Any, options: CleanOptions) -> Any:

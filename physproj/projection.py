@@ -208,6 +208,24 @@ def tracker_options(method: str, options: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in options.items() if k in params}
 
 
+#: methods whose QP tracker a gain preset tunes, per backend (``auto`` starts with the QP)
+GAIN_METHODS = {"mujoco": ("auto", "qp", "qp+mpc", "trajopt+track"), "warp": ("auto", "qp")}
+
+
+def generated_gain_options(backend: str = "mujoco") -> dict[str, Any]:
+    """The option of :func:`project` that selects :meth:`physproj.trackers.QPGains.generated`
+    (the gains for generated motion): ``gains=`` for the CPU trackers, ``qp_options=`` for the
+    Warp QP."""
+    from .trackers import QPGains
+
+    gains = QPGains.generated()
+    if backend == "warp":
+        from .warp.qp import QPOptions
+
+        return {"qp_options": QPOptions(gains=gains)}
+    return {"gains": gains}
+
+
 def check_options(methods: tuple[str, ...], options: dict[str, Any]) -> None:
     """UsageError for an option that none of the trackers behind ``methods`` takes."""
     import inspect

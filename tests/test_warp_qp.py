@@ -271,13 +271,13 @@ def _tree_factor_solve_kernel(H: wp.array3d(dtype=float), X: wp.array3d(dtype=fl
     nv = H.shape[1]
     QK._tree_factor(H, w, nv, parent)
     for r in range(X.shape[1]):
-        QK._tree_solve(H, w, nv, parent, X, r)
+        QK._tree_solve_rows(H, w, nv, parent, X, r, r + 1)
     QK._tree_solve_rows(H, w, nv, parent, X2, 0, X2.shape[1])
 
 
 def test_tree_factorisation_solves_like_numpy():
     """The QP's ``L^T D L`` factor on the kinematic tree's sparsity (``_tree_factor`` /
-    ``_tree_solve``; ``_tree_solve_rows`` bit for bit like row by row) against ``numpy.linalg.solve`` on matrices built as the QP builds its
+    ``_tree_solve_rows``; all rows in one pass bit for bit like row by row) against ``numpy.linalg.solve`` on matrices built as the QP builds its
     Hessian (diagonal + weighted outer products of body Jacobians from C MuJoCo), for the
     procedural humanoid's 60 dofs: relative error within float32 round-off."""
     hum, ref = _clip("walk", 0.2)
@@ -418,6 +418,20 @@ def test_hull_filter_selects_the_cpu_hull_vertices():
             r = {tuple(p) for p in xy[w][want[w] & (col[w] == k)]}
             assert g == r and (got[w] & (col[w] == k)).sum() == (want[w] & (col[w] == k)).sum(), (w, k)
     assert got.sum() < act.sum()  # points were left out
+
+
+def test_project_each_on_the_warp_backend_uses_the_generated_gains():
+    """``project_each(backend="warp")`` selects the generated-motion preset through the Warp QP's
+    ``qp_options`` (the CPU trackers' ``gains=`` is not a Warp option): the same output as passing
+    ``QPOptions(gains=QPGains.generated())`` by hand."""
+    import physproj
+    from physproj.diffusion.codecs import project_each
+
+    m = generate("walk", duration=0.3).motion
+    got = project_each(method="qp", backend="warp", device=DEV)([m])[0].positions
+    want = physproj.project(m, method="qp", backend="warp", device=DEV, metrics=False,
+                            qp_options=QPOptions(gains=QPGains.generated())).motion.positions
+    np.testing.assert_array_equal(got, want)
 
 
 def test_qp_options_are_checked():

@@ -485,14 +485,17 @@ def project_each(**project_kwargs: Any) -> MotionProjector:
     """A motion projector that runs :func:`physproj.project` on each motion (``project_kwargs``:
     ``method=``, ``seed=``, ...) and returns the projected motions (``ProjectionResult.motion``).
 
-    Made for a sampler's generated motion: for the QP methods (``auto``, ``qp``, ``qp+mpc``) without
-    ``gains=`` it passes :meth:`physproj.trackers.QPGains.generated` (27 of 64 diffusion samples
-    tracked against 9 with the mocap defaults, ``examples/diffusion_physdiff.py``)."""
-    kwargs = dict(project_kwargs)
-    if kwargs.get("method", "auto") in ("auto", "qp", "qp+mpc") and "gains" not in kwargs:
-        from ..trackers import QPGains
+    Made for a sampler's generated motion: for the QP methods (``auto``, ``qp``, ``qp+mpc``; on
+    ``backend="warp"`` ``auto``, ``qp``) without ``gains=`` / ``qp_options=`` it passes
+    :meth:`physproj.trackers.QPGains.generated` (27 of 64 diffusion samples tracked against 9 with
+    the mocap defaults, ``examples/diffusion_physdiff.py``)."""
+    from ..projection import generated_gain_options
 
-        kwargs["gains"] = QPGains.generated()
+    kwargs = dict(project_kwargs)
+    backend = kwargs.get("backend", "mujoco")
+    qp_methods = ("auto", "qp") if backend == "warp" else ("auto", "qp", "qp+mpc")
+    if kwargs.get("method", "auto") in qp_methods and "gains" not in kwargs and "qp_options" not in kwargs:
+        kwargs.update(generated_gain_options(backend))
 
     def projector(motions: list[Motion]) -> list[Motion]:
         import physproj

@@ -162,11 +162,9 @@ class WarpMotionProjector:
         tim: dict[str, float] = {}
         opts = dict(self.options)
         if self.method == "qp" and "qp_options" not in opts:
-            from physproj.trackers import QPGains
+            from physproj.projection import generated_gain_options
 
-            from .qp import QPOptions
-
-            opts["qp_options"] = QPOptions(gains=QPGains.generated())
+            opts.update(generated_gain_options("warp"))
         res = project_motions_warp(
             motions, method=self.method, device=self.device, ground=self.ground, workers=self.workers, timings=tim,
             **opts,
