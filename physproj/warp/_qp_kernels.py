@@ -524,22 +524,19 @@ def _touching(
         touch_out[w, col] = 1
 
 
+@wp.func
+def _solving(w: int, step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int) -> bool:
+    """Whether world ``w`` solves the QP at this step (not finished, a control step)."""
+    return done_in[w] == 0 and step_in[w] % ctrl_every == 0
+
+
 @wp.kernel
-def _qp_control(
+def _qp_setup(
     # Model:
     jnt_type: wp.array(dtype=int),
     jnt_qposadr: wp.array(dtype=int),
     jnt_dofadr: wp.array(dtype=int),
     body_rootid: wp.array(dtype=int),
-    body_isdofancestor: wp.array2d(dtype=int),
-    body_parentid: wp.array(dtype=int),
-    dof_bodyid: wp.array(dtype=int),
-    dof_jntid: wp.array(dtype=int),
-    dof_parentid: wp.array(dtype=int),
-    actuator_trnid: wp.array(dtype=wp.vec2i),
-    M_mulm_rowadr: wp.array(dtype=int),
-    M_mulm_col: wp.array(dtype=int),
-    M_mulm_madr: wp.array(dtype=int),
     njnt: int,
     root_body: int,
     root_dofadr: int,
@@ -550,13 +547,10 @@ def _qp_control(
     xmat_in: wp.array2d(dtype=wp.mat33),
     xipos_in: wp.array2d(dtype=wp.vec3),
     subtree_com_in: wp.array2d(dtype=wp.vec3),
-    cdof_in: wp.array2d(dtype=wp.spatial_vector),
     cvel_in: wp.array2d(dtype=wp.spatial_vector),
-    cdof_dot_in: wp.array2d(dtype=wp.spatial_vector),
-    M_in: wp.array2d(dtype=float),
-    qfrc_bias_in: wp.array2d(dtype=float),
-    qfrc_passive_in: wp.array2d(dtype=float),
     xquat_in: wp.array2d(dtype=wp.quat),
+    geom_xpos_in: wp.array2d(dtype=wp.vec3),
+    geom_xmat_in: wp.array2d(dtype=wp.mat33),
     # In:
     step_in: wp.array(dtype=int),
     nstep_in: wp.array(dtype=int),
@@ -582,27 +576,16 @@ def _qp_control(
     pts_col_in: wp.array2d(dtype=int),
     pts_kind_in: wp.array2d(dtype=int),
     pts_geom_in: wp.array2d(dtype=int),
-    geom_xpos_in: wp.array2d(dtype=wp.vec3),
-    geom_xmat_in: wp.array2d(dtype=wp.mat33),
-    mu_in: wp.array(dtype=float),
     mass_in: wp.array(dtype=float),
     body_mass_in: wp.array2d(dtype=float),
-    act_coef_in: wp.array2d(dtype=wp.vec3),
-    ctrl_lo_in: wp.array2d(dtype=float),
-    ctrl_hi_in: wp.array2d(dtype=float),
     force_per_ctrl_in: wp.array2d(dtype=float),
     com_kp: float,
     com_kd: float,
-    w_com: float,
     w_stance: float,
-    k_stance: float,
-    w_force: float,
-    w_qacc: float,
     pose_ff: float,
     contact_tol: float,
     use_hull: int,
     ctrl_every: int,
-    iters: int,
     w_swing: float,
     sw_kp: float,
     sw_kd: float,
@@ -615,38 +598,24 @@ def _qp_control(
     anchor_swing: float,
     shift_in: wp.array(dtype=wp.vec4),
     touch_in: wp.array2d(dtype=int),
-    # Scratch:
-    H: wp.array3d(dtype=float),
-    Jp: wp.array3d(dtype=float),
-    U: wp.array3d(dtype=float),
-    Ae: wp.array3d(dtype=float),
-    Yt: wp.array3d(dtype=float),
-    De: wp.array3d(dtype=float),
-    Zt: wp.array3d(dtype=float),
-    Ls: wp.array3d(dtype=float),
-    ev: wp.array3d(dtype=float),
-    tq: wp.array3d(dtype=float),
-    erow: wp.array2d(dtype=int),
-    R: wp.array3d(dtype=float),
-    rl: wp.array2d(dtype=float),
-    act: wp.array2d(dtype=int),
-    free: wp.array2d(dtype=int),
-    idx: wp.array2d(dtype=int),
-    Lf: wp.array3d(dtype=float),
-    z: wp.array3d(dtype=float),
-    Jb: wp.array3d(dtype=float),
-    # Data out:
-    ctrl_out: wp.array2d(dtype=float),
     # Out:
-    beta_out: wp.array2d(dtype=float),
-    qp_qacc_out: wp.array2d(dtype=float),
-    qp_iters_out: wp.array(dtype=int),
-    qp_nsat_out: wp.array(dtype=int),
+    act_out: wp.array2d(dtype=int),
+    Xp_out: wp.array3d(dtype=float),
+    U_out: wp.array3d(dtype=float),
+    tw_out: wp.array2d(dtype=float),
+    tt_out: wp.array2d(dtype=float),
+    tr_out: wp.array2d(dtype=float),
+    need_out: wp.array(dtype=wp.vec3),
     anchor_out: wp.array(dtype=wp.vec3),
+    ctrl_out: wp.array2d(dtype=float),
     rec_force_out: wp.array3d(dtype=float),
 ):
-    """The module docstring's QP for world ``wp.tid()``; torques to ``ctrl`` (held between control
-    steps), actuator forces recorded every step."""
+    """Phase 1 of the QP, one thread per world: support points (``act``, positions in ``Xp``),
+    anchoring, CoM target (``need``: the net contact force it asks for), capture-point shift, the
+    pose / root task (``U[w, 0] = w_d a*_d``), and per task row ``r`` (``3 P`` no-slip rows, then
+    ``6`` per swing body) its weight ``tw`` (0: not in the QP) and the velocity-independent part
+    of its target ``tt`` (:func:`_qp_jac` / :func:`_qp_targets` add the rest). Off control steps:
+    records the held actuator forces; finished worlds: ctrl 0."""
     w = wp.tid()
     nu = ctrl_out.shape[1]
     if done_in[w] != 0:
@@ -663,7 +632,6 @@ def _qp_control(
     t = wp.min(step, nstep_in[w] - 1)
     nv = qvel_in.shape[1]
     P = pts_body_in.shape[1]
-    NB = 4 * P
     kc = wp.min(step // ctrl_every, ref_com_in.shape[1] - 1)
     NBODY = cb_body_in.shape[1]
     xf = shift_in[w]  # re-anchoring of the reference (the monitor's re-plans): yaw, tx, ty
@@ -673,7 +641,7 @@ def _qp_control(
     zsum = float(0.0)
     nact = int(0)
     for k in range(P):
-        act[w, k] = 0
+        act_out[w, k] = 0
         b = pts_body_in[row, k]
         if b < 0:
             continue
@@ -681,20 +649,26 @@ def _qp_control(
         if (sbits >> col) & 1 == 0 or touch_in[w, col] == 0:
             continue
         p = _support_point(w, row, k, b, xpos_in, xmat_in, pts_local_in, pts_kind_in, pts_geom_in, geom_xpos_in, geom_xmat_in)
-        Jp[w, 3 * k, 0] = p[0]  # kept for the Jacobian pass below (overwritten there)
-        Jp[w, 3 * k + 1, 0] = p[1]
-        Jp[w, 3 * k + 2, 0] = p[2]
+        Xp_out[w, 3 * k, 0] = p[0]
+        Xp_out[w, 3 * k + 1, 0] = p[1]
+        Xp_out[w, 3 * k + 2, 0] = p[2]
         if p[2] > contact_tol:
             continue
-        act[w, k] = 1
+        act_out[w, k] = 1
     if use_hull != 0:
         for col in range(NBODY):
-            _hull_filter(w, row, col, P, act, pts_col_in, Jp)
+            _hull_filter(w, row, col, P, act_out, pts_col_in, Xp_out)
     for k in range(P):
-        if act[w, k] != 0:
+        wk = float(0.0)
+        if act_out[w, k] != 0:
             stance = stance | (1 << pts_col_in[row, k])
-            zsum += Jp[w, 3 * k + 2, 0]
+            zsum += Xp_out[w, 3 * k + 2, 0]
             nact += 1
+            wk = w_stance
+        for i in range(3):
+            tw_out[w, 3 * k + i] = wk
+            tt_out[w, 3 * k + i] = 0.0
+            tr_out[w, 3 * k + i] = 0.0
     # ---- support anchoring: low-passed offset of the scheduled stance feet from the reference
     ab = stance & sched_bits_in[row, t]
     meas = wp.vec3(0.0)
@@ -733,7 +707,7 @@ def _qp_control(
     comvel_ref = _xf_vec(xf, ref_com_in[row, kc, 1])
     com_ref = com_ref0 + wp.vec3(offx, offy, 0.0)
     a_com = _xf_vec(xf, ref_com_in[row, kc, 2]) + com_kp * (com_ref - com) + com_kd * (comvel_ref - cv)
-    need = (a_com - wp.vec3(0.0, 0.0, -9.81)) * m  # total contact force the CoM task asks for
+    need_out[w] = (a_com - wp.vec3(0.0, 0.0, -9.81)) * m  # total contact force the CoM task asks for
     # ---- foot placement: the capture-point error shifts the swing-foot targets
     shx = float(0.0)
     shy = float(0.0)
@@ -766,8 +740,7 @@ def _qp_control(
         if nrm > step_max:
             shx = shx * step_max / nrm
             shy = shy * step_max / nrm
-    # ---- pose / root tasks: H diagonal, h (in U)
-    _tree_zero(H, w, nv, dof_parentid)
+    # ---- pose / root tasks: h = w_d a*_d (in U); the diagonal of H is _qp_assemble's
     for jn in range(njnt):
         jt = jnt_type[jn]
         qa = jnt_qposadr[jn]
@@ -775,18 +748,18 @@ def _qp_control(
         if jt == JNT_FREE:
             pref = _xf_point(xf, wp.vec3(ref_qpos_in[row, t, qa], ref_qpos_in[row, t, qa + 1], ref_qpos_in[row, t, qa + 2]))
             for k in range(3):
-                U[w, 0, da + k] = pref[k] - qpos_in[w, qa + k]
-            U[w, 0, da] += offx
-            U[w, 0, da + 1] += offy
+                U_out[w, 0, da + k] = pref[k] - qpos_in[w, qa + k]
+            U_out[w, 0, da] += offx
+            U_out[w, 0, da + 1] += offy
             er = _quat_err(_xf_quat(xf, _ref_quat(ref_qpos_in, row, t, qa + 3)), _qpos_quat(qpos_in, w, qa + 3))
             for k in range(3):
-                U[w, 0, da + 3 + k] = er[k]
+                U_out[w, 0, da + 3 + k] = er[k]
         elif jt == JNT_BALL:
             er = _quat_err(_ref_quat(ref_qpos_in, row, t, qa), _qpos_quat(qpos_in, w, qa))
             for k in range(3):
-                U[w, 0, da + k] = er[k]
+                U_out[w, 0, da + k] = er[k]
         else:
-            U[w, 0, da] = ref_qpos_in[row, t, qa] - qpos_in[w, qa]
+            U_out[w, 0, da] = ref_qpos_in[row, t, qa] - qpos_in[w, qa]
     rdl = root_dofadr  # the free joint's linear rows are world-frame: turned with the reference
     vr_lin = _xf_vec(xf, wp.vec3(ref_qvel_in[row, t, rdl], ref_qvel_in[row, t, rdl + 1], ref_qvel_in[row, t, rdl + 2]))
     ar_lin = _xf_vec(xf, wp.vec3(ref_qacc_in[row, t, rdl], ref_qacc_in[row, t, rdl + 1], ref_qacc_in[row, t, rdl + 2]))
@@ -796,63 +769,19 @@ def _qp_control(
         if d >= rdl and d < rdl + 3:
             vr = vr_lin[d - rdl]
             ar = ar_lin[d - rdl]
-        a_star = pose_ff * ar + kp_dof_in[row, d] * U[w, 0, d] + kd_dof_in[row, d] * (vr - qvel_in[w, d])
-        wd = w_dof_in[row, d]
-        H[w, d, d] = wd + w_qacc
-        U[w, 0, d] = wd * a_star
-    # ---- no slip of the support points in contact
-    for k in range(P):
-        if act[w, k] == 0:
-            continue
-        b = pts_body_in[row, k]
-        p = wp.vec3(Jp[w, 3 * k, 0], Jp[w, 3 * k + 1, 0], Jp[w, 3 * k + 2, 0])
-        off = p - subtree_com_in[w, body_rootid[b]]
-        vp = wp.vec3(0.0)
-        jdv = wp.vec3(0.0)
-        for d in range(nv):
-            jp = wp.vec3(0.0)
-            if body_isdofancestor[b, d] != 0:
-                cd = cdof_in[w, d]
-                jp = wp.spatial_bottom(cd) + wp.cross(wp.spatial_top(cd), off)
-                jdp, jdr = jac_dot_dof(
-                    body_parentid, body_rootid, jnt_type, jnt_dofadr, dof_bodyid, dof_jntid, body_isdofancestor,
-                    subtree_com_in, cdof_in, cvel_in, cdof_dot_in, p, b, d, w,
-                )
-                jdv += jdp * qvel_in[w, d]
-            for i in range(3):
-                Jp[w, 3 * k + i, d] = jp[i]
-            vp += jp * qvel_in[w, d]
-        for i in range(3):
-            _add_task_row(H, U, Jp, 3 * k + i, w, nv, w_stance, -k_stance * vp[i] - jdv[i], dof_parentid)
-    # ---- swing bodies: 6-D pose toward the grounded, shifted reference pose
+        a_star = pose_ff * ar + kp_dof_in[row, d] * U_out[w, 0, d] + kd_dof_in[row, d] * (vr - qvel_in[w, d])
+        U_out[w, 0, d] = w_dof_in[row, d] * a_star
+    # ---- swing bodies: 6-D pose toward the grounded, shifted reference pose (tt: reference
+    # acceleration + sw_kp error; tr: reference velocity; _qp_targets adds sw_kd (tr - J_b qvel) -
+    # Jdot_b qvel)
     for k in range(NBODY):
         b = cb_body_in[row, k]
+        r0 = 3 * P + 6 * k
         if b < 0 or (stance >> k) & 1 != 0 or w_swing == 0.0:
+            for i in range(6):
+                tw_out[w, r0 + i] = 0.0
             continue
         x = xpos_in[w, b]
-        off = x - subtree_com_in[w, body_rootid[b]]
-        va = wp.vec3(0.0)
-        vl = wp.vec3(0.0)
-        ba = wp.vec3(0.0)
-        bl = wp.vec3(0.0)
-        for d in range(nv):
-            ja = wp.vec3(0.0)
-            jl = wp.vec3(0.0)
-            if body_isdofancestor[b, d] != 0:
-                cd = cdof_in[w, d]
-                ja = wp.spatial_top(cd)
-                jl = wp.spatial_bottom(cd) + wp.cross(ja, off)
-                jdp, jdr = jac_dot_dof(
-                    body_parentid, body_rootid, jnt_type, jnt_dofadr, dof_bodyid, dof_jntid, body_isdofancestor,
-                    subtree_com_in, cdof_in, cvel_in, cdof_dot_in, x, b, d, w,
-                )
-                ba += jdr * qvel_in[w, d]
-                bl += jdp * qvel_in[w, d]
-            for i in range(3):
-                Jb[w, i, d] = ja[i]
-                Jb[w, 3 + i, d] = jl[i]
-            va += ja * qvel_in[w, d]
-            vl += jl * qvel_in[w, d]
         pr = _xf_point(xf, ref_body_in[row, kc, k, 0])
         low = ref_low_in[row, t, k]
         dz = wp.min(low, 0.0)
@@ -861,29 +790,318 @@ def _qp_control(
         pr = wp.vec3(pr[0] + shx + anchor_swing * offx, pr[1] + shy + anchor_swing * offy, pr[2] - dz)
         qb = xquat_in[w, b]
         e_rot = xmat_in[w, b] * _quat_err(_xf_quat(xf, ref_quat_in[row, kc, k]), wp.vec4(qb[0], qb[1], qb[2], qb[3]))
-        t_ang = _xf_vec(xf, ref_body_in[row, kc, k, 3]) + sw_kp * e_rot + sw_kd * (_xf_vec(xf, ref_body_in[row, kc, k, 1]) - va) - ba
-        t_lin = _xf_vec(xf, ref_body_in[row, kc, k, 4]) + sw_kp * (pr - x) + sw_kd * (_xf_vec(xf, ref_body_in[row, kc, k, 2]) - vl) - bl
-        for i in range(6):
-            ti = float(0.0)
-            if i < 3:
-                ti = t_ang[i]
-            else:
-                ti = t_lin[i - 3]
-            _add_task_row(H, U, Jb, i, w, nv, w_swing, ti, dof_parentid)
-    # ---- exact elimination of qacc
-    _tree_factor(H, w, nv, dof_parentid)
-    _tree_solve_rows(H, w, nv, dof_parentid, U, 0, 1)
-    rd = root_dofadr
-    mu = mu_in[row]
+        t_ang = _xf_vec(xf, ref_body_in[row, kc, k, 3]) + sw_kp * e_rot
+        t_lin = _xf_vec(xf, ref_body_in[row, kc, k, 4]) + sw_kp * (pr - x)
+        v_ang = _xf_vec(xf, ref_body_in[row, kc, k, 1])
+        v_lin = _xf_vec(xf, ref_body_in[row, kc, k, 2])
+        for i in range(3):
+            tw_out[w, r0 + i] = w_swing
+            tw_out[w, r0 + 3 + i] = w_swing
+            tt_out[w, r0 + i] = t_ang[i]
+            tt_out[w, r0 + 3 + i] = t_lin[i]
+            tr_out[w, r0 + i] = v_ang[i]
+            tr_out[w, r0 + 3 + i] = v_lin[i]
+
+
+@wp.kernel
+def _qp_jac(
+    # Model:
+    body_parentid: wp.array(dtype=int),
+    body_rootid: wp.array(dtype=int),
+    jnt_type: wp.array(dtype=int),
+    jnt_dofadr: wp.array(dtype=int),
+    dof_bodyid: wp.array(dtype=int),
+    dof_jntid: wp.array(dtype=int),
+    body_isdofancestor: wp.array2d(dtype=int),
+    # Data in:
+    qvel_in: wp.array2d(dtype=float),
+    xpos_in: wp.array2d(dtype=wp.vec3),
+    subtree_com_in: wp.array2d(dtype=wp.vec3),
+    cdof_in: wp.array2d(dtype=wp.spatial_vector),
+    cvel_in: wp.array2d(dtype=wp.spatial_vector),
+    cdof_dot_in: wp.array2d(dtype=wp.spatial_vector),
+    # In:
+    step_in: wp.array(dtype=int),
+    done_in: wp.array(dtype=int),
+    ctrl_every: int,
+    ref_row_in: wp.array(dtype=int),
+    pts_body_in: wp.array2d(dtype=int),
+    cb_body_in: wp.array2d(dtype=int),
+    act_in: wp.array2d(dtype=int),
+    Xp_in: wp.array3d(dtype=float),
+    tw_in: wp.array2d(dtype=float),
+    # Out:
+    Jp_out: wp.array3d(dtype=float),
+    Cv_out: wp.array3d(dtype=float),
+    Cd_out: wp.array3d(dtype=float),
+):
+    """Phase 2, one thread per (world, dof ``d``): column ``d`` of every task row's Jacobian
+    (``Jp[w, r, d]``: translational at the active support points, rotational then translational at
+    the swing bodies) and its shares of the row's velocity, ``Cv[w, r, d] = J_rd qvel_d``, and of
+    ``Jdot qvel``, ``Cd[w, r, d] = Jdot_rd qvel_d``."""
+    w, d = wp.tid()
+    if not _solving(w, step_in, done_in, ctrl_every):
+        return
+    row = ref_row_in[w]
+    P = pts_body_in.shape[1]
+    qd = qvel_in[w, d]
+    for k in range(P):
+        if act_in[w, k] == 0:
+            continue
+        b = pts_body_in[row, k]
+        jp = wp.vec3(0.0)
+        jdp = wp.vec3(0.0)
+        if body_isdofancestor[b, d] != 0:
+            p = wp.vec3(Xp_in[w, 3 * k, 0], Xp_in[w, 3 * k + 1, 0], Xp_in[w, 3 * k + 2, 0])
+            cd = cdof_in[w, d]
+            jp = wp.spatial_bottom(cd) + wp.cross(wp.spatial_top(cd), p - subtree_com_in[w, body_rootid[b]])
+            jdp, jdr = jac_dot_dof(
+                body_parentid, body_rootid, jnt_type, jnt_dofadr, dof_bodyid, dof_jntid, body_isdofancestor,
+                subtree_com_in, cdof_in, cvel_in, cdof_dot_in, p, b, d, w,
+            )
+        for i in range(3):
+            Jp_out[w, 3 * k + i, d] = jp[i]
+            Cv_out[w, 3 * k + i, d] = jp[i] * qd
+            Cd_out[w, 3 * k + i, d] = jdp[i] * qd
+    for k in range(cb_body_in.shape[1]):
+        r0 = 3 * P + 6 * k
+        if tw_in[w, r0] == 0.0:
+            continue
+        b = cb_body_in[row, k]
+        ja = wp.vec3(0.0)
+        jl = wp.vec3(0.0)
+        jdp = wp.vec3(0.0)
+        jdr = wp.vec3(0.0)
+        if body_isdofancestor[b, d] != 0:
+            x = xpos_in[w, b]
+            cd = cdof_in[w, d]
+            ja = wp.spatial_top(cd)
+            jl = wp.spatial_bottom(cd) + wp.cross(ja, x - subtree_com_in[w, body_rootid[b]])
+            jdp, jdr = jac_dot_dof(
+                body_parentid, body_rootid, jnt_type, jnt_dofadr, dof_bodyid, dof_jntid, body_isdofancestor,
+                subtree_com_in, cdof_in, cvel_in, cdof_dot_in, x, b, d, w,
+            )
+        for i in range(3):
+            Jp_out[w, r0 + i, d] = ja[i]
+            Jp_out[w, r0 + 3 + i, d] = jl[i]
+            Cv_out[w, r0 + i, d] = ja[i] * qd
+            Cv_out[w, r0 + 3 + i, d] = jl[i] * qd
+            Cd_out[w, r0 + i, d] = jdr[i] * qd
+            Cd_out[w, r0 + 3 + i, d] = jdp[i] * qd
+
+
+@wp.kernel
+def _qp_targets(
+    step_in: wp.array(dtype=int),
+    done_in: wp.array(dtype=int),
+    ctrl_every: int,
+    npt: int,
+    k_stance: float,
+    sw_kd: float,
+    tw_in: wp.array2d(dtype=float),
+    tr_in: wp.array2d(dtype=float),
+    Cv_in: wp.array3d(dtype=float),
+    Cd_in: wp.array3d(dtype=float),
+    tt_out: wp.array2d(dtype=float),
+):
+    """Phase 3, one thread per (world, task row ``r``): the row's target ``tt + k (tr - J_r qvel)
+    - Jdot_r qvel`` (``k``: the no-slip damping ``k_stance`` for the ``npt`` point rows, else the
+    swing gain ``sw_kd``; no-slip rows have ``tt = tr = 0``)."""
+    w, r = wp.tid()
+    if not _solving(w, step_in, done_in, ctrl_every) or tw_in[w, r] == 0.0:
+        return
+    sv = float(0.0)
+    sd = float(0.0)
+    for d in range(Cv_in.shape[2]):
+        sv += Cv_in[w, r, d]
+        sd += Cd_in[w, r, d]
+    k = sw_kd
+    if r < npt:
+        k = k_stance
+    tt_out[w, r] = tt_out[w, r] + k * (tr_in[w, r] - sv) - sd
+
+
+@wp.kernel
+def _qp_assemble(
+    dof_parentid: wp.array(dtype=int),
+    step_in: wp.array(dtype=int),
+    done_in: wp.array(dtype=int),
+    ctrl_every: int,
+    ref_row_in: wp.array(dtype=int),
+    w_dof_in: wp.array2d(dtype=float),
+    w_qacc: float,
+    tw_in: wp.array2d(dtype=float),
+    tt_in: wp.array2d(dtype=float),
+    Jp_in: wp.array3d(dtype=float),
+    H_out: wp.array3d(dtype=float),
+    U_out: wp.array3d(dtype=float),
+):
+    """Phase 4, one thread per (world, dof ``d``): row ``d`` of the task Hessian on the tree
+    pattern, ``H[d, e] = [d = e] (w_d + w_q) + sum_r tw_r J_rd J_re`` for ``e`` = ``d`` and its
+    ancestor dofs (lower triangle, as :func:`_tree_factor` reads it), and ``h_d += sum_r tw_r J_rd
+    tt_r``; task rows in their order (no-slip, then swing), zero Jacobian entries skipped."""
+    w, d = wp.tid()
+    if not _solving(w, step_in, done_in, ctrl_every):
+        return
+    e = dof_parentid[d]
+    while e >= 0:
+        H_out[w, d, e] = 0.0
+        e = dof_parentid[e]
+    H_out[w, d, d] = w_dof_in[ref_row_in[w], d] + w_qacc
+    h = U_out[w, 0, d]
+    for r in range(tw_in.shape[1]):
+        wr = tw_in[w, r]
+        if wr == 0.0:
+            continue
+        jd = Jp_in[w, r, d]
+        if jd != 0.0:
+            h += wr * jd * tt_in[w, r]
+            e = d
+            while e >= 0:
+                H_out[w, d, e] += wr * jd * Jp_in[w, r, e]
+                e = dof_parentid[e]
+    U_out[w, 0, d] = h
+
+
+@wp.kernel
+def _qp_factor(
+    dof_parentid: wp.array(dtype=int),
+    M_mulm_rowadr: wp.array(dtype=int),
+    M_mulm_col: wp.array(dtype=int),
+    M_mulm_madr: wp.array(dtype=int),
+    root_dofadr: int,
+    M_in: wp.array2d(dtype=float),
+    qfrc_bias_in: wp.array2d(dtype=float),
+    qfrc_passive_in: wp.array2d(dtype=float),
+    step_in: wp.array(dtype=int),
+    done_in: wp.array(dtype=int),
+    ctrl_every: int,
+    ref_row_in: wp.array(dtype=int),
+    mu_in: wp.array(dtype=float),
+    act_in: wp.array2d(dtype=int),
+    Jp_in: wp.array3d(dtype=float),
+    H_out: wp.array3d(dtype=float),
+    Ae_out: wp.array3d(dtype=float),
+    De_out: wp.array3d(dtype=float),
+    ev_out: wp.array3d(dtype=float),
+    Yt_out: wp.array3d(dtype=float),
+):
+    """Phase 5, one thread per world: ``H = L^T D L`` in place (:func:`_tree_factor`) and the 6
+    root rows of the equality constraints (``A = M_r`` in ``Ae`` and, to be solved, ``Yt``;
+    ``D = (J^T G)_r``; ``c_r``)."""
+    w = wp.tid()
+    if not _solving(w, step_in, done_in, ctrl_every):
+        return
+    nv = Jp_in.shape[2]
+    P = act_in.shape[1]
+    _tree_factor(H_out, w, nv, dof_parentid)
+    mu = mu_in[ref_row_in[w]]
     for r in range(6):
-        _row_m(w, rd + r, 1.0, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, Ae, r, True)
+        d = root_dofadr + r
+        _row_m(w, d, 1.0, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, Ae_out, r, True)
         for k in range(P):
             for j in range(4):
-                De[w, r, 4 * k + j] = _jg(w, k, rd + r, mu, j, act, Jp)
-        ev[w, 0, r] = qfrc_bias_in[w, rd + r] - qfrc_passive_in[w, rd + r]
-        for d in range(nv):
-            Yt[w, r, d] = Ae[w, r, d]
-    _tree_solve_rows(H, w, nv, dof_parentid, Yt, 0, 6)  # the 6 root rows in one pass over the factor
+                De_out[w, r, 4 * k + j] = _jg(w, k, d, mu, j, act_in, Jp_in)
+        ev_out[w, 0, r] = qfrc_bias_in[w, d] - qfrc_passive_in[w, d]
+        for c in range(nv):
+            Yt_out[w, r, c] = Ae_out[w, r, c]
+
+
+@wp.kernel
+def _qp_solve(
+    dof_parentid: wp.array(dtype=int),
+    step_in: wp.array(dtype=int),
+    done_in: wp.array(dtype=int),
+    ctrl_every: int,
+    H_in: wp.array3d(dtype=float),
+    U_out: wp.array3d(dtype=float),
+    Yt_out: wp.array3d(dtype=float),
+):
+    """Phase 6, one thread per (world, column ``c``): ``u = H^-1 h`` (``c = 0``) or ``Y_r =
+    H^-1 A_r^T`` for root row ``r = c - 1`` (:func:`_tree_solve_rows`)."""
+    w, c = wp.tid()
+    if not _solving(w, step_in, done_in, ctrl_every):
+        return
+    nv = H_in.shape[2]
+    if c == 0:
+        _tree_solve_rows(H_in, w, nv, dof_parentid, U_out, 0, 1)
+    else:
+        _tree_solve_rows(H_in, w, nv, dof_parentid, Yt_out, c - 1, c)
+
+
+@wp.kernel
+def _qp_active(
+    # Model:
+    jnt_type: wp.array(dtype=int),
+    jnt_dofadr: wp.array(dtype=int),
+    dof_parentid: wp.array(dtype=int),
+    actuator_trnid: wp.array(dtype=wp.vec2i),
+    M_mulm_rowadr: wp.array(dtype=int),
+    M_mulm_col: wp.array(dtype=int),
+    M_mulm_madr: wp.array(dtype=int),
+    # Data in:
+    M_in: wp.array2d(dtype=float),
+    qfrc_bias_in: wp.array2d(dtype=float),
+    qfrc_passive_in: wp.array2d(dtype=float),
+    # In:
+    step_in: wp.array(dtype=int),
+    nstep_in: wp.array(dtype=int),
+    done_in: wp.array(dtype=int),
+    ref_row_in: wp.array(dtype=int),
+    mu_in: wp.array(dtype=float),
+    mass_in: wp.array(dtype=float),
+    act_coef_in: wp.array2d(dtype=wp.vec3),
+    ctrl_lo_in: wp.array2d(dtype=float),
+    ctrl_hi_in: wp.array2d(dtype=float),
+    force_per_ctrl_in: wp.array2d(dtype=float),
+    w_com: float,
+    w_force: float,
+    ctrl_every: int,
+    iters: int,
+    need_in: wp.array(dtype=wp.vec3),
+    act: wp.array2d(dtype=int),
+    Jp: wp.array3d(dtype=float),
+    H: wp.array3d(dtype=float),
+    U: wp.array3d(dtype=float),
+    # Scratch:
+    Ae: wp.array3d(dtype=float),
+    Yt: wp.array3d(dtype=float),
+    De: wp.array3d(dtype=float),
+    Zt: wp.array3d(dtype=float),
+    Ls: wp.array3d(dtype=float),
+    ev: wp.array3d(dtype=float),
+    tq: wp.array3d(dtype=float),
+    erow: wp.array2d(dtype=int),
+    R: wp.array3d(dtype=float),
+    rl: wp.array2d(dtype=float),
+    free: wp.array2d(dtype=int),
+    idx: wp.array2d(dtype=int),
+    Lf: wp.array3d(dtype=float),
+    z: wp.array3d(dtype=float),
+    # Data out:
+    ctrl_out: wp.array2d(dtype=float),
+    # Out:
+    beta_out: wp.array2d(dtype=float),
+    qp_qacc_out: wp.array2d(dtype=float),
+    qp_iters_out: wp.array(dtype=int),
+    qp_nsat_out: wp.array(dtype=int),
+    rec_force_out: wp.array3d(dtype=float),
+):
+    """Phase 7, one thread per world: the reduced force problem and its active set
+    (:func:`_nnqp`), the torque-limit rows (module docstring), the torques to ``ctrl`` (held
+    between control steps) and the actuator forces recorded."""
+    w = wp.tid()
+    if not _solving(w, step_in, done_in, ctrl_every):
+        return
+    step = step_in[w]
+    row = ref_row_in[w]
+    nu = ctrl_out.shape[1]
+    nv = Jp.shape[2]
+    P = act.shape[1]
+    NB = 4 * P
+    m = mass_in[row]
+    mu = mu_in[row]
+    need = need_in[w]
     NE = Ae.shape[1]
     ne = int(6)
     nit = int(0)

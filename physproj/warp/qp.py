@@ -249,7 +249,6 @@ class DeviceQP:
         self.fwd_sign = wp.array(np.array([t.fwd_sign for t in tables], f32), dtype=float)
         self.anchor = wp.zeros(nworld, dtype=wp.vec3)
         self.touch = wp.zeros((nworld, B), dtype=int)
-        self.Jb = wp.zeros((nworld, 6, nv), dtype=float)
         self.w_dof = wp.array(np.stack([t.w_dof for t in tables]).astype(f32), dtype=float)
         self.kp_dof = wp.array(np.stack([t.kp_dof for t in tables]).astype(f32), dtype=float)
         self.kd_dof = wp.array(np.stack([t.kd_dof for t in tables]).astype(f32), dtype=float)
@@ -262,7 +261,15 @@ class DeviceQP:
         self.mass = wp.array(np.array([t.mass for t in tables], f32), dtype=float)
         self.body_mass = wp.array(np.stack([t.body_mass for t in tables]).astype(f32), dtype=float)
         self.H = wp.zeros((nworld, nv, nv), dtype=float)
-        self.Jp = wp.zeros((nworld, 3 * P, nv), dtype=float)
+        NT = 3 * P + 6 * B  # task rows: no slip at each support point, 6-D at each swing body
+        self.Jp = wp.zeros((nworld, NT, nv), dtype=float)
+        self.Cv = wp.zeros((nworld, NT, nv), dtype=float)
+        self.Cd = wp.zeros((nworld, NT, nv), dtype=float)
+        self.tr = wp.zeros((nworld, NT), dtype=float)
+        self.Xp = wp.zeros((nworld, 3 * P, 1), dtype=float)
+        self.tw = wp.zeros((nworld, NT), dtype=float)
+        self.tt = wp.zeros((nworld, NT), dtype=float)
+        self.need = wp.zeros(nworld, dtype=wp.vec3)
         NE = 6 + int(opts.max_saturated)
         self.U = wp.zeros((nworld, 1, nv), dtype=float)
         self.Ae = wp.zeros((nworld, NE, nv), dtype=float)
@@ -319,26 +326,70 @@ class DeviceQP:
 
         o, g, w = self.opts, self.opts.gains, self.opts.weights
         ksp, ksd = g.kp_kd(g.swing)
+        ce = int(o.ctrl_every)
+        nworld, nv = dd.nworld, mjm.nv
+        serial = int(o.block_dim)  # the one-thread-per-world phases
         wp.launch(
-            QK._qp_control,
-            dim=dd.nworld,
+            QK._qp_setup,
+            dim=nworld,
             inputs=[
-                dm.jnt_type, dm.jnt_qposadr, dm.jnt_dofadr, dm.body_rootid, dm.body_isdofancestor, dm.body_parentid,
-                dm.dof_bodyid, dm.dof_jntid, dm.dof_parentid, dm.actuator_trnid,
-                dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, int(mjm.njnt), int(root_body), int(root_dofadr),
-                dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.xipos, dd.subtree_com, dd.cdof, dd.cvel, dd.cdof_dot, dd.M, dd.qfrc_bias,
-                dd.qfrc_passive, dd.xquat, step, nstep, done, ref_row, ref_qpos, self.ref_qvel, self.ref_qacc, self.ref_com,
-                self.ref_body, self.ref_quat, self.ref_low, self.sup_bits, self.cb_body, self.fwd_axis, self.fwd_sign,
-                sched_bits, self.w_dof, self.kp_dof, self.kd_dof, self.pts_body, self.pts_local, self.pts_col, self.pts_kind, self.pts_geom, dd.geom_xpos, dd.geom_xmat, self.mu,
-                self.mass, self.body_mass, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, float(self.com_kp),
-                float(self.com_kd), float(w.com), float(w.stance), float(g.stance_damping), float(w.force),
-                float(w.qacc), float(g.pose_ff), float(o.contact_tol), int(bool(o.hull)), int(o.ctrl_every), int(o.iters),
-                float(w.swing), float(ksp), float(ksd), float(g.step_adjust), float(g.step_adjust_forward),
-                float(g.step_adjust_max), int(bool(g.flight_adjust)), float(g.anchor), float(self.anchor_alpha),
-                float(g.anchor_swing), shift if shift is not None else wp.zeros(dd.nworld, dtype=wp.vec4), self.touch, self.H,
-                self.Jp, self.U, self.Ae, self.Yt, self.De, self.Zt, self.Ls, self.ev, self.tq, self.erow, self.R,
-                self.rl, self.act, self.free, self.idx, self.Lf, self.z, self.Jb,
+                dm.jnt_type, dm.jnt_qposadr, dm.jnt_dofadr, dm.body_rootid, int(mjm.njnt), int(root_body), int(root_dofadr),
+                dd.qpos, dd.qvel, dd.xpos, dd.xmat, dd.xipos, dd.subtree_com, dd.cvel, dd.xquat, dd.geom_xpos, dd.geom_xmat,
+                step, nstep, done, ref_row, ref_qpos, self.ref_qvel, self.ref_qacc, self.ref_com, self.ref_body,
+                self.ref_quat, self.ref_low, self.sup_bits, self.cb_body, self.fwd_axis, self.fwd_sign, sched_bits,
+                self.w_dof, self.kp_dof, self.kd_dof, self.pts_body, self.pts_local, self.pts_col, self.pts_kind,
+                self.pts_geom, self.mass, self.body_mass, force_per_ctrl, float(self.com_kp), float(self.com_kd),
+                float(w.stance), float(g.pose_ff), float(o.contact_tol), int(bool(o.hull)), ce, float(w.swing),
+                float(ksp), float(ksd), float(g.step_adjust), float(g.step_adjust_forward), float(g.step_adjust_max),
+                int(bool(g.flight_adjust)), float(g.anchor), float(self.anchor_alpha), float(g.anchor_swing),
+                shift if shift is not None else wp.zeros(nworld, dtype=wp.vec4), self.touch,
             ],
-            outputs=[dd.ctrl, self.beta, self.qacc, self.iters, self.nsat, self.anchor, rec_force],
-            block_dim=int(o.block_dim),
+            outputs=[self.act, self.Xp, self.U, self.tw, self.tt, self.tr, self.need, self.anchor, dd.ctrl, rec_force],
+            block_dim=serial,
+        )
+        wp.launch(
+            QK._qp_jac,
+            dim=(nworld, nv),
+            inputs=[
+                dm.body_parentid, dm.body_rootid, dm.jnt_type, dm.jnt_dofadr, dm.dof_bodyid, dm.dof_jntid,
+                dm.body_isdofancestor, dd.qvel, dd.xpos, dd.subtree_com, dd.cdof, dd.cvel, dd.cdof_dot, step, done, ce,
+                ref_row, self.pts_body, self.cb_body, self.act, self.Xp, self.tw,
+            ],
+            outputs=[self.Jp, self.Cv, self.Cd],
+        )
+        wp.launch(
+            QK._qp_targets,
+            dim=self.tw.shape,
+            inputs=[step, done, ce, int(self.Xp.shape[1]), float(g.stance_damping), float(ksd), self.tw, self.tr, self.Cv, self.Cd],
+            outputs=[self.tt],
+        )
+        wp.launch(
+            QK._qp_assemble,
+            dim=(nworld, nv),
+            inputs=[dm.dof_parentid, step, done, ce, ref_row, self.w_dof, float(w.qacc), self.tw, self.tt, self.Jp],
+            outputs=[self.H, self.U],
+        )
+        wp.launch(
+            QK._qp_factor,
+            dim=nworld,
+            inputs=[
+                dm.dof_parentid, dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, int(root_dofadr), dd.M, dd.qfrc_bias,
+                dd.qfrc_passive, step, done, ce, ref_row, self.mu, self.act, self.Jp,
+            ],
+            outputs=[self.H, self.Ae, self.De, self.ev, self.Yt],
+            block_dim=serial,
+        )
+        wp.launch(QK._qp_solve, dim=(nworld, 7), inputs=[dm.dof_parentid, step, done, ce, self.H], outputs=[self.U, self.Yt])
+        wp.launch(
+            QK._qp_active,
+            dim=nworld,
+            inputs=[
+                dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, dm.M_mulm_rowadr, dm.M_mulm_col,
+                dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive, step, nstep, done, ref_row, self.mu, self.mass,
+                act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, float(w.com), float(w.force), ce, int(o.iters), self.need,
+                self.act, self.Jp, self.H, self.U, self.Ae, self.Yt, self.De, self.Zt, self.Ls, self.ev, self.tq,
+                self.erow, self.R, self.rl, self.free, self.idx, self.Lf, self.z,
+            ],
+            outputs=[dd.ctrl, self.beta, self.qacc, self.iters, self.nsat, rec_force],
+            block_dim=serial,
         )
