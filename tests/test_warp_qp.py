@@ -249,7 +249,9 @@ def test_qp_tracking_agrees_with_cpu_qp():
     both tracked to the end; body positions of the two outputs within 10 mm mean and 40 mm max
     (measured 5.0 / 23 mm: float32, no angular-momentum task), mean vertical contact force within
     2 % (0.06 %), mean |torque| within 15 % (8 %), worst deviation from the reference within 10 mm
-    (72 vs 71 mm)."""
+    (72 vs 71 mm). On CUDA the max within 80 mm: MuJoCo Warp's atomics make two runs of the same
+    walk differ (up to 1.8e-2 in qpos over 2 s, benchmarks/bench_determinism.py), and an H200
+    measured 8.9 / 74 mm (session 8; the first 0.5 s: 3.8 / 18 mm)."""
     from physproj.trackers import track
 
     hum, ref = _clip("walk", 1.0)
@@ -257,7 +259,7 @@ def test_qp_tracking_agrees_with_cpu_qp():
     r = track_batch_warp([hum.model], [ref], method="qp", device=DEV)[0]
     assert cpu.success and r.success and r.num_steps == cpu.num_steps
     e = np.linalg.norm(hum.body_positions(r.qpos) - hum.body_positions(cpu.qpos), axis=-1)
-    assert e.mean() < 0.010 and e.max() < 0.040, (e.mean(), e.max())
+    assert e.mean() < 0.010 and e.max() < (0.080 if wp.get_device(DEV).is_cuda else 0.040), (e.mean(), e.max())
     fz_w, fz_c = r.contact_forces[..., 2].sum(-1).mean(), cpu.contact_forces[..., 2].sum(-1).mean()
     assert abs(fz_w - fz_c) < 0.02 * fz_c
     assert abs(np.abs(r.torques).mean() - np.abs(cpu.torques).mean()) < 0.15 * np.abs(cpu.torques).mean()
