@@ -1029,8 +1029,208 @@ def _qp_solve(
         _tree_solve_rows(H_in, w, nv, dof_parentid, Yt_out, c - 1, c)
 
 
+# ---- phase 7: the reduced force problem. The first solve (the 6 root rows only, no torque-limit
+# row: 91 % of the control steps of a 2 s walk need no other) runs in parallel kernels, one thread
+# per (world, row / variable / dof); :func:`_qp_limits` then adds and releases limit rows with the
+# same helpers in one thread per world.
+
+
+@wp.func
+def _schur_row(w: int, i: int, Ae: wp.array3d(dtype=float), Yt: wp.array3d(dtype=float), U: wp.array3d(dtype=float), ev: wp.array3d(dtype=float), Ls: wp.array3d(dtype=float)):
+    """Row ``i`` of ``S = A H^-1 A^T`` (lower triangle, in ``Ls``) and ``e_i = c_i + A_i u``."""
+    nv = Ae.shape[2]
+    for j in range(i + 1):
+        sij = float(0.0)
+        for d in range(nv):
+            sij += Ae[w, i, d] * Yt[w, j, d]
+        Ls[w, i, j] = sij
+    ei = ev[w, 0, i]
+    for d in range(nv):
+        ei += Ae[w, i, d] * U[w, 0, d]
+    ev[w, 1, i] = ei
+
+
+@wp.func
+def _reduce_col(
+    w: int, a: int, ne: int, mu: float, cw: float, need: wp.vec3, act: wp.array2d(dtype=int), De: wp.array3d(dtype=float),
+    Ls: wp.array3d(dtype=float), ev: wp.array3d(dtype=float), Zt: wp.array3d(dtype=float), rl: wp.array2d(dtype=float),
+):
+    """Force variable ``a`` of an active point: ``Z_a = S^-1 D_a`` and ``r_a = cw g_a . need +
+    Z_a . e`` (``cw = w_com / m^2``; ``Ls`` factored)."""
+    if act[w, a // 4] == 0:
+        return
+    for i in range(ne):
+        Zt[w, a, i] = De[w, i, a]
+    _chol_solve(Ls, w, ne, Zt, a)
+    ra = cw * wp.dot(_gen(mu, a % 4), need)
+    for i in range(ne):
+        ra += Zt[w, a, i] * ev[w, 1, i]
+    rl[w, a] = ra
+
+
+@wp.func
+def _r_row(
+    w: int, a: int, ne: int, mu: float, cw: float, w_force: float, act: wp.array2d(dtype=int), De: wp.array3d(dtype=float),
+    Zt: wp.array3d(dtype=float), R: wp.array3d(dtype=float),
+):
+    """``R[a, b] = R[b, a] = cw g_a . g_b + D_a . Z_b (+ w_force if a = b)`` for active ``b <= a``
+    (the entries of inactive points are never read: their beta is held at 0)."""
+    if act[w, a // 4] == 0:
+        return
+    ga = _gen(mu, a % 4)
+    for bb in range(a + 1):
+        if act[w, bb // 4] == 0:
+            continue
+        v = cw * wp.dot(ga, _gen(mu, bb % 4))
+        for i in range(ne):
+            v += De[w, i, a] * Zt[w, bb, i]
+        if a == bb:
+            v += w_force
+        R[w, a, bb] = v
+        R[w, bb, a] = v
+
+
+@wp.func
+def _multipliers(
+    w: int, ne: int, mu: float, act: wp.array2d(dtype=int), De: wp.array3d(dtype=float), beta: wp.array2d(dtype=float),
+    Ls: wp.array3d(dtype=float), ev: wp.array3d(dtype=float), z: wp.array3d(dtype=float),
+):
+    """``lambda = S^-1 (e - D beta)`` (in ``ev[w, 2]``) and each active point's force ``G beta_p``
+    (in ``z[w, 0, 3 p:3 p + 3]``: free after the force solve)."""
+    NB = De.shape[2]
+    for i in range(ne):
+        sl = ev[w, 1, i]
+        for a in range(NB):
+            sl -= De[w, i, a] * beta[w, a]
+        ev[w, 2, i] = sl
+    _chol_solve(Ls, w, ne, ev, 2)
+    for kp in range(act.shape[1]):
+        if act[w, kp] != 0:
+            f = wp.vec3(0.0)
+            for j in range(4):
+                f += _gen(mu, j) * beta[w, 4 * kp + j]
+            for i in range(3):
+                z[w, 0, 3 * kp + i] = f[i]
+
+
+@wp.func
+def _qacc_dof(w: int, d: int, ne: int, U: wp.array3d(dtype=float), Yt: wp.array3d(dtype=float), ev: wp.array3d(dtype=float), qacc: wp.array2d(dtype=float)):
+    """``qacc_d = u_d - (Y lambda)_d``."""
+    q = U[w, 0, d]
+    for i in range(ne):
+        q -= Yt[w, i, d] * ev[w, 2, i]
+    qacc[w, d] = q
+
+
+@wp.func
+def _tau_dof(
+    w: int, d: int, M_mulm_rowadr: wp.array(dtype=int), M_mulm_col: wp.array(dtype=int), M_mulm_madr: wp.array(dtype=int),
+    M_in: wp.array2d(dtype=float), qfrc_bias_in: wp.array2d(dtype=float), qfrc_passive_in: wp.array2d(dtype=float),
+    qacc: wp.array2d(dtype=float), act: wp.array2d(dtype=int), Jp: wp.array3d(dtype=float), z: wp.array3d(dtype=float),
+    tq: wp.array3d(dtype=float),
+):
+    """Generalised force ``(M qacc + c - sum_p J_p^T f_p)_d`` (the joint torque at a joint dof)."""
+    tau = qfrc_bias_in[w, d] - qfrc_passive_in[w, d]
+    for kk in range(M_mulm_rowadr[d], M_mulm_rowadr[d + 1]):
+        tau += M_in[w, M_mulm_madr[kk]] * qacc[w, M_mulm_col[kk]]
+    for kp in range(act.shape[1]):
+        if act[w, kp] != 0:
+            tau -= Jp[w, 3 * kp, d] * z[w, 0, 3 * kp] + Jp[w, 3 * kp + 1, d] * z[w, 0, 3 * kp + 1] + Jp[w, 3 * kp + 2, d] * z[w, 0, 3 * kp + 2]
+    tq[w, 0, d] = tau
+
+
 @wp.kernel
-def _qp_active(
+def _qp_schur(
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, Ae: wp.array3d(dtype=float),
+    Yt: wp.array3d(dtype=float), U: wp.array3d(dtype=float), ev: wp.array3d(dtype=float), Ls: wp.array3d(dtype=float),
+):
+    """One thread per (world, root row ``i``): :func:`_schur_row`."""
+    w, i = wp.tid()
+    if _solving(w, step_in, done_in, ctrl_every):
+        _schur_row(w, i, Ae, Yt, U, ev, Ls)
+
+
+@wp.kernel
+def _qp_schur_factor(step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, Ls: wp.array3d(dtype=float)):
+    """One thread per world: Cholesky factor of the 6 x 6 ``S`` in place."""
+    w = wp.tid()
+    if _solving(w, step_in, done_in, ctrl_every):
+        _cholesky(Ls, w, 6)
+
+
+@wp.kernel
+def _qp_reduce(
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, ref_row_in: wp.array(dtype=int),
+    mu_in: wp.array(dtype=float), mass_in: wp.array(dtype=float), w_com: float, need_in: wp.array(dtype=wp.vec3),
+    act: wp.array2d(dtype=int), De: wp.array3d(dtype=float), Ls: wp.array3d(dtype=float), ev: wp.array3d(dtype=float),
+    Zt: wp.array3d(dtype=float), rl: wp.array2d(dtype=float),
+):
+    """One thread per (world, force variable ``a``): :func:`_reduce_col` over the root rows."""
+    w, a = wp.tid()
+    if _solving(w, step_in, done_in, ctrl_every):
+        row = ref_row_in[w]
+        m = mass_in[row]
+        _reduce_col(w, a, 6, mu_in[row], w_com / (m * m), need_in[w], act, De, Ls, ev, Zt, rl)
+
+
+@wp.kernel
+def _qp_rmat(
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, ref_row_in: wp.array(dtype=int),
+    mu_in: wp.array(dtype=float), mass_in: wp.array(dtype=float), w_com: float, w_force: float, act: wp.array2d(dtype=int),
+    De: wp.array3d(dtype=float), Zt: wp.array3d(dtype=float), R: wp.array3d(dtype=float),
+):
+    """One thread per (world, force variable ``a``): :func:`_r_row` (row ``a`` left of the
+    diagonal and its mirror: no two threads write one entry)."""
+    w, a = wp.tid()
+    if _solving(w, step_in, done_in, ctrl_every):
+        row = ref_row_in[w]
+        m = mass_in[row]
+        _r_row(w, a, 6, mu_in[row], w_com / (m * m), w_force, act, De, Zt, R)
+
+
+@wp.kernel
+def _qp_forces(
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, ref_row_in: wp.array(dtype=int),
+    mu_in: wp.array(dtype=float), iters: int, act: wp.array2d(dtype=int), De: wp.array3d(dtype=float),
+    R: wp.array3d(dtype=float), rl: wp.array2d(dtype=float), Ls: wp.array3d(dtype=float), ev: wp.array3d(dtype=float),
+    free: wp.array2d(dtype=int), idx: wp.array2d(dtype=int), Lf: wp.array3d(dtype=float), z: wp.array3d(dtype=float),
+    beta_out: wp.array2d(dtype=float), qp_iters_out: wp.array(dtype=int),
+):
+    """One thread per world: the force active set (:func:`_nnqp`, warm-started from ``beta``) and
+    :func:`_multipliers`."""
+    w = wp.tid()
+    if not _solving(w, step_in, done_in, ctrl_every):
+        return
+    qp_iters_out[w] = _nnqp(w, De.shape[2], R, rl, act, iters, beta_out, free, idx, Lf, z)
+    _multipliers(w, 6, mu_in[ref_row_in[w]], act, De, beta_out, Ls, ev, z)
+
+
+@wp.kernel
+def _qp_qacc(
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, U: wp.array3d(dtype=float),
+    Yt: wp.array3d(dtype=float), ev: wp.array3d(dtype=float), qp_qacc_out: wp.array2d(dtype=float),
+):
+    """One thread per (world, dof): :func:`_qacc_dof`."""
+    w, d = wp.tid()
+    if _solving(w, step_in, done_in, ctrl_every):
+        _qacc_dof(w, d, 6, U, Yt, ev, qp_qacc_out)
+
+
+@wp.kernel
+def _qp_tau(
+    M_mulm_rowadr: wp.array(dtype=int), M_mulm_col: wp.array(dtype=int), M_mulm_madr: wp.array(dtype=int),
+    M_in: wp.array2d(dtype=float), qfrc_bias_in: wp.array2d(dtype=float), qfrc_passive_in: wp.array2d(dtype=float),
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, qacc: wp.array2d(dtype=float),
+    act: wp.array2d(dtype=int), Jp: wp.array3d(dtype=float), z: wp.array3d(dtype=float), tq: wp.array3d(dtype=float),
+):
+    """One thread per (world, dof): :func:`_tau_dof`."""
+    w, d = wp.tid()
+    if _solving(w, step_in, done_in, ctrl_every):
+        _tau_dof(w, d, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, qfrc_bias_in, qfrc_passive_in, qacc, act, Jp, z, tq)
+
+
+@wp.kernel
+def _qp_limits(
     # Model:
     jnt_type: wp.array(dtype=int),
     jnt_dofadr: wp.array(dtype=int),
@@ -1087,8 +1287,8 @@ def _qp_active(
     qp_nsat_out: wp.array(dtype=int),
     rec_force_out: wp.array3d(dtype=float),
 ):
-    """Phase 7, one thread per world: the reduced force problem and its active set
-    (:func:`_nnqp`), the torque-limit rows (module docstring), the torques to ``ctrl`` (held
+    """Phase 8, one thread per world, after the first solve (phases 7a-7f): the torque limits'
+    active set (module docstring), each re-solve serial, then the torques to ``ctrl`` (held
     between control steps) and the actuator forces recorded."""
     w = wp.tid()
     if not _solving(w, step_in, done_in, ctrl_every):
@@ -1100,80 +1300,31 @@ def _qp_active(
     P = act.shape[1]
     NB = 4 * P
     m = mass_in[row]
+    cw = w_com / (m * m)
     mu = mu_in[row]
     need = need_in[w]
     NE = Ae.shape[1]
     ne = int(6)
-    nit = int(0)
-    outer = int(0)
+    nit = qp_iters_out[w]
+    outer = int(1)  # the first solve is done
+    again = int(0)
     while True:
-        # S = A H^-1 A^T (Cholesky), e = c + A u, Z = S^-1 D
-        for i in range(ne):
-            for j in range(i + 1):
-                sij = float(0.0)
-                for d in range(nv):
-                    sij += Ae[w, i, d] * Yt[w, j, d]
-                Ls[w, i, j] = sij
-            ei = ev[w, 0, i]
-            for d in range(nv):
-                ei += Ae[w, i, d] * U[w, 0, d]
-            ev[w, 1, i] = ei
-        _cholesky(Ls, w, ne)
-        for a in range(NB):
-            if act[w, a // 4] != 0:
-                for i in range(ne):
-                    Zt[w, a, i] = De[w, i, a]
-                _chol_solve(Ls, w, ne, Zt, a)
-        # the reduced problem over beta, on the active points' coefficients only (R symmetric; the
-        # entries of inactive points are never read: their beta is held at 0)
-        for a in range(NB):
-            ka = a // 4
-            if act[w, ka] == 0:
-                continue
-            ga = _gen(mu, a % 4)
-            ra = w_com / (m * m) * wp.dot(ga, need)
+        if again != 0:  # S, Z, the reduced problem, its forces, qacc and the torques, as phases 7a-7f
             for i in range(ne):
-                ra += Zt[w, a, i] * ev[w, 1, i]
-            rl[w, a] = ra
-            for bb in range(a + 1):
-                if act[w, bb // 4] == 0:
-                    continue
-                v = w_com / (m * m) * wp.dot(ga, _gen(mu, bb % 4))
-                for i in range(ne):
-                    v += De[w, i, a] * Zt[w, bb, i]
-                if a == bb:
-                    v += w_force
-                R[w, a, bb] = v
-                R[w, bb, a] = v
-        nit += _nnqp(w, NB, R, rl, act, iters, beta_out, free, idx, Lf, z)
-        # back-substitution: lambda = S^-1 (e - D beta), qacc = u - Y lambda, torques
-        for i in range(ne):
-            sl = ev[w, 1, i]
+                _schur_row(w, i, Ae, Yt, U, ev, Ls)
+            _cholesky(Ls, w, ne)
             for a in range(NB):
-                sl -= De[w, i, a] * beta_out[w, a]
-            ev[w, 2, i] = sl
-        _chol_solve(Ls, w, ne, ev, 2)
-        for d in range(nv):
-            q = U[w, 0, d]
-            for i in range(ne):
-                q -= Yt[w, i, d] * ev[w, 2, i]
-            qp_qacc_out[w, d] = q
-        for kp in range(P):  # each active point's force, once (in z: free after the solve)
-            if act[w, kp] != 0:
-                f = wp.vec3(0.0)
-                for j in range(4):
-                    f += _gen(mu, j) * beta_out[w, 4 * kp + j]
-                for i in range(3):
-                    z[w, 0, 3 * kp + i] = f[i]
-        for d in range(nv):
-            tau = qfrc_bias_in[w, d] - qfrc_passive_in[w, d]
-            for kk in range(M_mulm_rowadr[d], M_mulm_rowadr[d + 1]):
-                tau += M_in[w, M_mulm_madr[kk]] * qp_qacc_out[w, M_mulm_col[kk]]
-            for kp in range(P):
-                if act[w, kp] != 0:
-                    tau -= Jp[w, 3 * kp, d] * z[w, 0, 3 * kp] + Jp[w, 3 * kp + 1, d] * z[w, 0, 3 * kp + 1] + Jp[w, 3 * kp + 2, d] * z[w, 0, 3 * kp + 2]
-            tq[w, 0, d] = tau
-        outer += 1
+                _reduce_col(w, a, ne, mu, cw, need, act, De, Ls, ev, Zt, rl)
+            for a in range(NB):
+                _r_row(w, a, ne, mu, cw, w_force, act, De, Zt, R)
+            nit += _nnqp(w, NB, R, rl, act, iters, beta_out, free, idx, Lf, z)
+            _multipliers(w, ne, mu, act, De, beta_out, Ls, ev, z)
+            for d in range(nv):
+                _qacc_dof(w, d, ne, U, Yt, ev, qp_qacc_out)
+            for d in range(nv):
+                _tau_dof(w, d, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, qfrc_bias_in, qfrc_passive_in, qp_qacc_out, act, Jp, z, tq)
+            outer += 1
+        again = 1
         if outer > 3 * NE:
             break
         # a limit row whose multiplier has the wrong sign holds the torque against the optimum:

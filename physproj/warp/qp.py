@@ -380,8 +380,38 @@ class DeviceQP:
             block_dim=serial,
         )
         wp.launch(QK._qp_solve, dim=(nworld, 7), inputs=[dm.dof_parentid, step, done, ce, self.H], outputs=[self.U, self.Yt])
+        NB = self.beta.shape[1]
+        first = (step, done, ce)
+        wp.launch(QK._qp_schur, dim=(nworld, 6), inputs=[*first, self.Ae, self.Yt, self.U, self.ev], outputs=[self.Ls])
+        wp.launch(QK._qp_schur_factor, dim=nworld, inputs=[*first], outputs=[self.Ls], block_dim=serial)
         wp.launch(
-            QK._qp_active,
+            QK._qp_reduce,
+            dim=(nworld, NB),
+            inputs=[*first, ref_row, self.mu, self.mass, float(w.com), self.need, self.act, self.De, self.Ls, self.ev],
+            outputs=[self.Zt, self.rl],
+        )
+        wp.launch(
+            QK._qp_rmat,
+            dim=(nworld, NB),
+            inputs=[*first, ref_row, self.mu, self.mass, float(w.com), float(w.force), self.act, self.De, self.Zt],
+            outputs=[self.R],
+        )
+        wp.launch(
+            QK._qp_forces,
+            dim=nworld,
+            inputs=[*first, ref_row, self.mu, int(o.iters), self.act, self.De, self.R, self.rl, self.Ls, self.ev, self.free, self.idx, self.Lf, self.z],
+            outputs=[self.beta, self.iters],
+            block_dim=serial,
+        )
+        wp.launch(QK._qp_qacc, dim=(nworld, nv), inputs=[*first, self.U, self.Yt, self.ev], outputs=[self.qacc])
+        wp.launch(
+            QK._qp_tau,
+            dim=(nworld, nv),
+            inputs=[dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive, *first, self.qacc, self.act, self.Jp, self.z],
+            outputs=[self.tq],
+        )
+        wp.launch(
+            QK._qp_limits,
             dim=nworld,
             inputs=[
                 dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, dm.M_mulm_rowadr, dm.M_mulm_col,
