@@ -151,15 +151,14 @@ def _reference_solution(m, c, q, v, t, opts, lo, hi):
     return qacc, f, act, tau, objective, beta, nswing, n_touching
 
 
-@pytest.mark.parametrize("kind,frac,limit", [("stand", 0.5, 1.0), ("walk", 0.3, 1.0), ("walk", 0.3, 0.15)])
-def test_qp_kernel_solves_the_qp(kind, frac, limit):
-    """One _qp_control launch on 3 worlds (the reference state at one step, with random joint
-    velocities) against DAQP on the same QP from C MuJoCo (tolerances: module docstring); with
-    ``limit`` < 1 the actuator limits are scaled down so that several bind (torque-limit rows)."""
+def _solve_once(kind, frac, limit, **options):
+    """One QP launch (``DeviceQP.launch``) on 3 worlds at the reference state of step ``frac`` of
+    a 1 s clip with random joint velocities, actuator limits scaled by ``limit``; the stateful
+    parts (anchor low-pass, capture-point shift) off. Returns ``(hum, ref, c, opts, t, q, v,
+    (qacc, beta, act, recorded forces, limit rows))``."""
     hum, ref = _clip(kind, 1.0)
     m = hum.model
-    # the stateful parts (anchor low-pass, capture-point shift) are off here; tracking tests cover them
-    opts = QPOptions(gains=dataclasses.replace(QPGains(), anchor=0.0, step_adjust=0.0, step_adjust_forward=0.0))
+    opts = QPOptions(gains=dataclasses.replace(QPGains(), anchor=0.0, step_adjust=0.0, step_adjust_forward=0.0), **options)
     pd = {k: _pd_default(k) for k in _PD_OPTS}
     c = _prepare(m, ref, residual=False, **pd, contact_bodies=None, criteria=FailureCriteria(), balance=0.0, qp=opts)
     t = (int(frac * ref.num_steps) // opts.ctrl_every) * opts.ctrl_every
@@ -183,8 +182,17 @@ def test_qp_kernel_solves_the_qp(kind, frac, limit):
             wp.zeros(W, dtype=int), wp.zeros(W, dtype=int), A1(ref.qpos), A1(c.sched_bits, int), A1(c.act_coef, wp.vec3),
             A1(limit * c.ctrl_lo), A1(limit * c.ctrl_hi), A1(c.force_per_ctrl), rec,
         )
-        qacc_w, beta_w, act_w, force_w = dqp.qacc.numpy(), dqp.beta.numpy(), dqp.act.numpy(), rec.numpy()[:, t]  # world-first scratch
-        nsat = dqp.nsat.numpy()
+        out = dqp.qacc.numpy(), dqp.beta.numpy(), dqp.act.numpy(), rec.numpy()[:, t], dqp.nsat.numpy()  # world-first scratch
+    return hum, ref, c, opts, t, q, v, out
+
+
+@pytest.mark.parametrize("kind,frac,limit", [("stand", 0.5, 1.0), ("walk", 0.3, 1.0), ("walk", 0.3, 0.15)])
+def test_qp_kernel_solves_the_qp(kind, frac, limit):
+    """The QP kernels' solve (:func:`_solve_once`) against DAQP on the same QP from C MuJoCo
+    (tolerances: module docstring); with ``limit`` < 1 the actuator limits are scaled down so that
+    several bind (torque-limit rows)."""
+    hum, ref, c, opts, t, q, v, (qacc_w, beta_w, act_w, force_w, nsat) = _solve_once(kind, frac, limit)
+    m, lay, W = hum.model, c.layout, len(q)
     mg = c.qp.mass * 9.81
     Pmap = lay.force_to_dof
     lo, hi = limit * np.minimum(lay.force_lo, lay.force_hi), limit * np.maximum(lay.force_lo, lay.force_hi)
@@ -227,6 +235,17 @@ def test_qp_kernel_solves_the_qp(kind, frac, limit):
             mujoco.mj_jac(m, d, jp, None, p, int(b))
             res -= jp.T @ (beta_w[k].reshape(-1, 4)[kk] @ G.T)
         assert np.max(np.abs(res[lay.root_dofs])) < 1e-3 * mg, res[lay.root_dofs]
+
+
+def test_limit_rounds_give_the_serial_result():
+    """Re-solves after torque-limit rows as parallel kernel rounds (``limit_rounds``, the CUDA
+    default) or all in one thread per world (0, the CPU default): bit-for-bit the same solve, on a
+    state where several limits bind."""
+    serial = _solve_once("walk", 0.3, 0.15, limit_rounds=0)[-1]
+    rounds = _solve_once("walk", 0.3, 0.15, limit_rounds=4)[-1]
+    assert np.all(serial[-1] >= 2), serial[-1]  # several limit rows, so several rounds ran
+    for a, b in zip(serial, rounds):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_qp_tracks_stand_and_walks_longer_than_pd():

@@ -1,7 +1,14 @@
-"""Device kernel of the Warp backend's whole-body QP (``method="qp"``), one thread per world.
+"""Device kernels of the Warp backend's whole-body QP (``method="qp"``).
 
-The CPU default :mod:`physproj.trackers.qp` in a form one GPU thread solves in a bounded number
-of operations. Every ``ctrl_every`` steps, per world, over
+The CPU default :mod:`physproj.trackers.qp` in a form GPU threads solve in a bounded number of
+operations, in phases (:meth:`physproj.warp.qp.DeviceQP.launch` launches them in order; each
+kernel returns at once for worlds that do not solve at this step): setup (one thread per world),
+Jacobian columns (per world and dof), task targets (per world and task row), the task Hessian's
+rows (per world and dof), its factor (per world), the solves for ``u`` and the root rows' ``Y``
+(per world and column), then the force problem per equality row / force variable / dof with its
+active set per world, repeated in rounds for torque-limit rows, and the torques (per world).
+Split this way on an H200 (session 8), 1024 worlds: 211,819 world-steps/s against 173,734 for
+the same QP in one thread per world. Every ``ctrl_every`` steps, per world, over
 
     x = [qacc (nv), beta (4 P)]        beta >= 0: friction-pyramid coefficients, f_p = G beta_p
 
@@ -508,7 +515,7 @@ def _touching(
 ):
     """Which contact bodies MuJoCo has touching the floor (a contact closer than 1 mm, the body or
     a descendant in its group), as the CPU QP's ``_touching``: ``touch[col, world] = 1``, at the
-    worlds' control steps (the only ones :func:`_qp_control` reads it). One thread per contact;
+    worlds' control steps (the only ones :func:`_qp_setup` reads it). One thread per contact;
     ``touch`` is zeroed before the launch."""
     conid = wp.tid()
     if conid >= wp.min(nacon_in[0], naconmax_in):
@@ -985,10 +992,13 @@ def _qp_factor(
     De_out: wp.array3d(dtype=float),
     ev_out: wp.array3d(dtype=float),
     Yt_out: wp.array3d(dtype=float),
+    lim_out: wp.array2d(dtype=int),
+    qp_iters_out: wp.array(dtype=int),
 ):
     """Phase 5, one thread per world: ``H = L^T D L`` in place (:func:`_tree_factor`) and the 6
     root rows of the equality constraints (``A = M_r`` in ``Ae`` and, to be solved, ``Yt``;
-    ``D = (J^T G)_r``; ``c_r``)."""
+    ``D = (J^T G)_r``; ``c_r``); the solve state ``lim[w] = (rows, solves, go)`` starts at
+    ``(6, 0, 1)``."""
     w = wp.tid()
     if not _solving(w, step_in, done_in, ctrl_every):
         return
@@ -1005,6 +1015,10 @@ def _qp_factor(
         ev_out[w, 0, r] = qfrc_bias_in[w, d] - qfrc_passive_in[w, d]
         for c in range(nv):
             Yt_out[w, r, c] = Ae_out[w, r, c]
+    lim_out[w, 0] = 6
+    lim_out[w, 1] = 0
+    lim_out[w, 2] = 1
+    qp_iters_out[w] = 0
 
 
 @wp.kernel
@@ -1029,10 +1043,19 @@ def _qp_solve(
         _tree_solve_rows(H_in, w, nv, dof_parentid, Yt_out, c - 1, c)
 
 
-# ---- phase 7: the reduced force problem. The first solve (the 6 root rows only, no torque-limit
-# row: 91 % of the control steps of a 2 s walk need no other) runs in parallel kernels, one thread
-# per (world, row / variable / dof); :func:`_qp_limits` then adds and releases limit rows with the
-# same helpers in one thread per world.
+# ---- phase 7: the reduced force problem and the torque limits' active set. Each solve runs in
+# parallel kernels, one thread per (world, row / force variable / dof), for the worlds whose
+# ``lim[w, 2]`` ("go") is set: the first one (the 6 root rows) and then up to
+# ``QPOptions.limit_rounds`` re-solves after :func:`_qp_limit_step` added or released a limit row
+# (91 % of a walk's control steps need none, 2 % more than one); :func:`_qp_finish` does any
+# further re-solves in one thread per world with the same helpers, then writes the torques.
+# ``lim[w] = (rows ne, solves so far, go)``.
+
+
+@wp.func
+def _go(w: int, step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, lim: wp.array2d(dtype=int)) -> bool:
+    """Whether world ``w`` solves (again) in this launch."""
+    return _solving(w, step_in, done_in, ctrl_every) and lim[w, 2] != 0
 
 
 @wp.func
@@ -1141,96 +1164,263 @@ def _tau_dof(
 
 @wp.kernel
 def _qp_schur(
-    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, Ae: wp.array3d(dtype=float),
-    Yt: wp.array3d(dtype=float), U: wp.array3d(dtype=float), ev: wp.array3d(dtype=float), Ls: wp.array3d(dtype=float),
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, lim: wp.array2d(dtype=int),
+    Ae: wp.array3d(dtype=float), Yt: wp.array3d(dtype=float), U: wp.array3d(dtype=float), ev: wp.array3d(dtype=float),
+    Ls: wp.array3d(dtype=float),
 ):
-    """One thread per (world, root row ``i``): :func:`_schur_row`."""
+    """One thread per (world, equality row ``i``): :func:`_schur_row`."""
     w, i = wp.tid()
-    if _solving(w, step_in, done_in, ctrl_every):
+    if _go(w, step_in, done_in, ctrl_every, lim) and i < lim[w, 0]:
         _schur_row(w, i, Ae, Yt, U, ev, Ls)
 
 
 @wp.kernel
-def _qp_schur_factor(step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, Ls: wp.array3d(dtype=float)):
-    """One thread per world: Cholesky factor of the 6 x 6 ``S`` in place."""
+def _qp_schur_factor(step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, lim: wp.array2d(dtype=int), Ls: wp.array3d(dtype=float)):
+    """One thread per world: Cholesky factor of ``S`` (``ne x ne``) in place."""
     w = wp.tid()
-    if _solving(w, step_in, done_in, ctrl_every):
-        _cholesky(Ls, w, 6)
+    if _go(w, step_in, done_in, ctrl_every, lim):
+        _cholesky(Ls, w, lim[w, 0])
 
 
 @wp.kernel
 def _qp_reduce(
-    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, ref_row_in: wp.array(dtype=int),
-    mu_in: wp.array(dtype=float), mass_in: wp.array(dtype=float), w_com: float, need_in: wp.array(dtype=wp.vec3),
-    act: wp.array2d(dtype=int), De: wp.array3d(dtype=float), Ls: wp.array3d(dtype=float), ev: wp.array3d(dtype=float),
-    Zt: wp.array3d(dtype=float), rl: wp.array2d(dtype=float),
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, lim: wp.array2d(dtype=int),
+    ref_row_in: wp.array(dtype=int), mu_in: wp.array(dtype=float), mass_in: wp.array(dtype=float), w_com: float,
+    need_in: wp.array(dtype=wp.vec3), act: wp.array2d(dtype=int), De: wp.array3d(dtype=float), Ls: wp.array3d(dtype=float),
+    ev: wp.array3d(dtype=float), Zt: wp.array3d(dtype=float), rl: wp.array2d(dtype=float),
 ):
-    """One thread per (world, force variable ``a``): :func:`_reduce_col` over the root rows."""
+    """One thread per (world, force variable ``a``): :func:`_reduce_col`."""
     w, a = wp.tid()
-    if _solving(w, step_in, done_in, ctrl_every):
+    if _go(w, step_in, done_in, ctrl_every, lim):
         row = ref_row_in[w]
         m = mass_in[row]
-        _reduce_col(w, a, 6, mu_in[row], w_com / (m * m), need_in[w], act, De, Ls, ev, Zt, rl)
+        _reduce_col(w, a, lim[w, 0], mu_in[row], w_com / (m * m), need_in[w], act, De, Ls, ev, Zt, rl)
 
 
 @wp.kernel
 def _qp_rmat(
-    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, ref_row_in: wp.array(dtype=int),
-    mu_in: wp.array(dtype=float), mass_in: wp.array(dtype=float), w_com: float, w_force: float, act: wp.array2d(dtype=int),
-    De: wp.array3d(dtype=float), Zt: wp.array3d(dtype=float), R: wp.array3d(dtype=float),
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, lim: wp.array2d(dtype=int),
+    ref_row_in: wp.array(dtype=int), mu_in: wp.array(dtype=float), mass_in: wp.array(dtype=float), w_com: float,
+    w_force: float, act: wp.array2d(dtype=int), De: wp.array3d(dtype=float), Zt: wp.array3d(dtype=float),
+    R: wp.array3d(dtype=float),
 ):
     """One thread per (world, force variable ``a``): :func:`_r_row` (row ``a`` left of the
     diagonal and its mirror: no two threads write one entry)."""
     w, a = wp.tid()
-    if _solving(w, step_in, done_in, ctrl_every):
+    if _go(w, step_in, done_in, ctrl_every, lim):
         row = ref_row_in[w]
         m = mass_in[row]
-        _r_row(w, a, 6, mu_in[row], w_com / (m * m), w_force, act, De, Zt, R)
+        _r_row(w, a, lim[w, 0], mu_in[row], w_com / (m * m), w_force, act, De, Zt, R)
 
 
 @wp.kernel
 def _qp_forces(
-    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, ref_row_in: wp.array(dtype=int),
-    mu_in: wp.array(dtype=float), iters: int, act: wp.array2d(dtype=int), De: wp.array3d(dtype=float),
-    R: wp.array3d(dtype=float), rl: wp.array2d(dtype=float), Ls: wp.array3d(dtype=float), ev: wp.array3d(dtype=float),
-    free: wp.array2d(dtype=int), idx: wp.array2d(dtype=int), Lf: wp.array3d(dtype=float), z: wp.array3d(dtype=float),
-    beta_out: wp.array2d(dtype=float), qp_iters_out: wp.array(dtype=int),
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, lim: wp.array2d(dtype=int),
+    ref_row_in: wp.array(dtype=int), mu_in: wp.array(dtype=float), iters: int, act: wp.array2d(dtype=int),
+    De: wp.array3d(dtype=float), R: wp.array3d(dtype=float), rl: wp.array2d(dtype=float), Ls: wp.array3d(dtype=float),
+    ev: wp.array3d(dtype=float), free: wp.array2d(dtype=int), idx: wp.array2d(dtype=int), Lf: wp.array3d(dtype=float),
+    z: wp.array3d(dtype=float), beta_out: wp.array2d(dtype=float), qp_iters_out: wp.array(dtype=int),
 ):
-    """One thread per world: the force active set (:func:`_nnqp`, warm-started from ``beta``) and
-    :func:`_multipliers`."""
+    """One thread per world: the force active set (:func:`_nnqp`, warm-started from ``beta``;
+    its iterations added to ``qp_iters``) and :func:`_multipliers`."""
     w = wp.tid()
-    if not _solving(w, step_in, done_in, ctrl_every):
+    if not _go(w, step_in, done_in, ctrl_every, lim):
         return
-    qp_iters_out[w] = _nnqp(w, De.shape[2], R, rl, act, iters, beta_out, free, idx, Lf, z)
-    _multipliers(w, 6, mu_in[ref_row_in[w]], act, De, beta_out, Ls, ev, z)
+    qp_iters_out[w] = qp_iters_out[w] + _nnqp(w, De.shape[2], R, rl, act, iters, beta_out, free, idx, Lf, z)
+    _multipliers(w, lim[w, 0], mu_in[ref_row_in[w]], act, De, beta_out, Ls, ev, z)
 
 
 @wp.kernel
 def _qp_qacc(
-    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, U: wp.array3d(dtype=float),
-    Yt: wp.array3d(dtype=float), ev: wp.array3d(dtype=float), qp_qacc_out: wp.array2d(dtype=float),
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, lim: wp.array2d(dtype=int),
+    U: wp.array3d(dtype=float), Yt: wp.array3d(dtype=float), ev: wp.array3d(dtype=float), qp_qacc_out: wp.array2d(dtype=float),
 ):
     """One thread per (world, dof): :func:`_qacc_dof`."""
     w, d = wp.tid()
-    if _solving(w, step_in, done_in, ctrl_every):
-        _qacc_dof(w, d, 6, U, Yt, ev, qp_qacc_out)
+    if _go(w, step_in, done_in, ctrl_every, lim):
+        _qacc_dof(w, d, lim[w, 0], U, Yt, ev, qp_qacc_out)
 
 
 @wp.kernel
 def _qp_tau(
     M_mulm_rowadr: wp.array(dtype=int), M_mulm_col: wp.array(dtype=int), M_mulm_madr: wp.array(dtype=int),
     M_in: wp.array2d(dtype=float), qfrc_bias_in: wp.array2d(dtype=float), qfrc_passive_in: wp.array2d(dtype=float),
-    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, qacc: wp.array2d(dtype=float),
-    act: wp.array2d(dtype=int), Jp: wp.array3d(dtype=float), z: wp.array3d(dtype=float), tq: wp.array3d(dtype=float),
+    step_in: wp.array(dtype=int), done_in: wp.array(dtype=int), ctrl_every: int, lim: wp.array2d(dtype=int),
+    qacc: wp.array2d(dtype=float), act: wp.array2d(dtype=int), Jp: wp.array3d(dtype=float), z: wp.array3d(dtype=float),
+    tq: wp.array3d(dtype=float),
 ):
     """One thread per (world, dof): :func:`_tau_dof`."""
     w, d = wp.tid()
-    if _solving(w, step_in, done_in, ctrl_every):
+    if _go(w, step_in, done_in, ctrl_every, lim):
         _tau_dof(w, d, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, qfrc_bias_in, qfrc_passive_in, qacc, act, Jp, z, tq)
 
 
+@wp.func
+def _limit_update(
+    w: int,
+    row: int,
+    mu: float,
+    jnt_type: wp.array(dtype=int),
+    jnt_dofadr: wp.array(dtype=int),
+    dof_parentid: wp.array(dtype=int),
+    actuator_trnid: wp.array(dtype=wp.vec2i),
+    M_mulm_rowadr: wp.array(dtype=int),
+    M_mulm_col: wp.array(dtype=int),
+    M_mulm_madr: wp.array(dtype=int),
+    M_in: wp.array2d(dtype=float),
+    qfrc_bias_in: wp.array2d(dtype=float),
+    qfrc_passive_in: wp.array2d(dtype=float),
+    act_coef_in: wp.array2d(dtype=wp.vec3),
+    ctrl_lo_in: wp.array2d(dtype=float),
+    ctrl_hi_in: wp.array2d(dtype=float),
+    act: wp.array2d(dtype=int),
+    Jp: wp.array3d(dtype=float),
+    H: wp.array3d(dtype=float),
+    Ae: wp.array3d(dtype=float),
+    Yt: wp.array3d(dtype=float),
+    De: wp.array3d(dtype=float),
+    ev: wp.array3d(dtype=float),
+    tq: wp.array3d(dtype=float),
+    erow: wp.array2d(dtype=int),
+    lim: wp.array2d(dtype=int),
+) -> int:
+    """After a solve: release a limit row whose multiplier has the wrong sign, else add the most
+    violated actuator's limit as an equality row (``A_i = coef M_j``, ``D_i = coef (J^T G)_j``,
+    ``c_i = coef c_j - limit``; its ``Y_i`` solved on the tree factor). Returns 1 if the QP must be
+    solved again, 0 when done (nothing violated, ``NE`` rows or ``3 NE`` solves reached)."""
+    NE = Ae.shape[1]
+    nv = Ae.shape[2]
+    NB = De.shape[2]
+    P = act.shape[1]
+    outer = lim[w, 1] + 1
+    lim[w, 1] = outer
+    if outer > 3 * NE:
+        return 0
+    ne = lim[w, 0]
+    # a limit row whose multiplier has the wrong sign holds the torque against the optimum:
+    # release it (lambda > 0 keeps an upper limit, < 0 a lower one; erow: a or -(a + 1))
+    rel = int(-1)
+    wrong = float(0.0)
+    for i in range(6, ne):
+        li = ev[w, 2, i]
+        if erow[w, i] < 0:
+            li = -li
+        if li < wrong:
+            wrong = li
+            rel = i
+    if rel >= 0:
+        ne -= 1
+        if rel != ne:
+            erow[w, rel] = erow[w, ne]
+            ev[w, 0, rel] = ev[w, 0, ne]
+            for d in range(nv):
+                Ae[w, rel, d] = Ae[w, ne, d]
+                Yt[w, rel, d] = Yt[w, ne, d]
+            for a in range(NB):
+                De[w, rel, a] = De[w, ne, a]
+        lim[w, 0] = ne
+        return 1
+    if ne >= NE:
+        return 0
+    # torque limits: the most violated actuator becomes an equality row at its limit
+    worst = float(0.0)
+    wa = int(-1)
+    bound = float(0.0)
+    code = int(0)
+    for a in range(act_coef_in.shape[1]):
+        taken = int(0)
+        for i in range(6, ne):
+            if erow[w, i] == a or erow[w, i] == -(a + 1):
+                taken = 1
+        if taken != 0:
+            continue
+        ctrl = _act_ctrl(a, row, actuator_trnid, jnt_type, jnt_dofadr, act_coef_in, tq, w)
+        lo = ctrl_lo_in[row, a]
+        hi = ctrl_hi_in[row, a]
+        tol = 1.0e-3 * (hi - lo)
+        if ctrl - hi > tol and ctrl - hi > worst:
+            worst = ctrl - hi
+            wa = a
+            bound = hi
+            code = a
+        if lo - ctrl > tol and lo - ctrl > worst:
+            worst = lo - ctrl
+            wa = a
+            bound = lo
+            code = -(a + 1)
+    if wa < 0:
+        return 0
+    jn = actuator_trnid[wa][0]
+    da = jnt_dofadr[jn]
+    nd = 1
+    if jnt_type[jn] == JNT_BALL:
+        nd = 3
+    coef = act_coef_in[row, wa]
+    for d in range(nv):
+        Ae[w, ne, d] = 0.0
+    for a in range(NB):
+        De[w, ne, a] = 0.0
+    cc = -bound
+    for k in range(nd):
+        _row_m(w, da + k, coef[k], M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, Ae, ne, False)
+        for kp in range(P):
+            for j in range(4):
+                De[w, ne, 4 * kp + j] += coef[k] * _jg(w, kp, da + k, mu, j, act, Jp)
+        cc += coef[k] * (qfrc_bias_in[w, da + k] - qfrc_passive_in[w, da + k])
+    ev[w, 0, ne] = cc
+    erow[w, ne] = code
+    for d in range(nv):
+        Yt[w, ne, d] = Ae[w, ne, d]
+    _tree_solve_rows(H, w, nv, dof_parentid, Yt, ne, ne + 1)
+    lim[w, 0] = ne + 1
+    return 1
+
+
 @wp.kernel
-def _qp_limits(
+def _qp_limit_step(
+    jnt_type: wp.array(dtype=int),
+    jnt_dofadr: wp.array(dtype=int),
+    dof_parentid: wp.array(dtype=int),
+    actuator_trnid: wp.array(dtype=wp.vec2i),
+    M_mulm_rowadr: wp.array(dtype=int),
+    M_mulm_col: wp.array(dtype=int),
+    M_mulm_madr: wp.array(dtype=int),
+    M_in: wp.array2d(dtype=float),
+    qfrc_bias_in: wp.array2d(dtype=float),
+    qfrc_passive_in: wp.array2d(dtype=float),
+    step_in: wp.array(dtype=int),
+    done_in: wp.array(dtype=int),
+    ctrl_every: int,
+    ref_row_in: wp.array(dtype=int),
+    mu_in: wp.array(dtype=float),
+    act_coef_in: wp.array2d(dtype=wp.vec3),
+    ctrl_lo_in: wp.array2d(dtype=float),
+    ctrl_hi_in: wp.array2d(dtype=float),
+    act: wp.array2d(dtype=int),
+    Jp: wp.array3d(dtype=float),
+    H: wp.array3d(dtype=float),
+    tq: wp.array3d(dtype=float),
+    Ae: wp.array3d(dtype=float),
+    Yt: wp.array3d(dtype=float),
+    De: wp.array3d(dtype=float),
+    ev: wp.array3d(dtype=float),
+    erow: wp.array2d(dtype=int),
+    lim: wp.array2d(dtype=int),
+):
+    """One thread per world that just solved: :func:`_limit_update`; ``go`` says whether it
+    solves again."""
+    w = wp.tid()
+    if not _go(w, step_in, done_in, ctrl_every, lim):
+        return
+    row = ref_row_in[w]
+    lim[w, 2] = _limit_update(
+        w, row, mu_in[row], jnt_type, jnt_dofadr, dof_parentid, actuator_trnid, M_mulm_rowadr, M_mulm_col, M_mulm_madr,
+        M_in, qfrc_bias_in, qfrc_passive_in, act_coef_in, ctrl_lo_in, ctrl_hi_in, act, Jp, H, Ae, Yt, De, ev, tq, erow, lim,
+    )
+
+
+@wp.kernel
+def _qp_finish(
     # Model:
     jnt_type: wp.array(dtype=int),
     jnt_dofadr: wp.array(dtype=int),
@@ -1278,6 +1468,7 @@ def _qp_limits(
     idx: wp.array2d(dtype=int),
     Lf: wp.array3d(dtype=float),
     z: wp.array3d(dtype=float),
+    lim: wp.array2d(dtype=int),
     # Data out:
     ctrl_out: wp.array2d(dtype=float),
     # Out:
@@ -1287,9 +1478,9 @@ def _qp_limits(
     qp_nsat_out: wp.array(dtype=int),
     rec_force_out: wp.array3d(dtype=float),
 ):
-    """Phase 8, one thread per world, after the first solve (phases 7a-7f): the torque limits'
-    active set (module docstring), each re-solve serial, then the torques to ``ctrl`` (held
-    between control steps) and the actuator forces recorded."""
+    """Phase 8, one thread per world: the re-solves the parallel rounds left (each serial, same
+    helpers and order), then the torques to ``ctrl`` (held between control steps) and the actuator
+    forces recorded."""
     w = wp.tid()
     if not _solving(w, step_in, done_in, ctrl_every):
         return
@@ -1297,113 +1488,33 @@ def _qp_limits(
     row = ref_row_in[w]
     nu = ctrl_out.shape[1]
     nv = Jp.shape[2]
-    P = act.shape[1]
-    NB = 4 * P
+    NB = De.shape[2]
     m = mass_in[row]
     cw = w_com / (m * m)
     mu = mu_in[row]
     need = need_in[w]
-    NE = Ae.shape[1]
-    ne = int(6)
     nit = qp_iters_out[w]
-    outer = int(1)  # the first solve is done
-    again = int(0)
-    while True:
-        if again != 0:  # S, Z, the reduced problem, its forces, qacc and the torques, as phases 7a-7f
-            for i in range(ne):
-                _schur_row(w, i, Ae, Yt, U, ev, Ls)
-            _cholesky(Ls, w, ne)
-            for a in range(NB):
-                _reduce_col(w, a, ne, mu, cw, need, act, De, Ls, ev, Zt, rl)
-            for a in range(NB):
-                _r_row(w, a, ne, mu, cw, w_force, act, De, Zt, R)
-            nit += _nnqp(w, NB, R, rl, act, iters, beta_out, free, idx, Lf, z)
-            _multipliers(w, ne, mu, act, De, beta_out, Ls, ev, z)
-            for d in range(nv):
-                _qacc_dof(w, d, ne, U, Yt, ev, qp_qacc_out)
-            for d in range(nv):
-                _tau_dof(w, d, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, qfrc_bias_in, qfrc_passive_in, qp_qacc_out, act, Jp, z, tq)
-            outer += 1
-        again = 1
-        if outer > 3 * NE:
-            break
-        # a limit row whose multiplier has the wrong sign holds the torque against the optimum:
-        # release it (lambda > 0 keeps an upper limit, < 0 a lower one; erow: a or -(a + 1))
-        rel = int(-1)
-        wrong = float(0.0)
-        for i in range(6, ne):
-            li = ev[w, 2, i]
-            if erow[w, i] < 0:
-                li = -li
-            if li < wrong:
-                wrong = li
-                rel = i
-        if rel >= 0:
-            ne -= 1
-            if rel != ne:
-                erow[w, rel] = erow[w, ne]
-                ev[w, 0, rel] = ev[w, 0, ne]
-                for d in range(nv):
-                    Ae[w, rel, d] = Ae[w, ne, d]
-                    Yt[w, rel, d] = Yt[w, ne, d]
-                for a in range(NB):
-                    De[w, rel, a] = De[w, ne, a]
-            continue
-        if ne >= NE:
-            break
-        # torque limits: the most violated actuator becomes an equality row at its limit
-        worst = float(0.0)
-        wa = int(-1)
-        bound = float(0.0)
-        code = int(0)
-        for a in range(nu):
-            taken = int(0)
-            for i in range(6, ne):
-                if erow[w, i] == a or erow[w, i] == -(a + 1):
-                    taken = 1
-            if taken != 0:
-                continue
-            ctrl = _act_ctrl(a, row, actuator_trnid, jnt_type, jnt_dofadr, act_coef_in, tq, w)
-            lo = ctrl_lo_in[row, a]
-            hi = ctrl_hi_in[row, a]
-            tol = 1.0e-3 * (hi - lo)
-            if ctrl - hi > tol and ctrl - hi > worst:
-                worst = ctrl - hi
-                wa = a
-                bound = hi
-                code = a
-            if lo - ctrl > tol and lo - ctrl > worst:
-                worst = lo - ctrl
-                wa = a
-                bound = lo
-                code = -(a + 1)
-        if wa < 0:
-            break
-        jn = actuator_trnid[wa][0]
-        da = jnt_dofadr[jn]
-        nd = 1
-        if jnt_type[jn] == JNT_BALL:
-            nd = 3
-        coef = act_coef_in[row, wa]
-        for d in range(nv):
-            Ae[w, ne, d] = 0.0
+    while lim[w, 2] != 0:  # S, Z, the reduced problem, its forces, qacc and the torques, as the round kernels
+        ne = lim[w, 0]
+        for i in range(ne):
+            _schur_row(w, i, Ae, Yt, U, ev, Ls)
+        _cholesky(Ls, w, ne)
         for a in range(NB):
-            De[w, ne, a] = 0.0
-        cc = -bound
-        for k in range(nd):
-            _row_m(w, da + k, coef[k], M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, Ae, ne, False)
-            for kp in range(P):
-                for j in range(4):
-                    De[w, ne, 4 * kp + j] += coef[k] * _jg(w, kp, da + k, mu, j, act, Jp)
-            cc += coef[k] * (qfrc_bias_in[w, da + k] - qfrc_passive_in[w, da + k])
-        ev[w, 0, ne] = cc
-        erow[w, ne] = code
+            _reduce_col(w, a, ne, mu, cw, need, act, De, Ls, ev, Zt, rl)
+        for a in range(NB):
+            _r_row(w, a, ne, mu, cw, w_force, act, De, Zt, R)
+        nit += _nnqp(w, NB, R, rl, act, iters, beta_out, free, idx, Lf, z)
+        _multipliers(w, ne, mu, act, De, beta_out, Ls, ev, z)
         for d in range(nv):
-            Yt[w, ne, d] = Ae[w, ne, d]
-        _tree_solve_rows(H, w, nv, dof_parentid, Yt, ne, ne + 1)
-        ne += 1
+            _qacc_dof(w, d, ne, U, Yt, ev, qp_qacc_out)
+        for d in range(nv):
+            _tau_dof(w, d, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, qfrc_bias_in, qfrc_passive_in, qp_qacc_out, act, Jp, z, tq)
+        lim[w, 2] = _limit_update(
+            w, row, mu, jnt_type, jnt_dofadr, dof_parentid, actuator_trnid, M_mulm_rowadr, M_mulm_col, M_mulm_madr,
+            M_in, qfrc_bias_in, qfrc_passive_in, act_coef_in, ctrl_lo_in, ctrl_hi_in, act, Jp, H, Ae, Yt, De, ev, tq, erow, lim,
+        )
     qp_iters_out[w] = nit
-    qp_nsat_out[w] = ne - 6
+    qp_nsat_out[w] = lim[w, 0] - 6
     for a in range(nu):
         ctrl = wp.clamp(
             _act_ctrl(a, row, actuator_trnid, jnt_type, jnt_dofadr, act_coef_in, tq, w), ctrl_lo_in[row, a], ctrl_hi_in[row, a]

@@ -57,11 +57,16 @@ class QPOptions:
     ``contact_tol``: support points below this height (m) carry force; ``mu_scale``: fraction of
     MuJoCo's friction coefficient the pyramids use (both the CPU QP's); ``max_saturated``: most
     actuators held at their torque limit as equality rows per solve (the rest are clipped);
-    ``block_dim``: CUDA threads per block of the QP kernel (one thread per world). The QP thread is
-    long, serial and diverges between worlds (active points, active-set iterations, limit rows),
-    so worlds are spread thin: measured on an H100, 1024 worlds, 2 s walk (benchmarks/results/
-    warp_h100.md, session 7): 129,249 world-steps/s with 1 thread per block, 55,335 with 32,
-    43,414 with Warp's default 256. Results do not depend on it; ignored on Warp's CPU device;
+    ``block_dim``: CUDA threads per block of the QP's one-thread-per-world kernels (setup, factor,
+    force active set, the last limit re-solves). Those threads are serial and diverge between
+    worlds (active points, active-set iterations, limit rows), so worlds are spread thin:
+    measured on an H100, 1024 worlds, 2 s walk, when the whole QP was one such kernel
+    (benchmarks/results/warp_h100.md, session 7): 129,249 world-steps/s with 1 thread per block,
+    55,335 with 32, 43,414 with Warp's default 256. Results do not depend on it; ignored on Warp's
+    CPU device; ``limit_rounds``: re-solves after torque-limit rows are added or released that run
+    as parallel kernels (one thread per row / force variable / dof) before the rest are done in
+    one thread per world (results do not depend on it; 91 % of a 2 s walk's control steps need no
+    re-solve, 2 % more than one; ``None``: 4 on CUDA, 0 on Warp's CPU device);
     ``hull``: only the vertices of each contact body's floor-plane convex hull of touching corners
     carry force, as in the CPU QP (pyramids there span the same wrenches with fewer variables; a
     2 s walk: 6.3 instead of 8.3 points, 4.9 instead of 5.8 active-set iterations per solve)."""
@@ -75,6 +80,7 @@ class QPOptions:
     max_saturated: int = 12
     block_dim: int = 1
     hull: bool = True
+    limit_rounds: int | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.block_dim) <= 1024:
@@ -85,6 +91,8 @@ class QPOptions:
             raise UsageError(f"iters must be >= 1, got {self.iters}")
         if int(self.max_saturated) < 0:
             raise UsageError(f"max_saturated must be >= 0, got {self.max_saturated}")
+        if self.limit_rounds is not None and int(self.limit_rounds) < 0:
+            raise UsageError(f"limit_rounds must be >= 0, got {self.limit_rounds}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -211,7 +219,7 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
 
 class DeviceQP:
     """The QP's device tables (one row per clip), scratch and warm-start state for ``nworld``
-    worlds; :meth:`launch` runs :func:`._qp_control` for all worlds (under the device's scope)."""
+    worlds; :meth:`launch` runs the QP kernels for all worlds (under the device's scope)."""
 
     def __init__(self, tables: list[QPTables], nworld: int, T: int, opts: QPOptions) -> None:
         import warp as wp
@@ -270,6 +278,7 @@ class DeviceQP:
         self.tw = wp.zeros((nworld, NT), dtype=float)
         self.tt = wp.zeros((nworld, NT), dtype=float)
         self.need = wp.zeros(nworld, dtype=wp.vec3)
+        self.lim = wp.zeros((nworld, 3), dtype=int)  # (equality rows, solves, go) of the current solve
         NE = 6 + int(opts.max_saturated)
         self.U = wp.zeros((nworld, 1, nv), dtype=float)
         self.Ae = wp.zeros((nworld, NE, nv), dtype=float)
@@ -302,8 +311,8 @@ class DeviceQP:
         self.anchor.zero_()
 
     def launch(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force, shift=None, body_col=None) -> None:  # noqa: ANN001
-        """:func:`._touching` (one thread per contact), then one :func:`._qp_control` launch (one
-        thread per world) on MuJoCo Warp model ``dm`` / data ``dd`` after ``step1``; the other
+        """:func:`._touching` (one thread per contact), then the QP's phase kernels (module
+        docstring of :mod:`._qp_kernels`) on MuJoCo Warp model ``dm`` / data ``dd`` after ``step1``; the other
         arguments are the batch tracker's tables (``shift (nworld,) vec4``: the monitor's
         re-anchoring transforms (yaw, tx, ty, count), none if ``None``; ``body_col (nrow, nbody)``:
         each body's contact-body column or -1, the monitor's; ``None``: every contact body counts
@@ -376,49 +385,56 @@ class DeviceQP:
                 dm.dof_parentid, dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, int(root_dofadr), dd.M, dd.qfrc_bias,
                 dd.qfrc_passive, step, done, ce, ref_row, self.mu, self.act, self.Jp,
             ],
-            outputs=[self.H, self.Ae, self.De, self.ev, self.Yt],
+            outputs=[self.H, self.Ae, self.De, self.ev, self.Yt, self.lim, self.iters],
             block_dim=serial,
         )
         wp.launch(QK._qp_solve, dim=(nworld, 7), inputs=[dm.dof_parentid, step, done, ce, self.H], outputs=[self.U, self.Yt])
-        NB = self.beta.shape[1]
-        first = (step, done, ce)
-        wp.launch(QK._qp_schur, dim=(nworld, 6), inputs=[*first, self.Ae, self.Yt, self.U, self.ev], outputs=[self.Ls])
-        wp.launch(QK._qp_schur_factor, dim=nworld, inputs=[*first], outputs=[self.Ls], block_dim=serial)
+        NB, NE = self.beta.shape[1], self.Ae.shape[1]
+        go = (step, done, ce, self.lim)
+        model_m = (dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive)
+        limit_in = (dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, *model_m)
+        rounds = o.limit_rounds
+        if rounds is None:  # on the CPU the kernels run serially anyway
+            rounds = 0 if dd.qpos.device.is_cpu else 4
+        for _ in range(1 + int(rounds)):  # the first solve, then re-solves after limit rows
+            wp.launch(QK._qp_schur, dim=(nworld, NE), inputs=[*go, self.Ae, self.Yt, self.U, self.ev], outputs=[self.Ls])
+            wp.launch(QK._qp_schur_factor, dim=nworld, inputs=[*go], outputs=[self.Ls], block_dim=serial)
+            wp.launch(
+                QK._qp_reduce,
+                dim=(nworld, NB),
+                inputs=[*go, ref_row, self.mu, self.mass, float(w.com), self.need, self.act, self.De, self.Ls, self.ev],
+                outputs=[self.Zt, self.rl],
+            )
+            wp.launch(
+                QK._qp_rmat,
+                dim=(nworld, NB),
+                inputs=[*go, ref_row, self.mu, self.mass, float(w.com), float(w.force), self.act, self.De, self.Zt],
+                outputs=[self.R],
+            )
+            wp.launch(
+                QK._qp_forces,
+                dim=nworld,
+                inputs=[*go, ref_row, self.mu, int(o.iters), self.act, self.De, self.R, self.rl, self.Ls, self.ev, self.free, self.idx, self.Lf, self.z],
+                outputs=[self.beta, self.iters],
+                block_dim=serial,
+            )
+            wp.launch(QK._qp_qacc, dim=(nworld, nv), inputs=[*go, self.U, self.Yt, self.ev], outputs=[self.qacc])
+            wp.launch(QK._qp_tau, dim=(nworld, nv), inputs=[*model_m, *go, self.qacc, self.act, self.Jp, self.z], outputs=[self.tq])
+            wp.launch(
+                QK._qp_limit_step,
+                dim=nworld,
+                inputs=[*limit_in, step, done, ce, ref_row, self.mu, act_coef, ctrl_lo, ctrl_hi, self.act, self.Jp, self.H, self.tq],
+                outputs=[self.Ae, self.Yt, self.De, self.ev, self.erow, self.lim],
+                block_dim=serial,
+            )
         wp.launch(
-            QK._qp_reduce,
-            dim=(nworld, NB),
-            inputs=[*first, ref_row, self.mu, self.mass, float(w.com), self.need, self.act, self.De, self.Ls, self.ev],
-            outputs=[self.Zt, self.rl],
-        )
-        wp.launch(
-            QK._qp_rmat,
-            dim=(nworld, NB),
-            inputs=[*first, ref_row, self.mu, self.mass, float(w.com), float(w.force), self.act, self.De, self.Zt],
-            outputs=[self.R],
-        )
-        wp.launch(
-            QK._qp_forces,
-            dim=nworld,
-            inputs=[*first, ref_row, self.mu, int(o.iters), self.act, self.De, self.R, self.rl, self.Ls, self.ev, self.free, self.idx, self.Lf, self.z],
-            outputs=[self.beta, self.iters],
-            block_dim=serial,
-        )
-        wp.launch(QK._qp_qacc, dim=(nworld, nv), inputs=[*first, self.U, self.Yt, self.ev], outputs=[self.qacc])
-        wp.launch(
-            QK._qp_tau,
-            dim=(nworld, nv),
-            inputs=[dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive, *first, self.qacc, self.act, self.Jp, self.z],
-            outputs=[self.tq],
-        )
-        wp.launch(
-            QK._qp_limits,
+            QK._qp_finish,
             dim=nworld,
             inputs=[
-                dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, dm.M_mulm_rowadr, dm.M_mulm_col,
-                dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive, step, nstep, done, ref_row, self.mu, self.mass,
-                act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, float(w.com), float(w.force), ce, int(o.iters), self.need,
-                self.act, self.Jp, self.H, self.U, self.Ae, self.Yt, self.De, self.Zt, self.Ls, self.ev, self.tq,
-                self.erow, self.R, self.rl, self.free, self.idx, self.Lf, self.z,
+                *limit_in, step, nstep, done, ref_row, self.mu, self.mass, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl,
+                float(w.com), float(w.force), ce, int(o.iters), self.need, self.act, self.Jp, self.H, self.U, self.Ae,
+                self.Yt, self.De, self.Zt, self.Ls, self.ev, self.tq, self.erow, self.R, self.rl, self.free, self.idx,
+                self.Lf, self.z, self.lim,
             ],
             outputs=[dd.ctrl, self.beta, self.qacc, self.iters, self.nsat, rec_force],
             block_dim=serial,
