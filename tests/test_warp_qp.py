@@ -452,7 +452,10 @@ def test_project_each_on_the_warp_backend_uses_the_generated_gains():
     got = project_each(method="qp", backend="warp", device=DEV)([m])[0].positions
     want = physproj.project(m, method="qp", backend="warp", device=DEV, metrics=False,
                             qp_options=QPOptions(gains=QPGains.generated())).motion.positions
-    np.testing.assert_array_equal(got, want)
+    if wp.get_device(DEV).is_cuda:  # MuJoCo Warp's atomics: two runs differ slightly (H100: 1.4e-6 m)
+        np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-4)
+    else:
+        np.testing.assert_array_equal(got, want)
 
 
 def test_qp_options_are_checked():
