@@ -54,7 +54,7 @@ def clips(name: str) -> list[Path]:
     return [f for f in sel if f.is_file()]
 
 
-_INT_OPTIONS = ("ctrl_every", "hull")
+_INT_OPTIONS = ("ctrl_every", "hull", "iters", "max_saturated", "max_resolves", "limit_rounds", "block_dim")
 
 
 def _parse(items: list[str]) -> dict[str, float]:
@@ -81,7 +81,8 @@ def _one(args: tuple[Path, dict[str, float], dict[str, float], dict[str, float],
         from physproj.warp.qp import QPOptions
 
         base = QPOptions()
-        qo = {k: (int(v) if k in _INT_OPTIONS else v) for k, v in opts.items() if k in ("ctrl_every", "contact_tol", "mu_scale", "hull")}
+        fields = set(QPOptions.__dataclass_fields__) - {"gains", "weights"}
+        qo = {k: (int(v) if k in _INT_OPTIONS else v) for k, v in opts.items() if k in fields}
         opts = {k: v for k, v in opts.items() if k not in qo}
         if method in ("qp", "auto"):
             opts["qp_options"] = dataclasses.replace(
@@ -105,7 +106,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--gains", nargs="*", default=[], metavar="NAME=VALUE", help="QPGains fields")
     ap.add_argument("--weights", nargs="*", default=[], metavar="NAME=VALUE", help="QPWeights fields")
-    ap.add_argument("--options", nargs="*", default=[], metavar="NAME=VALUE", help="other tracker keyword arguments (ctrl_every, mu_scale, contact_tol)")
+    ap.add_argument("--options", nargs="*", default=[], metavar="NAME=VALUE", help="other tracker keyword arguments (ctrl_every, mu_scale, contact_tol; on the warp backend any QPOptions field)")
     ap.add_argument("--only", default="", metavar="SUBSTRING", help="only the set's clips whose file name contains this (e.g. _run_)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--backend", default="mujoco", choices=("mujoco", "warp"), help="warp: MuJoCo Warp on Warp's CPU device, one clip per call (no re-planning)")

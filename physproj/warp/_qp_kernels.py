@@ -1283,18 +1283,20 @@ def _limit_update(
     tq: wp.array3d(dtype=float),
     erow: wp.array2d(dtype=int),
     lim: wp.array2d(dtype=int),
+    max_resolves: int,
 ) -> int:
     """After a solve: release a limit row whose multiplier has the wrong sign, else add the most
     violated actuator's limit as an equality row (``A_i = coef M_j``, ``D_i = coef (J^T G)_j``,
     ``c_i = coef c_j - limit``; its ``Y_i`` solved on the tree factor). Returns 1 if the QP must be
-    solved again, 0 when done (nothing violated, ``NE`` rows or ``3 NE`` solves reached)."""
+    solved again, 0 when done (nothing violated, ``NE`` rows, or ``1 + max_resolves`` solves
+    (at most ``3 NE + 1``) reached: what still exceeds its limit is clipped)."""
     NE = Ae.shape[1]
     nv = Ae.shape[2]
     NB = De.shape[2]
     P = act.shape[1]
     outer = lim[w, 1] + 1
     lim[w, 1] = outer
-    if outer > 3 * NE:
+    if outer > wp.min(max_resolves, 3 * NE):
         return 0
     ne = lim[w, 0]
     # a limit row whose multiplier has the wrong sign holds the torque against the optimum:
@@ -1391,6 +1393,7 @@ def _qp_limit_step(
     step_in: wp.array(dtype=int),
     done_in: wp.array(dtype=int),
     ctrl_every: int,
+    max_resolves: int,
     ref_row_in: wp.array(dtype=int),
     mu_in: wp.array(dtype=float),
     act_coef_in: wp.array2d(dtype=wp.vec3),
@@ -1416,6 +1419,7 @@ def _qp_limit_step(
     lim[w, 2] = _limit_update(
         w, row, mu_in[row], jnt_type, jnt_dofadr, dof_parentid, actuator_trnid, M_mulm_rowadr, M_mulm_col, M_mulm_madr,
         M_in, qfrc_bias_in, qfrc_passive_in, act_coef_in, ctrl_lo_in, ctrl_hi_in, act, Jp, H, Ae, Yt, De, ev, tq, erow, lim,
+        max_resolves,
     )
 
 
@@ -1447,6 +1451,7 @@ def _qp_finish(
     w_com: float,
     w_force: float,
     ctrl_every: int,
+    max_resolves: int,
     iters: int,
     need_in: wp.array(dtype=wp.vec3),
     act: wp.array2d(dtype=int),
@@ -1512,6 +1517,7 @@ def _qp_finish(
         lim[w, 2] = _limit_update(
             w, row, mu, jnt_type, jnt_dofadr, dof_parentid, actuator_trnid, M_mulm_rowadr, M_mulm_col, M_mulm_madr,
             M_in, qfrc_bias_in, qfrc_passive_in, act_coef_in, ctrl_lo_in, ctrl_hi_in, act, Jp, H, Ae, Yt, De, ev, tq, erow, lim,
+            max_resolves,
         )
     qp_iters_out[w] = nit
     qp_nsat_out[w] = lim[w, 0] - 6

@@ -81,6 +81,7 @@ class QPOptions:
     block_dim: int = 1
     hull: bool = True
     limit_rounds: int | None = None
+    max_resolves: int = 54
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.block_dim) <= 1024:
@@ -91,6 +92,8 @@ class QPOptions:
             raise UsageError(f"iters must be >= 1, got {self.iters}")
         if int(self.max_saturated) < 0:
             raise UsageError(f"max_saturated must be >= 0, got {self.max_saturated}")
+        if int(self.max_resolves) < 0:
+            raise UsageError(f"max_resolves must be >= 0, got {self.max_resolves}")
         if self.limit_rounds is not None and int(self.limit_rounds) < 0:
             raise UsageError(f"limit_rounds must be >= 0, got {self.limit_rounds}")
 
@@ -423,7 +426,7 @@ class DeviceQP:
             wp.launch(
                 QK._qp_limit_step,
                 dim=nworld,
-                inputs=[*limit_in, step, done, ce, ref_row, self.mu, act_coef, ctrl_lo, ctrl_hi, self.act, self.Jp, self.H, self.tq],
+                inputs=[*limit_in, step, done, ce, int(o.max_resolves), ref_row, self.mu, act_coef, ctrl_lo, ctrl_hi, self.act, self.Jp, self.H, self.tq],
                 outputs=[self.Ae, self.Yt, self.De, self.ev, self.erow, self.lim],
                 block_dim=serial,
             )
@@ -432,7 +435,7 @@ class DeviceQP:
             dim=nworld,
             inputs=[
                 *limit_in, step, nstep, done, ref_row, self.mu, self.mass, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl,
-                float(w.com), float(w.force), ce, int(o.iters), self.need, self.act, self.Jp, self.H, self.U, self.Ae,
+                float(w.com), float(w.force), ce, int(o.max_resolves), int(o.iters), self.need, self.act, self.Jp, self.H, self.U, self.Ae,
                 self.Yt, self.De, self.Zt, self.Ls, self.ev, self.tq, self.erow, self.R, self.rl, self.free, self.idx,
                 self.Lf, self.z, self.lim,
             ],
