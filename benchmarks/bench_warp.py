@@ -69,9 +69,10 @@ VARIANTS = {
     "qpblock256": ("QP kernel 256 threads per block (Warp's default block)", {"qp": {"block_dim": 256}}),
     "qpctrl6": ("QP solved every 6 steps instead of 3 (QPOptions.ctrl_every)", {"qp": {"ctrl_every": 6}}),
     "qpsat4": ("at most 4 torque-limit rows instead of 12 (QPOptions.max_saturated)", {"qp": {"max_saturated": 4}}),
-    "qprounds0": ("limit re-solves all in one thread per world (QPOptions.limit_rounds 0; CUDA default 4)", {"qp": {"limit_rounds": 0}}),
-    "qprounds2": ("2 parallel rounds of limit re-solves (QPOptions.limit_rounds)", {"qp": {"limit_rounds": 2}}),
-    "qprounds8": ("8 parallel rounds of limit re-solves (QPOptions.limit_rounds)", {"qp": {"limit_rounds": 8}}),
+    "qprounds0": ("limit re-solves all in one thread per world (QPOptions.limit_rounds 0; CUDA default: all parallel)", {"qp": {"limit_rounds": 0}}),
+    "qprounds2": ("2 parallel rounds of limit re-solves, the rest serial (QPOptions.limit_rounds)", {"qp": {"limit_rounds": 2}}),
+    "qpres54": ("up to 54 limit re-solves (QPOptions.max_resolves; before session 8) instead of 4", {"qp": {"max_resolves": 54}}),
+    "qptree": ("task Hessian factored on the kinematic tree, one thread per world (QPOptions.factor; CUDA default tile)", {"qp": {"factor": "tree"}}),
 }
 
 #: keys of VARIANTS that are track_batch_warp arguments rather than model options

@@ -186,12 +186,15 @@ def _solve_once(kind, frac, limit, **options):
     return hum, ref, c, opts, t, q, v, out
 
 
+@pytest.mark.parametrize("factor", ["tree", "tile"])
 @pytest.mark.parametrize("kind,frac,limit", [("stand", 0.5, 1.0), ("walk", 0.3, 1.0), ("walk", 0.3, 0.15)])
-def test_qp_kernel_solves_the_qp(kind, frac, limit):
+def test_qp_kernel_solves_the_qp(kind, frac, limit, factor):
     """The QP kernels' solve (:func:`_solve_once`) against DAQP on the same QP from C MuJoCo
     (tolerances: module docstring); with ``limit`` < 1 the actuator limits are scaled down so that
-    several bind (torque-limit rows)."""
-    hum, ref, c, opts, t, q, v, (qacc_w, beta_w, act_w, force_w, nsat) = _solve_once(kind, frac, limit)
+    several bind (torque-limit rows: up to 54 re-solves, so that the limits' active set
+    converges; the default 4 leaves the last violations clipped); the task Hessian factored on the
+    kinematic tree (the CPU default) and densely by Warp's tile Cholesky (the CUDA default)."""
+    hum, ref, c, opts, t, q, v, (qacc_w, beta_w, act_w, force_w, nsat) = _solve_once(kind, frac, limit, factor=factor, max_resolves=54)
     m, lay, W = hum.model, c.layout, len(q)
     mg = c.qp.mass * 9.81
     Pmap = lay.force_to_dof
@@ -468,6 +471,14 @@ def test_qp_options_are_checked():
         QPOptions(iters=0)
     with pytest.raises(UsageError, match="block_dim must be in 1..1024"):
         QPOptions(block_dim=0)
+    with pytest.raises(UsageError, match="factor must be 'tree', 'tile' or None, got 'dense'"):
+        QPOptions(factor="dense")
+    with pytest.raises(UsageError, match="max_resolves must be >= 0"):
+        QPOptions(max_resolves=-1)
+    with pytest.raises(UsageError, match="limit_rounds must be >= 0"):
+        QPOptions(limit_rounds=-1)
+    with pytest.raises(UsageError, match="tile_block_dim must be in 1..1024"):
+        QPOptions(tile_block_dim=0)
 
 
 def test_round_support_points_match_cpu_lowest_points():

@@ -987,6 +987,7 @@ def _qp_factor(
     mu_in: wp.array(dtype=float),
     act_in: wp.array2d(dtype=int),
     Jp_in: wp.array3d(dtype=float),
+    tree: int,
     H_out: wp.array3d(dtype=float),
     Ae_out: wp.array3d(dtype=float),
     De_out: wp.array3d(dtype=float),
@@ -1004,7 +1005,8 @@ def _qp_factor(
         return
     nv = Jp_in.shape[2]
     P = act_in.shape[1]
-    _tree_factor(H_out, w, nv, dof_parentid)
+    if tree != 0:
+        _tree_factor(H_out, w, nv, dof_parentid)
     mu = mu_in[ref_row_in[w]]
     for r in range(6):
         d = root_dofadr + r
@@ -1019,6 +1021,45 @@ def _qp_factor(
     lim_out[w, 1] = 0
     lim_out[w, 2] = 1
     qp_iters_out[w] = 0
+
+
+_TILE_FACTOR: dict = {}
+
+
+def tile_factor_solve(nv: int):
+    """Phase 5-6 on CUDA (``QPOptions.factor = "tile"``), one block of threads per world: the dense
+    Cholesky factor of the task Hessian (``H``'s lower triangle: its tree pattern, zeros elsewhere)
+    into ``Lh`` with Warp's cooperative ``tile_cholesky`` (cuSolverDx, as MuJoCo Warp factors its
+    Newton Hessian), then ``u = H^-1 h`` and ``Y = H^-1 A_r^T`` for the 6 root rows with
+    ``tile_cholesky_solve``. A kernel per ``nv`` (tile shapes are compile-time constants)."""
+    if nv in _TILE_FACTOR:
+        return _TILE_FACTOR[nv]
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def kernel(
+        step_in: wp.array(dtype=int),
+        done_in: wp.array(dtype=int),
+        ctrl_every: int,
+        H_in: wp.array3d(dtype=float),
+        U_out: wp.array3d(dtype=float),
+        Yt_out: wp.array3d(dtype=float),
+        Lh_out: wp.array3d(dtype=float),
+    ):
+        w = wp.tid()
+        if not _solving(w, step_in, done_in, ctrl_every):
+            return
+        L = wp.tile_load(H_in[w], shape=(nv, nv), storage="shared")
+        wp.tile_cholesky_inplace(L, fill_mode="lower")
+        wp.tile_store(Lh_out[w], L)
+        u = wp.tile_load(U_out[w], shape=(1, nv), storage="shared")
+        xu = wp.tile_cholesky_solve(L, wp.tile_transpose(u))
+        wp.tile_store(U_out[w], wp.tile_transpose(xu))
+        y = wp.tile_load(Yt_out[w], shape=(6, nv), storage="shared")
+        xy = wp.tile_cholesky_solve(L, wp.tile_transpose(y))
+        wp.tile_store(Yt_out[w], wp.tile_transpose(xy))
+
+    _TILE_FACTOR[nv] = kernel
+    return kernel
 
 
 @wp.kernel
@@ -1284,6 +1325,8 @@ def _limit_update(
     erow: wp.array2d(dtype=int),
     lim: wp.array2d(dtype=int),
     max_resolves: int,
+    tree: int,
+    Lh: wp.array3d(dtype=float),
 ) -> int:
     """After a solve: release a limit row whose multiplier has the wrong sign, else add the most
     violated actuator's limit as an equality row (``A_i = coef M_j``, ``D_i = coef (J^T G)_j``,
@@ -1373,7 +1416,10 @@ def _limit_update(
     erow[w, ne] = code
     for d in range(nv):
         Yt[w, ne, d] = Ae[w, ne, d]
-    _tree_solve_rows(H, w, nv, dof_parentid, Yt, ne, ne + 1)
+    if tree != 0:
+        _tree_solve_rows(H, w, nv, dof_parentid, Yt, ne, ne + 1)
+    else:
+        _chol_solve(Lh, w, nv, Yt, ne)
     lim[w, 0] = ne + 1
     return 1
 
@@ -1402,6 +1448,8 @@ def _qp_limit_step(
     act: wp.array2d(dtype=int),
     Jp: wp.array3d(dtype=float),
     H: wp.array3d(dtype=float),
+    tree: int,
+    Lh: wp.array3d(dtype=float),
     tq: wp.array3d(dtype=float),
     Ae: wp.array3d(dtype=float),
     Yt: wp.array3d(dtype=float),
@@ -1419,7 +1467,7 @@ def _qp_limit_step(
     lim[w, 2] = _limit_update(
         w, row, mu_in[row], jnt_type, jnt_dofadr, dof_parentid, actuator_trnid, M_mulm_rowadr, M_mulm_col, M_mulm_madr,
         M_in, qfrc_bias_in, qfrc_passive_in, act_coef_in, ctrl_lo_in, ctrl_hi_in, act, Jp, H, Ae, Yt, De, ev, tq, erow, lim,
-        max_resolves,
+        max_resolves, tree, Lh,
     )
 
 
@@ -1457,6 +1505,8 @@ def _qp_finish(
     act: wp.array2d(dtype=int),
     Jp: wp.array3d(dtype=float),
     H: wp.array3d(dtype=float),
+    tree: int,
+    Lh: wp.array3d(dtype=float),
     U: wp.array3d(dtype=float),
     # Scratch:
     Ae: wp.array3d(dtype=float),
@@ -1517,7 +1567,7 @@ def _qp_finish(
         lim[w, 2] = _limit_update(
             w, row, mu, jnt_type, jnt_dofadr, dof_parentid, actuator_trnid, M_mulm_rowadr, M_mulm_col, M_mulm_madr,
             M_in, qfrc_bias_in, qfrc_passive_in, act_coef_in, ctrl_lo_in, ctrl_hi_in, act, Jp, H, Ae, Yt, De, ev, tq, erow, lim,
-            max_resolves,
+            max_resolves, tree, Lh,
         )
     qp_iters_out[w] = nit
     qp_nsat_out[w] = lim[w, 0] - 6

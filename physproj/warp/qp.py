@@ -65,8 +65,17 @@ class QPOptions:
     55,335 with 32, 43,414 with Warp's default 256. Results do not depend on it; ignored on Warp's
     CPU device; ``limit_rounds``: re-solves after torque-limit rows are added or released that run
     as parallel kernels (one thread per row / force variable / dof) before the rest are done in
-    one thread per world (results do not depend on it; 91 % of a 2 s walk's control steps need no
-    re-solve, 2 % more than one; ``None``: 4 on CUDA, 0 on Warp's CPU device);
+    one thread per world (results do not depend on it; ``None``: all of ``max_resolves`` on CUDA,
+    none on Warp's CPU device); ``max_resolves``: re-solves per control step after torque-limit
+    rows were added or released; what still exceeds its limit after them is clipped (6 s walk on
+    Warp's CPU device: 91 % of the control steps solve once, 7 % twice, 0.3 % more than 5 times,
+    up to 10; the worst world of a batch sets the kernels' time, so the default 4 instead of the
+    earlier 54 (``3 NE``): sweep sets 25/50 + 22/34 tracked with either, benchmarks/results/
+    tracking_sweep.md, session 8); ``factor``: how the task Hessian is factored: ``"tree"``
+    ``L^T D L`` on the kinematic tree's sparsity (one thread per world, 11,467 multiply-adds for
+    60 dofs), ``"tile"`` dense Cholesky with Warp's cooperative tile routines (cuSolverDx on
+    CUDA, one block of ``tile_block_dim`` threads per world, as MuJoCo Warp factors its own
+    Hessian); ``None``: tile on CUDA, tree on Warp's CPU device;
     ``hull``: only the vertices of each contact body's floor-plane convex hull of touching corners
     carry force, as in the CPU QP (pyramids there span the same wrenches with fewer variables; a
     2 s walk: 6.3 instead of 8.3 points, 4.9 instead of 5.8 active-set iterations per solve)."""
@@ -81,7 +90,9 @@ class QPOptions:
     block_dim: int = 1
     hull: bool = True
     limit_rounds: int | None = None
-    max_resolves: int = 54
+    max_resolves: int = 4
+    factor: str | None = None
+    tile_block_dim: int = 64
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.block_dim) <= 1024:
@@ -92,6 +103,10 @@ class QPOptions:
             raise UsageError(f"iters must be >= 1, got {self.iters}")
         if int(self.max_saturated) < 0:
             raise UsageError(f"max_saturated must be >= 0, got {self.max_saturated}")
+        if not 1 <= int(self.tile_block_dim) <= 1024:
+            raise UsageError(f"tile_block_dim must be in 1..1024, got {self.tile_block_dim}")
+        if self.factor not in (None, "tree", "tile"):
+            raise UsageError(f"factor must be 'tree', 'tile' or None, got {self.factor!r}")
         if int(self.max_resolves) < 0:
             raise UsageError(f"max_resolves must be >= 0, got {self.max_resolves}")
         if self.limit_rounds is not None and int(self.limit_rounds) < 0:
@@ -282,6 +297,9 @@ class DeviceQP:
         self.tt = wp.zeros((nworld, NT), dtype=float)
         self.need = wp.zeros(nworld, dtype=wp.vec3)
         self.lim = wp.zeros((nworld, 3), dtype=int)  # (equality rows, solves, go) of the current solve
+        factor = opts.factor if opts.factor is not None else ("tree" if wp.get_device().is_cpu else "tile")
+        self.tree = factor == "tree"
+        self.Lh = wp.zeros((1, 1, 1) if self.tree else (nworld, nv, nv), dtype=float)  # the dense factor (tile)
         NE = 6 + int(opts.max_saturated)
         self.U = wp.zeros((nworld, 1, nv), dtype=float)
         self.Ae = wp.zeros((nworld, NE, nv), dtype=float)
@@ -386,19 +404,26 @@ class DeviceQP:
             dim=nworld,
             inputs=[
                 dm.dof_parentid, dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, int(root_dofadr), dd.M, dd.qfrc_bias,
-                dd.qfrc_passive, step, done, ce, ref_row, self.mu, self.act, self.Jp,
+                dd.qfrc_passive, step, done, ce, ref_row, self.mu, self.act, self.Jp, int(self.tree),
             ],
             outputs=[self.H, self.Ae, self.De, self.ev, self.Yt, self.lim, self.iters],
             block_dim=serial,
         )
-        wp.launch(QK._qp_solve, dim=(nworld, 7), inputs=[dm.dof_parentid, step, done, ce, self.H], outputs=[self.U, self.Yt])
+        if self.tree:
+            wp.launch(QK._qp_solve, dim=(nworld, 7), inputs=[dm.dof_parentid, step, done, ce, self.H], outputs=[self.U, self.Yt])
+        else:
+            wp.launch_tiled(
+                QK.tile_factor_solve(nv), dim=nworld, inputs=[step, done, ce, self.H], outputs=[self.U, self.Yt, self.Lh],
+                block_dim=int(o.tile_block_dim),
+            )
         NB, NE = self.beta.shape[1], self.Ae.shape[1]
         go = (step, done, ce, self.lim)
         model_m = (dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive)
         limit_in = (dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, *model_m)
         rounds = o.limit_rounds
         if rounds is None:  # on the CPU the kernels run serially anyway
-            rounds = 0 if dd.qpos.device.is_cpu else 4
+            rounds = 0 if dd.qpos.device.is_cpu else int(o.max_resolves)
+        rounds = min(int(rounds), int(o.max_resolves))
         for _ in range(1 + int(rounds)):  # the first solve, then re-solves after limit rows
             wp.launch(QK._qp_schur, dim=(nworld, NE), inputs=[*go, self.Ae, self.Yt, self.U, self.ev], outputs=[self.Ls])
             wp.launch(QK._qp_schur_factor, dim=nworld, inputs=[*go], outputs=[self.Ls], block_dim=serial)
@@ -426,7 +451,7 @@ class DeviceQP:
             wp.launch(
                 QK._qp_limit_step,
                 dim=nworld,
-                inputs=[*limit_in, step, done, ce, int(o.max_resolves), ref_row, self.mu, act_coef, ctrl_lo, ctrl_hi, self.act, self.Jp, self.H, self.tq],
+                inputs=[*limit_in, step, done, ce, int(o.max_resolves), ref_row, self.mu, act_coef, ctrl_lo, ctrl_hi, self.act, self.Jp, self.H, int(self.tree), self.Lh, self.tq],
                 outputs=[self.Ae, self.Yt, self.De, self.ev, self.erow, self.lim],
                 block_dim=serial,
             )
@@ -435,7 +460,7 @@ class DeviceQP:
             dim=nworld,
             inputs=[
                 *limit_in, step, nstep, done, ref_row, self.mu, self.mass, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl,
-                float(w.com), float(w.force), ce, int(o.max_resolves), int(o.iters), self.need, self.act, self.Jp, self.H, self.U, self.Ae,
+                float(w.com), float(w.force), ce, int(o.max_resolves), int(o.iters), self.need, self.act, self.Jp, self.H, int(self.tree), self.Lh, self.U, self.Ae,
                 self.Yt, self.De, self.Zt, self.Ls, self.ev, self.tq, self.erow, self.R, self.rl, self.free, self.idx,
                 self.Lf, self.z, self.lim,
             ],
