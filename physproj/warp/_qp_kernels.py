@@ -7,8 +7,10 @@ Jacobian columns (per world and dof), task targets (per world and task row), the
 rows (per world and dof), its factor (per world), the solves for ``u`` and the root rows' ``Y``
 (per world and column), then the force problem per equality row / force variable / dof with its
 active set per world, repeated in rounds for torque-limit rows, and the torques (per world).
-Split this way on an H200 (session 8), 1024 worlds: 211,819 world-steps/s against 173,734 for
-the same QP in one thread per world. Every ``ctrl_every`` steps, per world, over
+On CUDA the task Hessian is factored by Warp's tile Cholesky (:func:`tile_factor_solve`, one block
+per world) instead of the tree factor. Measured on an H100 (session 8), 1024 worlds, 10 s walks:
+358,568 world-steps/s against 171,186 for the same QP in one thread per world (docs/warp.md).
+Every ``ctrl_every`` steps, per world, over
 
     x = [qacc (nv), beta (4 P)]        beta >= 0: friction-pyramid coefficients, f_p = G beta_p
 
@@ -52,23 +54,26 @@ Torque limits: after a solve, the actuator that exceeds its limit most becomes o
 row (its torque at the limit: ``A_i = coef M_j``, ``D_i = coef (J^T G)_j``, ``c_i = coef c_j -
 limit``) and the problem is solved again, up to ``NE - 6`` such rows (``NE = Ae.shape[1]``); a row
 whose multiplier says the limit holds the torque back from the optimum is released again (an
-active-set method on the limits, at most ``3 NE`` re-solves); what still exceeds is clipped.
+active-set method on the limits, at most ``QPOptions.max_resolves`` re-solves, default 4); what
+still exceeds is clipped.
 Clipping alone, without the rows, breaks the root balance the QP planned: without swing tasks
 the formulation in float64 on C MuJoCo lost a 3 s procedural walk at 2.2 s with clipping and
 tracked it with the limits as constraints (DAQP), as the CPU QP does.
 
-Scratch (per world, global memory), **world index first**: each world's scratch is contiguous, so
-the one thread that works on it (``QPOptions.block_dim`` 1: one world per warp) reads neighbouring
-addresses from the same cache sectors; with the world index last (sessions 5-7), consecutive worlds
-were adjacent and each of a thread's accesses touched its own sector. ``H (nworld, nv, nv)`` (its
-tree factor in place; only the tree pattern is touched), ``U (nworld, 1, nv)`` (``h``, then ``u``),
-``Jp (nworld, 3 P, nv)``, ``Ae, Yt (nworld, NE, nv)``, ``De (nworld, NE, 4 P)``, ``Zt (nworld, 4 P,
-NE)``, ``Ls (nworld, NE, NE)``, ``ev (nworld, 3, NE)`` (``c``, ``e``, ``lambda``), ``tq (nworld, 1,
-nv)`` (joint torques), ``erow (nworld, NE)`` (actuator of each limit row), ``R (nworld, 4 P, 4 P)``,
-``rl (nworld, 4 P)``, ``free, idx (nworld, 4 P)``, ``Lf (nworld, 4 P, 4 P)``, ``z (nworld, 1, 4 P)``,
-``Jb (nworld, 6, nv)``, ``touch (nworld, B)``; state: ``beta (nworld, 4 P)``, ``anchor (nworld,)``;
-outputs: ``qp_qacc (nworld, nv)`` (the last solution), ``qp_iters``
-(active-set iterations), ``qp_nsat`` (limit rows added).
+Scratch (per world, global memory), **world index first** (each world's scratch contiguous).
+``H (nworld, nv, nv)`` (lower triangle on the tree pattern; with ``factor="tree"`` its factor in
+place, with ``"tile"`` the dense factor in ``Lh (nworld, nv, nv)``), ``U (nworld, 1, nv)`` (``h``,
+then ``u``), ``Jp (nworld, NT, nv)`` (task-row Jacobians: ``3 P`` no-slip rows, then 6 per swing
+body; ``NT = 3 P + 6 B``), ``Cv, Cd (nworld, NT, nv)`` (each dof's share of ``J qvel`` and ``Jdot
+qvel``), ``tw, tt, tr (nworld, NT)`` (row weight, target, reference velocity), ``Xp (nworld, 3 P,
+1)`` (support point positions), ``need (nworld,)`` (the CoM task's net force), ``Ae, Yt (nworld,
+NE, nv)``, ``De (nworld, NE, 4 P)``, ``Zt (nworld, 4 P, NE)``, ``Ls (nworld, NE, NE)``, ``ev
+(nworld, 3, NE)`` (``c``, ``e``, ``lambda``), ``tq (nworld, 1, nv)`` (joint torques), ``erow
+(nworld, NE)`` (actuator of each limit row), ``lim (nworld, 3)`` (rows, solves, go), ``R (nworld,
+4 P, 4 P)``, ``rl (nworld, 4 P)``, ``free, idx (nworld, 4 P)``, ``Lf (nworld, 4 P, 4 P)``, ``z
+(nworld, 1, 4 P)``, ``touch (nworld, B)``; state: ``beta (nworld, 4 P)``, ``anchor (nworld,)``;
+outputs: ``qp_qacc (nworld, nv)`` (the last solution), ``qp_iters`` (active-set iterations),
+``qp_nsat`` (limit rows at the end).
 """
 
 from __future__ import annotations
