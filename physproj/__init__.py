@@ -2,13 +2,14 @@
 
 from .errors import FormatError, InputError, OutputError, PhysProjError, SimulationError, UsageError
 from .motion import Motion, Skeleton, forward_kinematics
-from .projection import project
+from .projection import project, project_batch
 from .result import Attempt, ProjectionResult
 
 __version__ = "0.1.0"
 
 __all__ = [
     "project",
+    "project_batch",
     "ProjectionResult",
     "Attempt",
     "Motion",

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -47,6 +46,7 @@ class CleanOptions:
     window_s: float | None = None
     smooth_hz: float = 0.0
     gains: str = "mocap"
+    batch: int = 256
 
 
 @dataclass(frozen=True)
@@ -142,30 +142,34 @@ def _gain_options(options: CleanOptions) -> dict[str, Any]:
     return generated_gain_options(options.backend)
 
 
-def _project_clip(motion: Any, options: CleanOptions) -> Any:
-    from .projection import project
-
+def _projection_options(options: CleanOptions) -> dict[str, Any]:
     extra: dict[str, Any] = {} if options.window_s is None else {"window_s": options.window_s}
     if options.smooth_hz:
         extra["smooth_hz"] = options.smooth_hz
     extra.update(_gain_options(options))
-    return project(motion, method=options.method, seed=options.seed, backend=options.backend, **extra)
+    return extra
+
+
+def _project_clip(motion: Any, options: CleanOptions) -> Any:
+    from .projection import project
+
+    return project(motion, method=options.method, seed=options.seed, backend=options.backend, **_projection_options(options))
 
 
 def run_job(job: FileJob, options: CleanOptions) -> FileOutcome:
     """Load, project every clip, and encode the outputs (no disk writes)."""
     motions = load(job.input, job.in_format, options.read)
+    return _outcome(job, motions, [_project_clip(m, options) for m in motions], options)
+
+
+def _outcome(job: FileJob, motions: list, results: list, options: CleanOptions) -> FileOutcome:
+    """Report records and encoded outputs of one file's projected clips (no disk writes)."""
     records: list[dict[str, Any]] = []
-    results = []
-    for i, m in enumerate(motions):
-        t0 = time.perf_counter()
-        res = _project_clip(m, options)
-        results.append(res)
+    for i, (m, res) in enumerate(zip(motions, results)):
         rec = {"input": str(job.input), "output": None, "index": int(m.meta.get("index", i)) if isinstance(m.meta.get("index", i), int) else i}
         rec.update(res.report())
         rec["status"] = "ok" if res.success else "failed"
         rec["error"] = None if res.success else (res.fail_reason or "projection failed")
-        rec.setdefault("wall_s", round(time.perf_counter() - t0, 4))
         records.append(rec)
     keep = [r.motion for r in results if r.success or options.keep_failed]
     files: dict[Path, bytes] = {}
@@ -284,6 +288,45 @@ def _run_local(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[Fi
             on_done(j, f.result())
 
 
+def _run_warp(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[FileJob, FileOutcome | BaseException], None]) -> None:
+    """``--backend warp``: the clips of consecutive files tracked together, up to
+    ``options.batch`` clips per Warp run (:func:`physproj.projection.project_batch`, one world per
+    clip); each file's outcome as :func:`run_job` gives it."""
+    from .projection import project_batch
+
+    pending: list[tuple[FileJob, list]] = []
+    count = 0
+
+    def flush() -> None:
+        nonlocal pending, count
+        if not pending:
+            return
+        batch, pending, count = pending, [], 0
+        motions = [m for _, ms in batch for m in ms]
+        try:
+            results = project_batch(motions, method=options.method, seed=options.seed, backend="warp", **_projection_options(options))
+        except PhysProjError as e:
+            for j, _ in batch:
+                on_done(j, e)
+            return
+        k = 0
+        for j, ms in batch:
+            on_done(j, _outcome(j, ms, results[k : k + len(ms)], options))
+            k += len(ms)
+
+    for j in jobs:
+        try:
+            ms = load(j.input, j.in_format, options.read)
+        except PhysProjError as e:
+            on_done(j, e)
+            continue
+        pending.append((j, ms))
+        count += len(ms)
+        if count >= options.batch:
+            flush()
+    flush()
+
+
 def _job_or_error(job: FileJob, options: CleanOptions) -> FileOutcome | PhysProjError:
     try:
         return run_job(job, options)
@@ -357,6 +400,8 @@ def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOption
 
     if options.engine == "ray":
         _run_ray(todo, options, on_done)
+    elif options.backend == "warp" and options.batch > 1:
+        _run_warp(todo, options, on_done)
     else:
         _run_local(todo, options, on_done)
     records.sort(key=lambda r: (order.get(Path(r["input"]), -1), str(r["input"]), int(r.get("index", 0))))

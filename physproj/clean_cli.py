@@ -37,6 +37,10 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--keep-failed", action="store_true", help="write clips that failed too (marked failed in the report)")
     c.add_argument("--plot", help="write a visual diff per clip: .png, .gif, .mp4, .html file or a folder")
     c.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    c.add_argument(
+        "--batch", type=int, default=256, metavar="N",
+        help="--backend warp: clips tracked together in one Warp run, one world each (default 256; 1: clip by clip)",
+    )
     c.add_argument("--engine", default="local", choices=("local", "ray"), help="local process pool or a Ray cluster")
     c.add_argument("--address", help="Ray cluster address (default: start a local one)")
     c.add_argument("--force", action="store_true", help="redo clips whose outputs are up to date")
@@ -82,6 +86,8 @@ def cmd_clean(a: argparse.Namespace) -> int:
     from .clean import check_gains
 
     check_gains(a.gains, a.method, a.backend)  # and --gains
+    if a.batch < 1:
+        raise UsageError(f"--batch must be at least 1, got {a.batch}")
     report = Path(a.report) if a.report else None
     if report is not None and not (report.parent if str(report.parent) else Path(".")).is_dir():
         raise UsageError(f"{report}: report folder {report.parent} does not exist")
@@ -101,6 +107,7 @@ def cmd_clean(a: argparse.Namespace) -> int:
         window_s=a.window,
         smooth_hz=a.smooth,
         gains=a.gains,
+        batch=a.batch,
     )
     summary = clean(a.inputs, a.output, opts, log=lambda s: print(s, file=sys.stderr) if sys.stderr.isatty() else None)
     if report is not None:

@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import re
 import time
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -29,7 +30,7 @@ from .motion import Motion
 from .qpos import resample_qpos
 from .result import Attempt, ProjectionResult
 
-__all__ = ["project", "METHODS", "AUTO_CHAIN", "retarget_to_humanoid", "sizing_reference", "track_with_replanning", "prepare_reference"]
+__all__ = ["project", "project_batch", "METHODS", "AUTO_CHAIN", "retarget_to_humanoid", "sizing_reference", "track_with_replanning", "prepare_reference"]
 
 
 class _TrajAsTrack:
@@ -523,25 +524,17 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     windowed = windowed_or_none(motion, method, seed=seed, backend=backend, metrics=metrics, ground=ground, smooth_hz=smooth_hz, options=options)
     if windowed is not None:
         return windowed
-    from .humanoid import build_humanoid
     from .trackers import Reference
 
     t0 = time.perf_counter()
-    hum, motion, ref_qpos, held, grounded = prepare_reference(motion, ground=ground, smooth_hz=smooth_hz)
-    model = hum.model
-    ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
     chain = AUTO_CHAIN if method == "auto" else (method,)
     spacetime = options.pop("spacetime", None)
     if spacetime is not None and method not in ("trajopt", "trajopt+track"):
         raise UsageError(f"spacetime= is an option of the methods trajopt and trajopt+track, not {method!r}")
     if backend == "mujoco" and method not in ("trajopt",):
         check_options(("qp",) if method == "trajopt+track" else chain, options)
-    if method != "trajopt" and options.get("contact_bodies") is None:
-        # one set of contact bodies for the whole clip (re-plans and hand-overs re-derive their
-        # schedules from the rest of the reference, on the same columns)
-        from .trackers.contacts import reference_contact_bodies
-
-        options["contact_bodies"] = reference_contact_bodies(model, grounded.qpos, motion.fps)
+    clip = _prepare_clip(motion, method, ground, smooth_hz, options)
+    hum, motion, model, ref, grounded = clip.hum, clip.motion, clip.model, clip.ref, clip.grounded
     attempts: list[Attempt] = []
     best = None
     best_method = chain[0]
@@ -555,13 +548,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
             chain = ("qp",)
 
     def input_frames(tr: Any) -> int:
-        """Input frames before the failure (all when tracked): counted from the failure step, not
-        on the tracked reference's frames, which ``trajopt+track`` has at the optimum's 30 Hz."""
-        if tr.success:
-            return int(motion.num_frames)
-        if tr.fail_step is None:
-            return int(tr.frames_tracked)
-        return int(min(motion.num_frames, max(0, np.ceil(tr.fail_step * ref.dt * motion.fps - 1e-9))))
+        return _input_frames(tr, motion, ref)
 
     if backend == "warp":
         from .warp import track_batch_warp
@@ -583,8 +570,102 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         best = _TrajAsTrack(traj, motion.num_frames)
         best_method = "trajopt"
     assert best is not None
+    return _projection_result(clip, best, best_method, tuple(attempts), _input_frames(best, motion, ref), t0, metrics)
+
+
+def project_batch(
+    motions: Sequence[Motion], method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True,
+    ground: bool = True, smooth_hz: float = 0.0, **options: Any,
+) -> list[ProjectionResult]:
+    """:func:`project` for every clip of ``motions``, in order, with the same arguments.
+
+    On the ``warp`` backend all clips are tracked in **one** :func:`physproj.warp.track_batch_warp`
+    run, one world per clip (what a GPU is for: benchmarks/results/warp_h100.md), each prepared,
+    re-planned and post-processed as ``project`` does it alone (its own humanoid, grounding and
+    contact bodies; float32 on the device, so a clip's output equals ``project``'s to MuJoCo Warp's
+    run-to-run spread on CUDA, exactly on Warp's CPU device). ``wall_s`` of a result: its own
+    preparation and post-processing plus an equal share of the batch run. On the ``mujoco``
+    backend the clips are projected one by one.
+    """
+    motions = list(motions)
+    if backend != "warp" or len(motions) <= 1:
+        return [
+            project(m, method, seed=seed, backend=backend, metrics=metrics, ground=ground, smooth_hz=smooth_hz, **dict(options))
+            for m in motions
+        ]
+    if method not in ("auto", *WARP_METHODS):
+        raise UsageError(f"the warp backend runs methods: auto, {', '.join(WARP_METHODS)}; got {method!r}")
+    from .warp import track_batch_warp
+    from .windowed import windowed_or_none
+
+    clips, own = [], []
+    for m in motions:
+        t0 = time.perf_counter()
+        opts = dict(options)
+        windowed_or_none(m, method, seed=seed, backend=backend, metrics=metrics, ground=ground, smooth_hz=smooth_hz, options=opts)
+        given_bodies = opts.pop("contact_bodies", None)
+        clip = _prepare_clip(m, method, ground, smooth_hz, {"contact_bodies": given_bodies})
+        clips.append(clip)
+        own.append(time.perf_counter() - t0)
+    run = "qp" if method == "auto" else method
+    t1 = time.perf_counter()
+    trs = track_batch_warp(
+        [c.model for c in clips], [c.ref for c in clips], method=run, seed=seed,
+        **{"max_replans": 25, **opts, "contact_bodies": [c.options["contact_bodies"] for c in clips]},
+    )
+    share = (time.perf_counter() - t1) / len(clips)
+    out = []
+    for clip, tr, t_own in zip(clips, trs, own):
+        t0 = time.perf_counter() - t_own - share  # the clip's own work and its share of the run
+        att = (Attempt(f"warp:{run}", bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(share), int(tr.info.get("replans", 0))),)
+        out.append(_projection_result(clip, tr, run, att, _input_frames(tr, clip.motion, clip.ref), t0, metrics))
+    return out
+
+
+class _Clip(NamedTuple):
+    """A clip made ready for tracking (steps 1-3 of :func:`project`)."""
+
+    hum: Any
+    motion: Motion  # on the humanoid's skeleton
+    ref_qpos: np.ndarray
+    held: int
+    grounded: Any
+    model: Any
+    ref: Any
+    options: dict
+
+
+def _prepare_clip(motion: Motion, method: str, ground: bool, smooth_hz: float, options: dict) -> _Clip:
+    """Steps 1-3 of :func:`project`; ``options`` (the tracker's, updated in place) gets the
+    clip's contact bodies unless given: one set for the whole clip (re-plans and hand-overs
+    re-derive their schedules from the rest of the reference, on the same columns)."""
+    from .trackers import Reference
+
+    hum, motion, ref_qpos, held, grounded = prepare_reference(motion, ground=ground, smooth_hz=smooth_hz)
+    model = hum.model
+    ref = Reference.from_qpos(model, grounded.qpos, motion.fps, duration=motion.num_frames / motion.fps)
+    if method != "trajopt" and options.get("contact_bodies") is None:
+        from .trackers.contacts import reference_contact_bodies
+
+        options["contact_bodies"] = reference_contact_bodies(model, grounded.qpos, motion.fps)
+    return _Clip(hum, motion, ref_qpos, held, grounded, model, ref, options)
+
+
+def _input_frames(tr: Any, motion: Motion, ref: Any) -> int:
+    """Input frames before the failure (all when tracked): counted from the failure step, not on
+    the tracked reference's frames, which ``trajopt+track`` has at the optimum's 30 Hz."""
+    if tr.success:
+        return int(motion.num_frames)
+    if tr.fail_step is None:
+        return int(tr.frames_tracked)
+    return int(min(motion.num_frames, max(0, np.ceil(tr.fail_step * ref.dt * motion.fps - 1e-9))))
+
+
+def _projection_result(clip: _Clip, best: Any, best_method: str, attempts: tuple, tracked: int, t0: float, metrics: bool) -> ProjectionResult:
+    """Step 4 of :func:`project`: the tracked trajectory on the input's skeleton and rate, metrics
+    before / after, the result (``wall_s``: since ``t0``)."""
+    hum, motion, model, ref_qpos, held = clip.hum, clip.motion, clip.model, clip.ref_qpos, clip.held
     sim_fps = best.rate if isinstance(best, _TrajAsTrack) else 1.0 / float(model.opt.timestep)
-    tracked = input_frames(best)
     n_out = motion.num_frames if best.success else max(1, min(motion.num_frames, tracked))
     qpos_frames = resample_qpos(model, best.qpos, sim_fps, motion.fps, n_out=n_out)
     out = hum.motion_from_qpos(qpos_frames, motion.fps, motion.slice(0, n_out) if n_out < motion.num_frames else motion)

@@ -536,7 +536,7 @@ def track_batch_warp(
     support_freq: float | None = None,
     root_freq: float | None = None,
     ff_every: int | None = None,
-    contact_bodies: Sequence[str] | None = None,
+    contact_bodies: Sequence[str] | Sequence[Sequence[str] | None] | None = None,
     criteria: FailureCriteria | None = None,
     stop_on_failure: bool = True,
     record_contacts: bool = True,
@@ -571,7 +571,8 @@ def track_batch_warp(
         freq, zeta, support_freq, root_freq, ff_every, contact_bodies, criteria,
         stop_on_failure, record_contacts, balance, balance_freq, balance_weights, balance_cd,
         balance_cv: as :func:`~physproj.trackers.track_pd`; ``None`` takes
-            track_pd's own default (read from its signature, so the two cannot drift apart).
+            track_pd's own default (read from its signature, so the two cannot drift apart);
+            ``contact_bodies`` may also be one sequence (or None) per reference.
         nconmax, njmax: MuJoCo Warp capacities (contacts per world, pooled; constraint rows per
             world); defaults in :mod:`physproj.warp.backend`. A world that overflows them fails
             with an ``overflow`` reason.
@@ -631,25 +632,30 @@ def track_batch_warp(
         gains["balance"] = 0.0  # the QP's CoM task balances
     dev = resolve_device(device)
     # distinct (model, reference) pairs -> rows
+    per_clip = contact_bodies is not None and len(contact_bodies) > 0 and not isinstance(contact_bodies[0], str)
+    if per_clip and len(contact_bodies) != len(models):
+        raise UsageError(f"got {len(contact_bodies)} contact-body lists for {len(models)} references; pass one per reference or one for all")
     row_of: dict[tuple[int, int], int] = {}
     pairs: list[tuple[mujoco.MjModel, Reference]] = []
+    bodies: list[Any] = []  # each pair's contact bodies (the first of its worlds')
     world_row = np.empty(len(models), np.int64)
     for k, (m, r) in enumerate(zip(models, references)):
         key = (id(m), id(r))
         if key not in row_of:
             row_of[key] = len(pairs)
             pairs.append((m, r))
+            bodies.append(contact_bodies[k] if per_clip else contact_bodies)
         world_row[k] = row_of[key]
-    kw = dict(residual=residual, **gains, contact_bodies=contact_bodies, criteria=crit, qp=qp)
+    kw = dict(residual=residual, **gains, criteria=crit, qp=qp)
     if workers > 1 and len(pairs) > 1:
         # host setup (gains, feed-forward NNLS, monitor tables) is C MuJoCo + numpy per clip: in
         # processes; the clips come back pickled (their models are copies of equal content)
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=min(int(workers), len(pairs))) as ex:
-            clips = list(ex.map(_prepare_job, [(m, r, kw) for m, r in pairs]))
+            clips = list(ex.map(_prepare_job, [(m, r, {**kw, "contact_bodies": cb}) for (m, r), cb in zip(pairs, bodies)]))
     else:
-        clips = [_prepare(m, r, **kw) for m, r in pairs]
+        clips = [_prepare(m, r, **kw, contact_bodies=cb) for (m, r), cb in zip(pairs, bodies)]
     t_setup = time.perf_counter() - t_start
     results: list[TrackResult | None] = [None] * len(models)
     groups = group_by_structure([clips[r].model for r in world_row])

@@ -1,0 +1,103 @@
+"""Many clips in one Warp run: ``physproj.project_batch`` and ``physproj clean --backend warp``.
+
+On Warp's CPU device (``PHYSPROJ_WARP_TEST_DEVICE`` for a GPU). A batch holds clips with their own
+humanoids, grounding and contact bodies; each result is what ``project`` gives for the clip alone,
+up to float32 round-off that the number of worlds changes (MuJoCo Warp's pooled contacts), so the
+comparison with single-clip runs is on body positions within a tolerance, and two batch runs are
+compared bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+wp = pytest.importorskip("warp")
+pytest.importorskip("mujoco_warp")
+
+import physproj  # noqa: E402
+import physproj.warp as pw  # noqa: E402
+from physproj.io import save  # noqa: E402
+from physproj.procedural import generate  # noqa: E402
+
+DEV = os.environ.get("PHYSPROJ_WARP_TEST_DEVICE", "cpu")
+
+
+@pytest.fixture(scope="module")
+def clips():
+    return [generate("walk", duration=0.6).motion, generate("stand", duration=0.4, height=1.6).motion]
+
+
+@pytest.fixture
+def runs(monkeypatch):
+    """Count the Warp runs and their worlds (the real track_batch_warp runs underneath)."""
+    calls: list[int] = []
+    real = pw.track_batch_warp
+
+    def counted(models, references, **kw):
+        calls.append(len(models))
+        return real(models, references, **kw)
+
+    monkeypatch.setattr(pw, "track_batch_warp", counted)
+    return calls
+
+
+def test_project_batch_tracks_all_clips_in_one_run(clips, runs):
+    got = physproj.project_batch(clips, method="qp", backend="warp", device=DEV)
+    assert runs == [2]  # one run, one world per clip
+    again = physproj.project_batch(clips, method="qp", backend="warp", device=DEV)
+    alone = [physproj.project(m, method="qp", backend="warp", device=DEV) for m in clips]
+    assert runs == [2, 2, 1, 1]
+    for m, r, r2, a in zip(clips, got, again, alone):
+        assert r.success and a.success and r.residual_force_max == 0.0
+        assert r.frames == m.num_frames and r.motion.num_frames == m.num_frames
+        assert r.motion.skeleton.key() == m.skeleton.key()
+        assert r.after and r.after["unexplained_force"] < 0.05  # the independent check ran on the output
+        if not wp.get_device(DEV).is_cuda:
+            np.testing.assert_array_equal(r.qpos, r2.qpos)  # deterministic on the CPU device
+        e = np.linalg.norm(r.motion.positions - a.motion.positions, axis=-1)
+        assert e.mean() < 0.02, e.mean()  # the clip alone: same preparation and tracker
+    assert got[0].motion.num_frames != got[1].motion.num_frames  # clips of their own lengths and bodies
+
+
+def test_project_batch_checks_the_method(clips):
+    with pytest.raises(physproj.UsageError, match="the warp backend runs methods: auto, qp, pd, pd\\+residual; got 'mpc'"):
+        physproj.project_batch(clips, method="mpc", backend="warp", device=DEV)
+
+
+def test_clean_batches_files_on_the_warp_backend(tmp_path, clips, runs):
+    """Two files through ``physproj clean --backend warp``: one Warp run for both by default, one
+    per clip with ``--batch 1``; the same outputs and report fields either way."""
+    from physproj.cli import main
+
+    src = tmp_path / "in"
+    src.mkdir()
+    for name, m in zip(("walk", "stand"), clips):
+        save([m], src / f"{name}.npz", "npz")
+    if wp.get_device(DEV).is_cuda:
+        pytest.skip("the CLI picks Warp's default device; this test pins the CPU device")
+    reports = {}
+    for batch in ("256", "1"):
+        out = tmp_path / f"out{batch}"
+        rc = main(["clean", str(src), "-o", str(out), "--backend", "warp", "--method", "qp", "--batch", batch,
+                   "--report", str(tmp_path / f"r{batch}.json")])
+        assert rc == 0
+        assert sorted(p.name for p in out.glob("*.npz")) == ["stand.npz", "walk.npz"]
+        reports[batch] = json.loads((tmp_path / f"r{batch}.json").read_text())["clips"]
+    assert runs == [2, 1, 1]
+    for a, b in zip(reports["256"], reports["1"]):
+        assert a["input"] == b["input"] and a["success"] and b["success"]
+        assert a["residual_force_max"] == 0.0 and a["frames"] == b["frames"]
+        assert abs(a["deviation_mm"] - b["deviation_mm"]) < 20.0
+
+
+def test_clean_refuses_a_batch_below_one(tmp_path, clips, capsys):
+    from physproj.cli import main
+
+    f = tmp_path / "walk.npz"
+    save([clips[0]], f, "npz")
+    assert main(["clean", str(f), "-o", str(tmp_path / "o.npz"), "--backend", "warp", "--batch", "0"]) == 2
+    assert "--batch must be at least 1, got 0" in capsys.readouterr().err
