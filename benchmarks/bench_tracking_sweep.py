@@ -57,11 +57,14 @@ def clips(name: str) -> list[Path]:
 _INT_OPTIONS = ("ctrl_every", "hull", "iters", "max_saturated", "max_resolves", "limit_rounds", "block_dim")
 
 
-def _parse(items: list[str]) -> dict[str, float]:
-    out = {}
+def _parse(items: list[str]) -> dict[str, float | str]:
+    out: dict[str, float | str] = {}
     for it in items:
         k, _, v = it.partition("=")
-        out[k] = float(v)
+        try:
+            out[k] = float(v)
+        except ValueError:  # a word, e.g. factor=tile
+            out[k] = v
     return out
 
 
@@ -74,7 +77,7 @@ def _one(args: tuple[Path, dict[str, float], dict[str, float], dict[str, float],
     m = load(f)[0]
     n = min(m.num_frames, int(seconds * m.fps))
     m = m.slice(0, n) if n < m.num_frames else m
-    opts: dict[str, Any] = {k: (int(v) if float(v).is_integer() and k in _INT_OPTIONS else v) for k, v in extra.items()}
+    opts: dict[str, Any] = {k: (int(v) if k in _INT_OPTIONS and float(v).is_integer() else v) for k, v in extra.items()}
     if backend == "warp":
         import dataclasses
 
