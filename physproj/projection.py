@@ -582,10 +582,12 @@ def project_batch(
     On the ``warp`` backend all clips are tracked in **one** :func:`physproj.warp.track_batch_warp`
     run, one world per clip (what a GPU is for: benchmarks/results/warp_h100.md), each prepared,
     re-planned and post-processed as ``project`` does it alone (its own humanoid, grounding and
-    contact bodies; float32 on the device, so a clip's output equals ``project``'s to MuJoCo Warp's
-    run-to-run spread on CUDA, exactly on Warp's CPU device). ``wall_s`` of a result: its own
-    preparation and post-processing plus an equal share of the batch run. On the ``mujoco``
-    backend the clips are projected one by one.
+    contact bodies). The device computes in float32 and the number of worlds changes the round-off
+    (MuJoCo Warp pools the worlds' contacts), which a walk amplifies: a clip's output is not bit-equal
+    to ``project``'s alone (tests/test_project_batch.py: body positions within 20 mm mean; a batch run
+    again is, on Warp's CPU device). ``wall_s`` of a result: its own preparation and post-processing
+    plus an equal share of the batch run. On the ``mujoco`` backend the clips are projected one by
+    one.
     """
     motions = list(motions)
     if backend != "warp" or len(motions) <= 1:
