@@ -291,7 +291,7 @@ def _run_local(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[Fi
 def _run_warp(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[FileJob, FileOutcome | BaseException], None]) -> None:
     """``--backend warp``: the clips of consecutive files tracked together, up to
     ``options.batch`` clips per Warp run (:func:`physproj.projection.project_batch`, one world per
-    clip); each file's outcome as :func:`run_job` gives it."""
+    clip; ``--workers``: processes for its host work); each file's outcome as :func:`run_job` gives it."""
     from .projection import project_batch
 
     pending: list[tuple[FileJob, list]] = []
@@ -304,7 +304,9 @@ def _run_warp(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[Fil
         batch, pending, count = pending, [], 0
         motions = [m for _, ms in batch for m in ms]
         try:
-            results = project_batch(motions, method=options.method, seed=options.seed, backend="warp", **_projection_options(options))
+            results = project_batch(
+                motions, method=options.method, seed=options.seed, backend="warp", workers=options.workers, **_projection_options(options)
+            )
         except PhysProjError as e:
             for j, _ in batch:
                 on_done(j, e)

@@ -575,7 +575,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
 
 def project_batch(
     motions: Sequence[Motion], method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True,
-    ground: bool = True, smooth_hz: float = 0.0, **options: Any,
+    ground: bool = True, smooth_hz: float = 0.0, workers: int = 1, **options: Any,
 ) -> list[ProjectionResult]:
     """:func:`project` for every clip of ``motions``, in order, with the same arguments.
 
@@ -585,9 +585,11 @@ def project_batch(
     contact bodies). The device computes in float32 and the number of worlds changes the round-off
     (MuJoCo Warp pools the worlds' contacts), which a walk amplifies: a clip's output is not bit-equal
     to ``project``'s alone (tests/test_project_batch.py: body positions within 20 mm mean; a batch run
-    again is, on Warp's CPU device). ``wall_s`` of a result: its own preparation and post-processing
-    plus an equal share of the batch run. On the ``mujoco`` backend the clips are projected one by
-    one.
+    again is, on Warp's CPU device). ``workers > 1``: the host work per clip (retargeting, IK,
+    grounding before the run, the tracker's gains and feed-forward, mapping back and the metrics
+    after it) in that many processes; the results are the same. ``wall_s`` of a result: its own
+    host work plus an equal share of the device run. On the ``mujoco`` backend the clips are
+    projected one by one, in this process.
     """
     motions = list(motions)
     if backend != "warp" or len(motions) <= 1:
@@ -600,28 +602,53 @@ def project_batch(
     from .warp import track_batch_warp
     from .windowed import windowed_or_none
 
-    clips, own = [], []
-    for m in motions:
-        t0 = time.perf_counter()
-        opts = dict(options)
-        windowed_or_none(m, method, seed=seed, backend=backend, metrics=metrics, ground=ground, smooth_hz=smooth_hz, options=opts)
-        given_bodies = opts.pop("contact_bodies", None)
-        clip = _prepare_clip(m, method, ground, smooth_hz, {"contact_bodies": given_bodies})
-        clips.append(clip)
-        own.append(time.perf_counter() - t0)
-    run = "qp" if method == "auto" else method
-    t1 = time.perf_counter()
-    trs = track_batch_warp(
-        [c.model for c in clips], [c.ref for c in clips], method=run, seed=seed,
-        **{"max_replans": 25, **opts, "contact_bodies": [c.options["contact_bodies"] for c in clips]},
-    )
-    share = (time.perf_counter() - t1) / len(clips)
-    out = []
-    for clip, tr, t_own in zip(clips, trs, own):
-        t0 = time.perf_counter() - t_own - share  # the clip's own work and its share of the run
-        att = (Attempt(f"warp:{run}", bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(share), int(tr.info.get("replans", 0))),)
-        out.append(_projection_result(clip, tr, run, att, _input_frames(tr, clip.motion, clip.ref), t0, metrics))
-    return out
+    opts = dict(options)
+    for m in motions:  # window_s is refused on this backend as by project
+        windowed_or_none(m, method, seed=seed, backend=backend, metrics=metrics, ground=ground, smooth_hz=smooth_hz, options=dict(opts))
+    opts.pop("window_s", None)
+    opts.pop("keep_steps", None)
+    bodies = opts.pop("contact_bodies", None)
+    pool = _pool(workers, len(motions))
+    try:
+        jobs = [(m, method, ground, smooth_hz, bodies) for m in motions]
+        prepared = list(pool.map(_prepare_batch_clip, jobs)) if pool else [_prepare_batch_clip(j) for j in jobs]
+        clips = [c for c, _ in prepared]
+        run = "qp" if method == "auto" else method
+        t1 = time.perf_counter()
+        trs = track_batch_warp(
+            [c.model for c in clips], [c.ref for c in clips], method=run, seed=seed,
+            **{"max_replans": 25, **opts, "workers": int(workers), "contact_bodies": [c.options["contact_bodies"] for c in clips]},
+        )
+        share = (time.perf_counter() - t1) / len(clips)
+        jobs2 = [(c, tr, run, share, t_own, metrics) for (c, t_own), tr in zip(prepared, trs)]
+        return list(pool.map(_finish_batch_clip, jobs2)) if pool else [_finish_batch_clip(j) for j in jobs2]
+    finally:
+        if pool:
+            pool.shutdown()
+
+
+def _pool(workers: int, n: int) -> Any:
+    """A process pool for ``workers > 1`` (spawned: MuJoCo and BLAS threads do not survive fork), else None."""
+    if int(workers) <= 1 or n <= 1:
+        return None
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=min(int(workers), n), mp_context=mp.get_context("spawn"))
+
+
+def _prepare_batch_clip(job: tuple) -> tuple["_Clip", float]:
+    m, method, ground, smooth_hz, bodies = job
+    t0 = time.perf_counter()
+    clip = _prepare_clip(m, method, ground, smooth_hz, {"contact_bodies": bodies})
+    return clip, time.perf_counter() - t0
+
+
+def _finish_batch_clip(job: tuple) -> ProjectionResult:
+    clip, tr, run, share, t_own, metrics = job
+    t0 = time.perf_counter() - t_own - share  # the clip's own work and its share of the run
+    att = (Attempt(f"warp:{run}", bool(tr.success), int(tr.frames_tracked), tr.fail_reason, float(share), int(tr.info.get("replans", 0))),)
+    return _projection_result(clip, tr, run, att, _input_frames(tr, clip.motion, clip.ref), t0, metrics)
 
 
 class _Clip(NamedTuple):

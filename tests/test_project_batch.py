@@ -63,6 +63,20 @@ def test_project_batch_tracks_all_clips_in_one_run(clips, runs):
     assert got[0].motion.num_frames != got[1].motion.num_frames  # clips of their own lengths and bodies
 
 
+def test_project_batch_host_work_in_processes_gives_the_same_results(clips):
+    """``workers=2``: retargeting, grounding, gains and the metrics in two processes; the same
+    results as in this process (bit for bit on Warp's CPU device)."""
+    one = physproj.project_batch(clips, method="qp", backend="warp", device=DEV)
+    two = physproj.project_batch(clips, method="qp", backend="warp", device=DEV, workers=2)
+    for a, b in zip(one, two):
+        assert a.success == b.success and a.frames_tracked == b.frames_tracked
+        assert a.after.keys() == b.after.keys()
+        if not wp.get_device(DEV).is_cuda:
+            np.testing.assert_array_equal(a.qpos, b.qpos)
+            assert a.after == b.after
+            assert a.deviation_mm == b.deviation_mm
+
+
 def test_project_batch_checks_the_method(clips):
     with pytest.raises(physproj.UsageError, match="the warp backend runs methods: auto, qp, pd, pd\\+residual; got 'mpc'"):
         physproj.project_batch(clips, method="mpc", backend="warp", device=DEV)
