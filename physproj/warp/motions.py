@@ -109,6 +109,10 @@ def project_motions_warp(
     else:
         prepared = [prepare_motion(m, ground=ground) for m in motions]
     t1 = time.perf_counter()
+    if options.get("contact_bodies") is None:  # each clip's own, as physproj.project derives them
+        from physproj.trackers.contacts import reference_contact_bodies
+
+        options["contact_bodies"] = [reference_contact_bodies(h.model, r.qpos_frames, mo.fps) for h, mo, r in prepared]
     trs = track_batch_warp(
         [p[0].model for p in prepared], [p[2] for p in prepared], method=method, device=device, workers=workers,
         **{"max_replans": 25, **options},  # re-planning as physproj.project (on the device)
