@@ -534,7 +534,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     if backend == "mujoco" and method not in ("trajopt",):
         check_options(("qp",) if method == "trajopt+track" else chain, options)
     clip = _prepare_clip(motion, method, ground, smooth_hz, options)
-    hum, motion, model, ref, grounded = clip.hum, clip.motion, clip.model, clip.ref, clip.grounded
+    motion, model, ref, grounded = clip.motion, clip.model, clip.ref, clip.grounded
     attempts: list[Attempt] = []
     best = None
     best_method = chain[0]

@@ -354,11 +354,25 @@ class DeviceQP:
                 outputs=[self.touch],
             )
 
+        self._tasks(dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift)
+        self._factor(dm, dd, root_dofadr, step, done, ref_row)
+        rounds = self.opts.limit_rounds
+        if rounds is None:  # on the CPU the kernels run serially anyway
+            rounds = 0 if dd.qpos.device.is_cpu else int(self.opts.max_resolves)
+        for _ in range(1 + min(int(rounds), int(self.opts.max_resolves))):  # the first solve, then re-solves after limit rows
+            self._force_round(dm, dd, step, done, ref_row, act_coef, ctrl_lo, ctrl_hi)
+        self._finish(dm, dd, step, nstep, done, ref_row, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force)
+
+    def _tasks(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift) -> None:  # noqa: ANN001
+        """Phases 1-4: setup, Jacobian columns, task targets, the task Hessian's rows."""
+        import warp as wp
+
+        from . import _qp_kernels as QK
+
         o, g, w = self.opts, self.opts.gains, self.opts.weights
         ksp, ksd = g.kp_kd(g.swing)
         ce = int(o.ctrl_every)
         nworld, nv = dd.nworld, mjm.nv
-        serial = int(o.block_dim)  # the one-thread-per-world phases
         wp.launch(
             QK._qp_setup,
             dim=nworld,
@@ -375,7 +389,7 @@ class DeviceQP:
                 shift if shift is not None else wp.zeros(nworld, dtype=wp.vec4), self.touch,
             ],
             outputs=[self.act, self.Xp, self.U, self.tw, self.tt, self.tr, self.need, self.anchor, dd.ctrl, rec_force],
-            block_dim=serial,
+            block_dim=int(o.block_dim),
         )
         wp.launch(
             QK._qp_jac,
@@ -399,6 +413,14 @@ class DeviceQP:
             inputs=[dm.dof_parentid, step, done, ce, ref_row, self.w_dof, float(w.qacc), self.tw, self.tt, self.Jp],
             outputs=[self.H, self.U],
         )
+
+    def _factor(self, dm, dd, root_dofadr, step, done, ref_row) -> None:  # noqa: ANN001
+        """Phases 5-6: the factor of the task Hessian, the root rows, ``u`` and ``Y``."""
+        import warp as wp
+
+        from . import _qp_kernels as QK
+
+        o, ce, nworld, nv = self.opts, int(self.opts.ctrl_every), dd.nworld, self.H.shape[1]
         wp.launch(
             QK._qp_factor,
             dim=nworld,
@@ -407,7 +429,7 @@ class DeviceQP:
                 dd.qfrc_passive, step, done, ce, ref_row, self.mu, self.act, self.Jp, int(self.tree),
             ],
             outputs=[self.H, self.Ae, self.De, self.ev, self.Yt, self.lim, self.iters],
-            block_dim=serial,
+            block_dim=int(o.block_dim),
         )
         if self.tree:
             wp.launch(QK._qp_solve, dim=(nworld, 7), inputs=[dm.dof_parentid, step, done, ce, self.H], outputs=[self.U, self.Yt])
@@ -416,48 +438,63 @@ class DeviceQP:
                 QK.tile_factor_solve(nv), dim=nworld, inputs=[step, done, ce, self.H], outputs=[self.U, self.Yt, self.Lh],
                 block_dim=int(o.tile_block_dim),
             )
+
+    def _force_round(self, dm, dd, step, done, ref_row, act_coef, ctrl_lo, ctrl_hi) -> None:  # noqa: ANN001
+        """Phase 7, one solve of the reduced force problem for the worlds whose ``go`` is set, and
+        the limit update after it."""
+        import warp as wp
+
+        from . import _qp_kernels as QK
+
+        o, w, ce, serial = self.opts, self.opts.weights, int(self.opts.ctrl_every), int(self.opts.block_dim)
+        nworld, nv = dd.nworld, self.H.shape[1]
         NB, NE = self.beta.shape[1], self.Ae.shape[1]
         go = (step, done, ce, self.lim)
         model_m = (dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive)
         limit_in = (dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, *model_m)
-        rounds = o.limit_rounds
-        if rounds is None:  # on the CPU the kernels run serially anyway
-            rounds = 0 if dd.qpos.device.is_cpu else int(o.max_resolves)
-        rounds = min(int(rounds), int(o.max_resolves))
-        for _ in range(1 + int(rounds)):  # the first solve, then re-solves after limit rows
-            wp.launch(QK._qp_schur, dim=(nworld, NE), inputs=[*go, self.Ae, self.Yt, self.U, self.ev], outputs=[self.Ls])
-            wp.launch(QK._qp_schur_factor, dim=nworld, inputs=[*go], outputs=[self.Ls], block_dim=serial)
-            wp.launch(
-                QK._qp_reduce,
-                dim=(nworld, NB),
-                inputs=[*go, ref_row, self.mu, self.mass, float(w.com), self.need, self.act, self.De, self.Ls, self.ev],
-                outputs=[self.Zt, self.rl],
-            )
-            wp.launch(
-                QK._qp_rmat,
-                dim=(nworld, NB),
-                inputs=[*go, ref_row, self.mu, self.mass, float(w.com), float(w.force), self.act, self.De, self.Zt],
-                outputs=[self.R],
-            )
-            wp.launch(
-                QK._qp_forces,
-                dim=nworld,
-                inputs=[*go, ref_row, self.mu, int(o.iters), self.act, self.De, self.R, self.rl, self.Ls, self.ev, self.free, self.idx, self.Lf, self.z],
-                outputs=[self.beta, self.iters],
-                block_dim=serial,
-            )
-            wp.launch(QK._qp_qacc, dim=(nworld, nv), inputs=[*go, self.U, self.Yt, self.ev], outputs=[self.qacc])
-            wp.launch(QK._qp_tau, dim=(nworld, nv), inputs=[*model_m, *go, self.qacc, self.act, self.Jp, self.z], outputs=[self.tq])
-            wp.launch(
-                QK._qp_limit_step,
-                dim=nworld,
-                inputs=[*limit_in, step, done, ce, int(o.max_resolves), ref_row, self.mu, act_coef, ctrl_lo, ctrl_hi, self.act, self.Jp, self.H, int(self.tree), self.Lh, self.tq],
-                outputs=[self.Ae, self.Yt, self.De, self.ev, self.erow, self.lim],
-                block_dim=serial,
-            )
+        wp.launch(QK._qp_schur, dim=(nworld, NE), inputs=[*go, self.Ae, self.Yt, self.U, self.ev], outputs=[self.Ls])
+        wp.launch(QK._qp_schur_factor, dim=nworld, inputs=[*go], outputs=[self.Ls], block_dim=serial)
+        wp.launch(
+            QK._qp_reduce,
+            dim=(nworld, NB),
+            inputs=[*go, ref_row, self.mu, self.mass, float(w.com), self.need, self.act, self.De, self.Ls, self.ev],
+            outputs=[self.Zt, self.rl],
+        )
+        wp.launch(
+            QK._qp_rmat,
+            dim=(nworld, NB),
+            inputs=[*go, ref_row, self.mu, self.mass, float(w.com), float(w.force), self.act, self.De, self.Zt],
+            outputs=[self.R],
+        )
+        wp.launch(
+            QK._qp_forces,
+            dim=nworld,
+            inputs=[*go, ref_row, self.mu, int(o.iters), self.act, self.De, self.R, self.rl, self.Ls, self.ev, self.free, self.idx, self.Lf, self.z],
+            outputs=[self.beta, self.iters],
+            block_dim=serial,
+        )
+        wp.launch(QK._qp_qacc, dim=(nworld, nv), inputs=[*go, self.U, self.Yt, self.ev], outputs=[self.qacc])
+        wp.launch(QK._qp_tau, dim=(nworld, nv), inputs=[*model_m, *go, self.qacc, self.act, self.Jp, self.z], outputs=[self.tq])
+        wp.launch(
+            QK._qp_limit_step,
+            dim=nworld,
+            inputs=[*limit_in, step, done, ce, int(o.max_resolves), ref_row, self.mu, act_coef, ctrl_lo, ctrl_hi, self.act, self.Jp, self.H, int(self.tree), self.Lh, self.tq],
+            outputs=[self.Ae, self.Yt, self.De, self.ev, self.erow, self.lim],
+            block_dim=serial,
+        )
+
+    def _finish(self, dm, dd, step, nstep, done, ref_row, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force) -> None:  # noqa: ANN001
+        """Phase 8: the re-solves left (serial), the torques to ``ctrl``, the recorded forces."""
+        import warp as wp
+
+        from . import _qp_kernels as QK
+
+        o, w, ce = self.opts, self.opts.weights, int(self.opts.ctrl_every)
+        model_m = (dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive)
+        limit_in = (dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, *model_m)
         wp.launch(
             QK._qp_finish,
-            dim=nworld,
+            dim=dd.nworld,
             inputs=[
                 *limit_in, step, nstep, done, ref_row, self.mu, self.mass, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl,
                 float(w.com), float(w.force), ce, int(o.max_resolves), int(o.iters), self.need, self.act, self.Jp, self.H, int(self.tree), self.Lh, self.U, self.Ae,
@@ -465,5 +502,5 @@ class DeviceQP:
                 self.Lf, self.z, self.lim,
             ],
             outputs=[dd.ctrl, self.beta, self.qacc, self.iters, self.nsat, rec_force],
-            block_dim=serial,
+            block_dim=int(o.block_dim),
         )
