@@ -288,7 +288,10 @@ def _run_local(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[Fi
             on_done(j, f.result())
 
 
-def _run_warp(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[FileJob, FileOutcome | BaseException], None]) -> None:
+def _run_warp(
+    jobs: list[FileJob], options: CleanOptions, on_done: Callable[[FileJob, FileOutcome | BaseException], None],
+    log: Callable[[str], None] | None = None,
+) -> None:
     """``--backend warp``: the clips of consecutive files tracked together, up to
     ``options.batch`` clips per Warp run (:func:`physproj.projection.project_batch`, one world per
     clip; ``--workers``: processes for its host work); each file's outcome as :func:`run_job` gives it."""
@@ -303,6 +306,9 @@ def _run_warp(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[Fil
             return
         batch, pending, count = pending, [], 0
         motions = [m for _, ms in batch for m in ms]
+        if log:
+            n, k = len(motions), len(batch)
+            log(f"warp: tracking {n} clip{'s' * (n != 1)} of {k} file{'s' * (k != 1)} in one run")
         try:
             results = project_batch(
                 motions, method=options.method, seed=options.seed, backend="warp", workers=options.workers, **_projection_options(options)
@@ -403,7 +409,7 @@ def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOption
     if options.engine == "ray":
         _run_ray(todo, options, on_done)
     elif options.backend == "warp" and options.batch > 1:
-        _run_warp(todo, options, on_done)
+        _run_warp(todo, options, on_done, log)
     else:
         _run_local(todo, options, on_done)
     records.sort(key=lambda r: (order.get(Path(r["input"]), -1), str(r["input"]), int(r.get("index", 0))))
