@@ -314,8 +314,12 @@ def _run_warp(
                 motions, method=options.method, seed=options.seed, backend="warp", workers=options.workers, **_projection_options(options)
             )
         except PhysProjError as e:
-            for j, _ in batch:
-                on_done(j, e)
+            if len(batch) == 1:
+                on_done(batch[0][0], e)
+                return
+            for item in batch:  # one file's clips spoilt the run: each file alone, so only that one fails
+                pending, count = [item], len(item[1])
+                flush()
             return
         k = 0
         for j, ms in batch:

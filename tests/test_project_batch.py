@@ -108,6 +108,30 @@ def test_clean_batches_files_on_the_warp_backend(tmp_path, clips, runs):
         assert abs(a["deviation_mm"] - b["deviation_mm"]) < 20.0
 
 
+def test_a_file_that_cannot_be_projected_fails_alone(tmp_path, clips, runs):
+    """A clip whose humanoid cannot be built (a 3-joint chain: no feet) in a folder with a good
+    one: the batch is redone file by file, the good file is written, the bad one reported, exit 3."""
+    from physproj.cli import main
+    from physproj.motion import Motion, Skeleton
+
+    if wp.get_device(DEV).is_cuda:
+        pytest.skip("the CLI picks Warp's default device; this test pins the CPU device")
+    src = tmp_path / "in"
+    src.mkdir()
+    save([clips[0]], src / "a_walk.npz", "npz")
+    sk = Skeleton(("root", "a", "b"), np.array([-1, 0, 1]), np.array([[0, 0, 1.0], [0, 0, 0.3], [0, 0, 0.3]]))
+    pos = np.tile(np.array([[0, 0, 1.0], [0, 0, 1.3], [0, 0, 1.6]]), (12, 1, 1)) + np.random.default_rng(0).normal(0, 0.01, (12, 3, 3))
+    save([Motion.from_positions(sk, 30.0, pos)], src / "b_odd.npz", "npz")
+    out = tmp_path / "out"
+    rc = main(["clean", str(src), "-o", str(out), "--backend", "warp", "--method", "qp", "--report", str(tmp_path / "r.json")])
+    assert rc == 3
+    assert [p.name for p in out.glob("*.npz")] == ["a_walk.npz"]
+    recs = {r["input"].split("/")[-1]: r for r in json.loads((tmp_path / "r.json").read_text())["clips"]}
+    assert recs["a_walk.npz"]["success"] and recs["b_odd.npz"]["status"] == "failed"
+    assert "no contact bodies found" in recs["b_odd.npz"]["error"]
+    assert runs == [1]  # the walk alone (the odd clip failed before any run)
+
+
 def test_clean_refuses_a_batch_below_one(tmp_path, clips, capsys):
     from physproj.cli import main
 
