@@ -75,7 +75,8 @@ class QPOptions:
     ``L^T D L`` on the kinematic tree's sparsity (one thread per world, 11,467 multiply-adds for
     60 dofs), ``"tile"`` dense Cholesky with Warp's cooperative tile routines (cuSolverDx on
     CUDA, one block of ``tile_block_dim`` threads per world, as MuJoCo Warp factors its own
-    Hessian); ``None``: tile on CUDA, tree on Warp's CPU device;
+    Hessian; H100, 1024 worlds, 10 s walks: 358,568 world-steps/s against 326,125 with the tree
+    factor, session 8); ``None``: tile on CUDA, tree on Warp's CPU device;
     ``hull``: only the vertices of each contact body's floor-plane convex hull of touching corners
     carry force, as in the CPU QP (pyramids there span the same wrenches with fewer variables; a
     2 s walk: 6.3 instead of 8.3 points, 4.9 instead of 5.8 active-set iterations per solve)."""
