@@ -72,6 +72,7 @@ VARIANTS = {
     "qprounds0": ("limit re-solves all in one thread per world (QPOptions.limit_rounds 0; CUDA default: all parallel)", {"qp": {"limit_rounds": 0}}),
     "qprounds2": ("2 parallel rounds of limit re-solves, the rest serial (QPOptions.limit_rounds)", {"qp": {"limit_rounds": 2}}),
     "qpres54": ("up to 54 limit re-solves (QPOptions.max_resolves; before session 8) instead of 4", {"qp": {"max_resolves": 54}}),
+    "qpres8": ("up to 8 limit re-solves (QPOptions.max_resolves) instead of 4", {"qp": {"max_resolves": 8}}),
     "qptree": ("task Hessian factored on the kinematic tree, one thread per world (QPOptions.factor; CUDA default tile)", {"qp": {"factor": "tree"}}),
 }
 

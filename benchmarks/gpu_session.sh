@@ -4,7 +4,8 @@
 #   bash benchmarks/gpu_session.sh [SECONDS]   (default 560; run from the repository root on the GPU host,
 #                                               after staging as docs/warp.md says; writes under $OUT)
 #
-# Order (session 8's open points first): the QP table at 1024/256/32/1 worlds with the 4 ms step variant
+# Order (session 8's open points first): the QP table at 1024/256/32/1 worlds with the 4 ms step and the
+# limit re-solve variants (8 and 54 instead of 4)
 # (bench_warp.py), the GPU tests of the Warp QP and backend, the per-kernel profile, clean --backend warp on a
 # folder (one run against one per clip), the DDIM timing with the QP projector, then Warp's kernel cache (to
 # carry into the next session's first call as .devwc). A step that does not fit in the time left is skipped;
@@ -35,7 +36,7 @@ step() {  # step NAME NEEDS_SECONDS COMMAND...
 }
 
 step bench_warp 200 python3 benchmarks/bench_warp.py --rows qp:walk --batches 1024,256,32,1 --duration 10 \
-  --no-cpu-baseline --variants dt4ms --out "$out/bench_warp.md"
+  --no-cpu-baseline --variants dt4ms,qpres8,qpres54 --out "$out/bench_warp.md"
 step gpu_tests 90 bash -c "cd /tmp && PHYSPROJ_WARP_TEST_DEVICE=cuda:0 python3 -m pytest -q -p no:cacheprovider \
   $repo/tests/test_warp_qp.py $repo/tests/test_warp.py $repo/tests/test_project_batch.py"
 step profile 40 python3 benchmarks/profile_warp.py --worlds 1024 --out "$out/profile.md"
