@@ -151,11 +151,12 @@ def _reference_solution(m, c, q, v, t, opts, lo, hi):
     return qacc, f, act, tau, objective, beta, nswing, n_touching
 
 
-def _solve_once(kind, frac, limit, **options):
-    """One QP launch (``DeviceQP.launch``) on 3 worlds at the reference state of step ``frac`` of
-    a 1 s clip with random joint velocities, actuator limits scaled by ``limit``; the stateful
-    parts (anchor low-pass, capture-point shift) off. Returns ``(hum, ref, c, opts, t, q, v,
-    (qacc, beta, act, recorded forces, limit rows))``."""
+def _solve_once(kind, frac, limit, repeat=1, **options):
+    """One QP launch (``DeviceQP.launch``; ``repeat`` launches at the same state) on 3 worlds at
+    the reference state of step ``frac`` of a 1 s clip with random joint velocities, actuator
+    limits scaled by ``limit``; the stateful parts (anchor low-pass, capture-point shift) off.
+    Returns ``(hum, ref, c, opts, t, q, v, (qacc, beta, act, recorded forces, limit rows,
+    solves))`` of the last launch."""
     hum, ref = _clip(kind, 1.0)
     m = hum.model
     opts = QPOptions(gains=dataclasses.replace(QPGains(), anchor=0.0, step_adjust=0.0, step_adjust_forward=0.0), **options)
@@ -177,12 +178,13 @@ def _solve_once(kind, frac, limit, **options):
         dqp = DeviceQP([c.qp], W, ref.num_steps, opts)
         rec = wp.zeros((W, ref.num_steps, m.nu), dtype=float)
         A1 = lambda x, dt=float: wp.array(np.asarray(x, dtype=f32)[None], dtype=dt)  # noqa: E731
-        dqp.launch(
-            M, D, m, lay.root_body, lay.root_dofs[0], wp.full(W, t, dtype=int), wp.full(W, ref.num_steps, dtype=int),
-            wp.zeros(W, dtype=int), wp.zeros(W, dtype=int), A1(ref.qpos), A1(c.sched_bits, int), A1(c.act_coef, wp.vec3),
-            A1(limit * c.ctrl_lo), A1(limit * c.ctrl_hi), A1(c.force_per_ctrl), rec,
-        )
-        out = dqp.qacc.numpy(), dqp.beta.numpy(), dqp.act.numpy(), rec.numpy()[:, t], dqp.nsat.numpy()  # world-first scratch
+        for _ in range(repeat):
+            dqp.launch(
+                M, D, m, lay.root_body, lay.root_dofs[0], wp.full(W, t, dtype=int), wp.full(W, ref.num_steps, dtype=int),
+                wp.zeros(W, dtype=int), wp.zeros(W, dtype=int), A1(ref.qpos), A1(c.sched_bits, int), A1(c.act_coef, wp.vec3),
+                A1(limit * c.ctrl_lo), A1(limit * c.ctrl_hi), A1(c.force_per_ctrl), rec,
+            )
+        out = dqp.qacc.numpy(), dqp.beta.numpy(), dqp.act.numpy(), rec.numpy()[:, t], dqp.nsat.numpy(), dqp.lim.numpy()[:, 1]
     return hum, ref, c, opts, t, q, v, out
 
 
@@ -194,7 +196,7 @@ def test_qp_kernel_solves_the_qp(kind, frac, limit, factor):
     several bind (torque-limit rows: up to 54 re-solves, so that the limits' active set
     converges; the default 4 leaves the last violations clipped); the task Hessian factored on the
     kinematic tree (the CPU default) and densely by Warp's tile Cholesky (the CUDA default)."""
-    hum, ref, c, opts, t, q, v, (qacc_w, beta_w, act_w, force_w, nsat) = _solve_once(kind, frac, limit, factor=factor, max_resolves=54)
+    hum, ref, c, opts, t, q, v, (qacc_w, beta_w, act_w, force_w, nsat, _) = _solve_once(kind, frac, limit, factor=factor, max_resolves=54)
     m, lay, W = hum.model, c.layout, len(q)
     mg = c.qp.mass * 9.81
     Pmap = lay.force_to_dof
@@ -249,6 +251,23 @@ def test_limit_rounds_give_the_serial_result():
     assert np.all(serial[-1] >= 2), serial[-1]  # several limit rows, so several rounds ran
     for a, b in zip(serial, rounds):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("factor", ["tree", "tile"])
+def test_limit_rows_warm_start_from_the_last_control_step(factor):
+    """``warm_limits``: the limit rows a solve ended with start the next one (their ``Y`` solved
+    with the root rows', on either factor), so a second solve at the same state needs one solve
+    instead of the first's several, and lands on the same solution; without it the second solve
+    repeats the first's."""
+    first = _solve_once("walk", 0.3, 0.15, max_resolves=54, factor=factor)[-1]
+    warm = _solve_once("walk", 0.3, 0.15, repeat=2, max_resolves=54, factor=factor)[-1]
+    cold = _solve_once("walk", 0.3, 0.15, repeat=2, max_resolves=54, warm_limits=False, factor=factor)[-1]
+    assert np.all(first[5] >= 3), first[5]  # several limit rows: several solves
+    assert np.all(warm[5] == 1), warm[5]
+    np.testing.assert_array_equal(cold[5], first[5])
+    np.testing.assert_array_equal(warm[4], first[4])  # the same limit rows at the end
+    scale = max(1.0, float(np.abs(first[0]).max()))
+    assert np.abs(warm[0] - first[0]).max() < 1e-4 * scale, np.abs(warm[0] - first[0]).max()
 
 
 def test_qp_tracks_stand_and_walks_longer_than_pd():

@@ -1031,14 +1031,16 @@ def _qp_factor(
 _TILE_FACTOR: dict = {}
 
 
-def tile_factor_solve(nv: int):
+def tile_factor_solve(nv: int, ne: int):
     """Phase 5-6 on CUDA (``QPOptions.factor = "tile"``), one block of threads per world: the dense
     Cholesky factor of the task Hessian (``H``'s lower triangle: its tree pattern, zeros elsewhere)
     into ``Lh`` with Warp's cooperative ``tile_cholesky`` (cuSolverDx, as MuJoCo Warp factors its
-    Newton Hessian), then ``u = H^-1 h`` and ``Y = H^-1 A_r^T`` for the 6 root rows with
-    ``tile_cholesky_solve``. A kernel per ``nv`` (tile shapes are compile-time constants)."""
-    if nv in _TILE_FACTOR:
-        return _TILE_FACTOR[nv]
+    Newton Hessian), then ``u = H^-1 h`` and ``Y = H^-1 A^T`` for all ``ne`` equality rows
+    (the root rows, warm-started limit rows, and unused rows, harmless: they are rebuilt before
+    use) with ``tile_cholesky_solve``. A kernel per ``(nv, ne)`` (tile shapes are compile-time
+    constants)."""
+    if (nv, ne) in _TILE_FACTOR:
+        return _TILE_FACTOR[(nv, ne)]
 
     @wp.kernel(module="unique", enable_backward=False)
     def kernel(
@@ -1059,12 +1061,67 @@ def tile_factor_solve(nv: int):
         u = wp.tile_load(U_out[w], shape=(1, nv), storage="shared")
         xu = wp.tile_cholesky_solve(L, wp.tile_transpose(u))
         wp.tile_store(U_out[w], wp.tile_transpose(xu))
-        y = wp.tile_load(Yt_out[w], shape=(6, nv), storage="shared")
+        y = wp.tile_load(Yt_out[w], shape=(ne, nv), storage="shared")
         xy = wp.tile_cholesky_solve(L, wp.tile_transpose(y))
         wp.tile_store(Yt_out[w], wp.tile_transpose(xy))
 
-    _TILE_FACTOR[nv] = kernel
+    _TILE_FACTOR[(nv, ne)] = kernel
     return kernel
+
+
+@wp.kernel
+def _qp_warm_rows(
+    jnt_type: wp.array(dtype=int),
+    jnt_dofadr: wp.array(dtype=int),
+    dof_parentid: wp.array(dtype=int),
+    actuator_trnid: wp.array(dtype=wp.vec2i),
+    M_mulm_rowadr: wp.array(dtype=int),
+    M_mulm_col: wp.array(dtype=int),
+    M_mulm_madr: wp.array(dtype=int),
+    M_in: wp.array2d(dtype=float),
+    qfrc_bias_in: wp.array2d(dtype=float),
+    qfrc_passive_in: wp.array2d(dtype=float),
+    step_in: wp.array(dtype=int),
+    done_in: wp.array(dtype=int),
+    ctrl_every: int,
+    ref_row_in: wp.array(dtype=int),
+    mu_in: wp.array(dtype=float),
+    act_coef_in: wp.array2d(dtype=wp.vec3),
+    ctrl_lo_in: wp.array2d(dtype=float),
+    ctrl_hi_in: wp.array2d(dtype=float),
+    act: wp.array2d(dtype=int),
+    Jp: wp.array3d(dtype=float),
+    nsat_in: wp.array(dtype=int),
+    Ae: wp.array3d(dtype=float),
+    Yt: wp.array3d(dtype=float),
+    De: wp.array3d(dtype=float),
+    ev: wp.array3d(dtype=float),
+    erow: wp.array2d(dtype=int),
+    lim: wp.array2d(dtype=int),
+):
+    """Phase 5b, one thread per world (``QPOptions.warm_limits``): the torque-limit rows the last
+    control step ended with start this one's active set (saturation persists from step to step, so
+    the limits' active set usually needs no re-solve); rows that no longer hold are released after
+    the first solve as any other. Their ``Y`` rows are solved with the root rows' (phase 6)."""
+    w = wp.tid()
+    if not _solving(w, step_in, done_in, ctrl_every):
+        return
+    row = ref_row_in[w]
+    mu = mu_in[row]
+    ne = int(6)
+    for i in range(wp.min(nsat_in[w], Ae.shape[1] - 6)):
+        code = erow[w, 6 + i]
+        a = code
+        bound = ctrl_hi_in[row, code]
+        if code < 0:
+            a = -code - 1
+            bound = ctrl_lo_in[row, a]
+        _limit_row(
+            w, row, ne, a, code, bound, mu, jnt_type, jnt_dofadr, actuator_trnid, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in,
+            qfrc_bias_in, qfrc_passive_in, act_coef_in, act, Jp, Ae, Yt, De, ev, erow,
+        )
+        ne += 1
+    lim[w, 0] = ne
 
 
 @wp.kernel
@@ -1073,14 +1130,16 @@ def _qp_solve(
     step_in: wp.array(dtype=int),
     done_in: wp.array(dtype=int),
     ctrl_every: int,
+    lim: wp.array2d(dtype=int),
     H_in: wp.array3d(dtype=float),
     U_out: wp.array3d(dtype=float),
     Yt_out: wp.array3d(dtype=float),
 ):
     """Phase 6, one thread per (world, column ``c``): ``u = H^-1 h`` (``c = 0``) or ``Y_r =
-    H^-1 A_r^T`` for root row ``r = c - 1`` (:func:`_tree_solve_rows`)."""
+    H^-1 A_r^T`` for equality row ``r = c - 1`` (the root rows and any warm-started limit rows;
+    :func:`_tree_solve_rows`)."""
     w, c = wp.tid()
-    if not _solving(w, step_in, done_in, ctrl_every):
+    if not _solving(w, step_in, done_in, ctrl_every) or c > lim[w, 0]:
         return
     nv = H_in.shape[2]
     if c == 0:
@@ -1400,20 +1459,61 @@ def _limit_update(
             code = -(a + 1)
     if wa < 0:
         return 0
-    jn = actuator_trnid[wa][0]
+    _limit_row(
+        w, row, ne, wa, code, bound, mu, jnt_type, jnt_dofadr, actuator_trnid, M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in,
+        qfrc_bias_in, qfrc_passive_in, act_coef_in, act, Jp, Ae, Yt, De, ev, erow,
+    )
+    _solve_rows(w, ne, ne + 1, tree, H, Lh, dof_parentid, Yt)
+    lim[w, 0] = ne + 1
+    return 1
+
+
+@wp.func
+def _limit_row(
+    w: int,
+    row: int,
+    ne: int,
+    a: int,
+    code: int,
+    bound: float,
+    mu: float,
+    jnt_type: wp.array(dtype=int),
+    jnt_dofadr: wp.array(dtype=int),
+    actuator_trnid: wp.array(dtype=wp.vec2i),
+    M_mulm_rowadr: wp.array(dtype=int),
+    M_mulm_col: wp.array(dtype=int),
+    M_mulm_madr: wp.array(dtype=int),
+    M_in: wp.array2d(dtype=float),
+    qfrc_bias_in: wp.array2d(dtype=float),
+    qfrc_passive_in: wp.array2d(dtype=float),
+    act_coef_in: wp.array2d(dtype=wp.vec3),
+    act: wp.array2d(dtype=int),
+    Jp: wp.array3d(dtype=float),
+    Ae: wp.array3d(dtype=float),
+    Yt: wp.array3d(dtype=float),
+    De: wp.array3d(dtype=float),
+    ev: wp.array3d(dtype=float),
+    erow: wp.array2d(dtype=int),
+):
+    """Equality row ``ne``: actuator ``a``'s force at ``bound`` (``A = coef M_j``, ``D = coef (J^T
+    G)_j``, ``c = coef c_j - bound``; ``erow = code``: ``a`` upper, ``-(a + 1)`` lower); its ``Y``
+    row holds ``A`` until :func:`_solve_rows`."""
+    nv = Ae.shape[2]
+    NB = De.shape[2]
+    jn = actuator_trnid[a][0]
     da = jnt_dofadr[jn]
     nd = 1
     if jnt_type[jn] == JNT_BALL:
         nd = 3
-    coef = act_coef_in[row, wa]
+    coef = act_coef_in[row, a]
     for d in range(nv):
         Ae[w, ne, d] = 0.0
-    for a in range(NB):
-        De[w, ne, a] = 0.0
+    for b in range(NB):
+        De[w, ne, b] = 0.0
     cc = -bound
     for k in range(nd):
         _row_m(w, da + k, coef[k], M_mulm_rowadr, M_mulm_col, M_mulm_madr, M_in, Ae, ne, False)
-        for kp in range(P):
+        for kp in range(act.shape[1]):
             for j in range(4):
                 De[w, ne, 4 * kp + j] += coef[k] * _jg(w, kp, da + k, mu, j, act, Jp)
         cc += coef[k] * (qfrc_bias_in[w, da + k] - qfrc_passive_in[w, da + k])
@@ -1421,12 +1521,19 @@ def _limit_update(
     erow[w, ne] = code
     for d in range(nv):
         Yt[w, ne, d] = Ae[w, ne, d]
+
+
+@wp.func
+def _solve_rows(
+    w: int, r0: int, r1: int, tree: int, H: wp.array3d(dtype=float), Lh: wp.array3d(dtype=float), dof_parentid: wp.array(dtype=int),
+    Yt: wp.array3d(dtype=float),
+):
+    """``Y_r = H^-1 A_r^T`` for rows ``r0 <= r < r1`` on the tree factor (``tree``) or the dense one."""
     if tree != 0:
-        _tree_solve_rows(H, w, nv, dof_parentid, Yt, ne, ne + 1)
+        _tree_solve_rows(H, w, Yt.shape[2], dof_parentid, Yt, r0, r1)
     else:
-        _chol_solve(Lh, w, nv, Yt, ne)
-    lim[w, 0] = ne + 1
-    return 1
+        for r in range(r0, r1):
+            _chol_solve(Lh, w, Yt.shape[2], Yt, r)
 
 
 @wp.kernel

@@ -79,7 +79,11 @@ class QPOptions:
     60 dofs), ``"tile"`` dense Cholesky with Warp's cooperative tile routines (cuSolverDx on
     CUDA, one block of ``tile_block_dim`` threads per world, as MuJoCo Warp factors its own
     Hessian; H100, 1024 worlds, 10 s walks: 358,568 world-steps/s against 326,125 with the tree
-    factor, session 8); ``None``: tile on CUDA, tree on Warp's CPU device;
+    factor, session 8); ``None``: tile on CUDA, tree on Warp's CPU device; ``warm_limits``: the
+    torque-limit rows the last control step ended with start this one's active set (torque
+    saturation persists from step to step; a 6 s walk on Warp's CPU device: 94 % of the control
+    steps solve once against 91 % cold; the 10 s walk tracked to the end with ``max_resolves`` 4,
+    worst deviation 0.14 m, where it drifted out at 6.0 s cold);
     ``hull``: only the vertices of each contact body's floor-plane convex hull of touching corners
     carry force, as in the CPU QP (pyramids there span the same wrenches with fewer variables; a
     2 s walk: 6.3 instead of 8.3 points, 4.9 instead of 5.8 active-set iterations per solve)."""
@@ -97,6 +101,7 @@ class QPOptions:
     max_resolves: int = 4
     factor: str | None = None
     tile_block_dim: int = 64
+    warm_limits: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.block_dim) <= 1024:
@@ -331,8 +336,9 @@ class DeviceQP:
         self.anchor_alpha = min(1.0, opts.ctrl_every * dt / max(g.anchor_tau, 1e-9))
 
     def reset(self) -> None:
-        """Forget the warm start and the anchor (a new run)."""
+        """Forget the warm start (forces, limit rows) and the anchor (a new run)."""
         self.beta.zero_()
+        self.nsat.zero_()
         self.anchor.zero_()
 
     def launch(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force, shift=None, body_col=None) -> None:  # noqa: ANN001
@@ -359,7 +365,7 @@ class DeviceQP:
             )
 
         self._tasks(dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift)
-        self._factor(dm, dd, root_dofadr, step, done, ref_row)
+        self._factor(dm, dd, root_dofadr, step, done, ref_row, act_coef, ctrl_lo, ctrl_hi)
         rounds = self.opts.limit_rounds
         if rounds is None:  # on the CPU the kernels run serially anyway
             rounds = 0 if dd.qpos.device.is_cpu else int(self.opts.max_resolves)
@@ -418,8 +424,9 @@ class DeviceQP:
             outputs=[self.H, self.U],
         )
 
-    def _factor(self, dm, dd, root_dofadr, step, done, ref_row) -> None:  # noqa: ANN001
-        """Phases 5-6: the factor of the task Hessian, the root rows, ``u`` and ``Y``."""
+    def _factor(self, dm, dd, root_dofadr, step, done, ref_row, act_coef, ctrl_lo, ctrl_hi) -> None:  # noqa: ANN001
+        """Phases 5-6: the factor of the task Hessian, the root rows, ``u`` and ``Y``; the last
+        control step's limit rows (``warm_limits``)."""
         import warp as wp
 
         from . import _qp_kernels as QK
@@ -435,11 +442,24 @@ class DeviceQP:
             outputs=[self.H, self.Ae, self.De, self.ev, self.Yt, self.lim, self.iters],
             block_dim=int(o.block_dim),
         )
+        if o.warm_limits:
+            wp.launch(
+                QK._qp_warm_rows,
+                dim=nworld,
+                inputs=[
+                    dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, dm.M_mulm_rowadr, dm.M_mulm_col,
+                    dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive, step, done, ce, ref_row, self.mu, act_coef, ctrl_lo,
+                    ctrl_hi, self.act, self.Jp, self.nsat,
+                ],
+                outputs=[self.Ae, self.Yt, self.De, self.ev, self.erow, self.lim],
+                block_dim=int(o.block_dim),
+            )
+        NE = self.Ae.shape[1]
         if self.tree:
-            wp.launch(QK._qp_solve, dim=(nworld, 7), inputs=[dm.dof_parentid, step, done, ce, self.H], outputs=[self.U, self.Yt])
+            wp.launch(QK._qp_solve, dim=(nworld, 1 + NE), inputs=[dm.dof_parentid, step, done, ce, self.lim, self.H], outputs=[self.U, self.Yt])
         else:
             wp.launch_tiled(
-                QK.tile_factor_solve(nv), dim=nworld, inputs=[step, done, ce, self.H], outputs=[self.U, self.Yt, self.Lh],
+                QK.tile_factor_solve(nv, NE), dim=nworld, inputs=[step, done, ce, self.H], outputs=[self.U, self.Yt, self.Lh],
                 block_dim=int(o.tile_block_dim),
             )
 
