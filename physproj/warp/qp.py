@@ -71,10 +71,10 @@ class QPOptions:
     Warp's CPU device: 91 % of the control steps solve once, 7 % twice, 0.3 % more than 5 times,
     up to 10; the worst world of a batch sets the kernels' time, so the default 4 instead of the
     earlier 54 (``3 NE``): sweep sets 25/50 + 22/34 tracked with either, benchmarks/results/
-    tracking_sweep.md, session 8; but the 10 s procedural walk, one world on Warp's CPU device,
-    drifts out at 6.0 s with 4 and tracks to the end with 54, worst deviation 0.20 m: the clip is
-    marginal, on an H100 880 of 1024 identical worlds tracked it with 4; 8 is not yet measured on a
-    GPU); ``factor``: how the task Hessian is factored: ``"tree"``
+    tracking_sweep.md, session 8; the 10 s procedural walk, one world on Warp's CPU device, drifted
+    out at 6.0 s with 4 and tracked to the end with 8 or 54 before ``warm_limits``, and tracks with
+    4 since; the clip is marginal: on an H100 880 of 1024 identical worlds tracked it with 4);
+    ``factor``: how the task Hessian is factored: ``"tree"``
     ``L^T D L`` on the kinematic tree's sparsity (one thread per world, 11,467 multiply-adds for
     60 dofs), ``"tile"`` dense Cholesky with Warp's cooperative tile routines (cuSolverDx on
     CUDA, one block of ``tile_block_dim`` threads per world, as MuJoCo Warp factors its own
