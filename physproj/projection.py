@@ -547,9 +547,6 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
             ref = Reference.from_qpos(model, traj.qpos, traj.qpos_fps, duration=motion.num_frames / motion.fps)
             chain = ("qp",)
 
-    def input_frames(tr: Any) -> int:
-        return _input_frames(tr, motion, ref)
-
     if backend == "warp":
         from .warp import track_batch_warp
 
@@ -561,7 +558,7 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
     elif method != "trajopt":
         for m in chain:
             tr, replans = track_with_replanning(m, model, ref, seed, dict(options))
-            attempts.append(Attempt(m if method != "trajopt+track" else "trajopt+track", bool(tr.success), input_frames(tr), tr.fail_reason, float(tr.wall_s), replans))
+            attempts.append(Attempt(m if method != "trajopt+track" else "trajopt+track", bool(tr.success), _input_frames(tr, motion, ref), tr.fail_reason, float(tr.wall_s), replans))
             if best is None or (tr.success and not best.success) or (not best.success and tr.frames_tracked > best.frames_tracked):
                 best, best_method = tr, (method if method == "trajopt+track" else (tr.method if m == "qp+mpc" else m))
             if tr.success:
@@ -603,10 +600,8 @@ def project_batch(
     from .windowed import windowed_or_none
 
     opts = dict(options)
-    for m in motions:  # window_s is refused on this backend as by project
-        windowed_or_none(m, method, seed=seed, backend=backend, metrics=metrics, ground=ground, smooth_hz=smooth_hz, options=dict(opts))
-    opts.pop("window_s", None)
-    opts.pop("keep_steps", None)
+    # pops window_s / keep_steps; refuses window_s on this backend as project does (whatever the clip)
+    windowed_or_none(motions[0], method, seed=seed, backend=backend, metrics=metrics, ground=ground, smooth_hz=smooth_hz, options=opts)
     bodies = opts.pop("contact_bodies", None)
     pool = _pool(workers, len(motions))
     try:

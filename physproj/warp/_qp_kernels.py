@@ -1001,7 +1001,8 @@ def _qp_factor(
     lim_out: wp.array2d(dtype=int),
     qp_iters_out: wp.array(dtype=int),
 ):
-    """Phase 5, one thread per world: ``H = L^T D L`` in place (:func:`_tree_factor`) and the 6
+    """Phase 5, one thread per world: ``H = L^T D L`` in place (:func:`_tree_factor`; with
+    ``tree``, else :func:`tile_factor_solve` factors it in phase 6) and the 6
     root rows of the equality constraints (``A = M_r`` in ``Ae`` and, to be solved, ``Yt``;
     ``D = (J^T G)_r``; ``c_r``); the solve state ``lim[w] = (rows, solves, go)`` starts at
     ``(6, 0, 1)``."""
@@ -1073,7 +1074,6 @@ def tile_factor_solve(nv: int, ne: int):
 def _qp_warm_rows(
     jnt_type: wp.array(dtype=int),
     jnt_dofadr: wp.array(dtype=int),
-    dof_parentid: wp.array(dtype=int),
     actuator_trnid: wp.array(dtype=wp.vec2i),
     M_mulm_rowadr: wp.array(dtype=int),
     M_mulm_col: wp.array(dtype=int),
@@ -1394,13 +1394,12 @@ def _limit_update(
 ) -> int:
     """After a solve: release a limit row whose multiplier has the wrong sign, else add the most
     violated actuator's limit as an equality row (``A_i = coef M_j``, ``D_i = coef (J^T G)_j``,
-    ``c_i = coef c_j - limit``; its ``Y_i`` solved on the tree factor). Returns 1 if the QP must be
+    ``c_i = coef c_j - limit``; its ``Y_i`` solved on the task Hessian's factor). Returns 1 if the QP must be
     solved again, 0 when done (nothing violated, ``NE`` rows, or ``1 + max_resolves`` solves
     (at most ``3 NE + 1``) reached: what still exceeds its limit is clipped)."""
     NE = Ae.shape[1]
     nv = Ae.shape[2]
     NB = De.shape[2]
-    P = act.shape[1]
     outer = lim[w, 1] + 1
     lim[w, 1] = outer
     if outer > wp.min(max_resolves, 3 * NE):

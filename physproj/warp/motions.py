@@ -57,16 +57,20 @@ def prepare_motion(motion: Motion, *, ground: bool = True) -> tuple[Any, Motion,
     its own :func:`~physproj.projection.prepare_reference` (held leading glitch frames, grounding with
     the HumanML3D stance floor; an earlier copy of those steps here had neither, and the Warp path
     tracked MDM samples on a differently grounded reference)."""
-    from physproj.projection import prepare_reference
-    from physproj.trackers import Reference
-
-    hum, mo, _, _, grounded = prepare_reference(motion, ground=ground)
-    ref = Reference.from_qpos(hum.model, grounded.qpos, mo.fps, duration=mo.num_frames / mo.fps)
-    return hum, mo, ref
+    clip = _prepare_clip(motion, ground)
+    return clip.hum, clip.motion, clip.ref
 
 
-def _prepare_for_pool(args: tuple[Motion, bool]) -> tuple[Any, Motion, Any]:
-    return prepare_motion(args[0], ground=args[1])
+def _prepare_clip(motion: Motion, ground: bool) -> Any:
+    """``project``'s own preparation (:func:`physproj.projection._prepare_clip`), with the clip's
+    contact bodies from its reference in ``.options``."""
+    from physproj.projection import _prepare_clip as prepare
+
+    return prepare(motion, "qp", ground, 0.0, {})
+
+
+def _prepare_for_pool(args: tuple[Motion, bool]) -> Any:
+    return _prepare_clip(args[0], args[1])
 
 
 def project_motions_warp(
@@ -107,19 +111,18 @@ def project_motions_warp(
         with ProcessPoolExecutor(max_workers=int(workers)) as ex:
             prepared = list(ex.map(_prepare_for_pool, [(m, ground) for m in motions]))
     else:
-        prepared = [prepare_motion(m, ground=ground) for m in motions]
+        prepared = [_prepare_clip(m, ground) for m in motions]
     t1 = time.perf_counter()
     if options.get("contact_bodies") is None:  # each clip's own, as physproj.project derives them
-        from physproj.trackers.contacts import reference_contact_bodies
-
-        options["contact_bodies"] = [reference_contact_bodies(h.model, r.qpos_frames, mo.fps) for h, mo, r in prepared]
+        options["contact_bodies"] = [c.options["contact_bodies"] for c in prepared]
     trs = track_batch_warp(
-        [p[0].model for p in prepared], [p[2] for p in prepared], method=method, device=device, workers=workers,
+        [c.model for c in prepared], [c.ref for c in prepared], method=method, device=device, workers=workers,
         **{"max_replans": 25, **options},  # re-planning as physproj.project (on the device)
     )
     t2 = time.perf_counter()
     out = []
-    for m, (hum, mo, ref), tr in zip(motions, prepared, trs):
+    for m, c, tr in zip(motions, prepared, trs):
+        hum, mo = c.hum, c.motion
         n_sim = mo.num_frames if tr.success else max(0, min(mo.num_frames, int(tr.frames_tracked)))
         pos = np.array(m.positions, dtype=float)
         if n_sim > 0 and tr.num_steps > 0:

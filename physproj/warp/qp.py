@@ -447,9 +447,8 @@ class DeviceQP:
                 QK._qp_warm_rows,
                 dim=nworld,
                 inputs=[
-                    dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, dm.M_mulm_rowadr, dm.M_mulm_col,
-                    dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive, step, done, ce, ref_row, self.mu, act_coef, ctrl_lo,
-                    ctrl_hi, self.act, self.Jp, self.nsat,
+                    dm.jnt_type, dm.jnt_dofadr, dm.actuator_trnid, *_mass_rows(dm, dd), step, done, ce, ref_row, self.mu,
+                    act_coef, ctrl_lo, ctrl_hi, self.act, self.Jp, self.nsat,
                 ],
                 outputs=[self.Ae, self.Yt, self.De, self.ev, self.erow, self.lim],
                 block_dim=int(o.block_dim),
@@ -474,8 +473,8 @@ class DeviceQP:
         nworld, nv = dd.nworld, self.H.shape[1]
         NB, NE = self.beta.shape[1], self.Ae.shape[1]
         go = (step, done, ce, self.lim)
-        model_m = (dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive)
-        limit_in = (dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, *model_m)
+        model_m = _mass_rows(dm, dd)
+        limit_in = _limit_model(dm, dd)
         wp.launch(QK._qp_schur, dim=(nworld, NE), inputs=[*go, self.Ae, self.Yt, self.U, self.ev], outputs=[self.Ls])
         wp.launch(QK._qp_schur_factor, dim=nworld, inputs=[*go], outputs=[self.Ls], block_dim=serial)
         wp.launch(
@@ -514,8 +513,7 @@ class DeviceQP:
         from . import _qp_kernels as QK
 
         o, w, ce = self.opts, self.opts.weights, int(self.opts.ctrl_every)
-        model_m = (dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive)
-        limit_in = (dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, *model_m)
+        limit_in = _limit_model(dm, dd)
         wp.launch(
             QK._qp_finish,
             dim=dd.nworld,
@@ -528,3 +526,13 @@ class DeviceQP:
             outputs=[dd.ctrl, self.beta, self.qacc, self.iters, self.nsat, rec_force],
             block_dim=int(o.block_dim),
         )
+
+
+def _mass_rows(dm, dd) -> tuple:  # noqa: ANN001
+    """Rows of ``M`` (MuJoCo Warp's gather table and values) and the bias and passive forces."""
+    return dm.M_mulm_rowadr, dm.M_mulm_col, dm.M_mulm_madr, dd.M, dd.qfrc_bias, dd.qfrc_passive
+
+
+def _limit_model(dm, dd) -> tuple:  # noqa: ANN001
+    """The model and data arrays of the torque-limit kernels' first parameters."""
+    return (dm.jnt_type, dm.jnt_dofadr, dm.dof_parentid, dm.actuator_trnid, *_mass_rows(dm, dd))
