@@ -40,6 +40,7 @@ step bench_warp 200 python3 benchmarks/bench_warp.py --rows qp:walk --batches 10
 step gpu_tests 90 bash -c "cd /tmp && PHYSPROJ_WARP_TEST_DEVICE=cuda:0 python3 -m pytest -q -p no:cacheprovider \
   $repo/tests/test_warp_qp.py $repo/tests/test_warp.py $repo/tests/test_project_batch.py"
 step profile 40 python3 benchmarks/profile_warp.py --worlds 1024 --out "$out/profile.md"
+step profile256 40 python3 benchmarks/profile_warp.py --worlds 256 --out "$out/profile256.md"
 step clean_warp 120 python3 benchmarks/bench_clean_warp.py --clips 256 --duration 10 --single 4 --workers 14 --out "$out/clean_warp.md"
 step diffusion 120 python3 benchmarks/bench_diffusion_gpu.py --device cuda:0 --methods qp --out "$out/diffusion.md"
 if [ "$(left)" -gt 25 ]; then
