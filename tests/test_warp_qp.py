@@ -270,6 +270,28 @@ def test_limit_rows_warm_start_from_the_last_control_step(factor):
     assert np.abs(warm[0] - first[0]).max() < 1e-4 * scale, np.abs(warm[0] - first[0]).max()
 
 
+def test_skipping_idle_qp_launches_changes_nothing(monkeypatch):
+    """Between control steps the batch tracker launches only the QP's setup kernel (it records
+    the held actuator forces): the same trajectory and torques, bit for bit, as launching every
+    phase kernel each step and letting each return; two worlds, a 0.4 s walk (67 control steps)."""
+    import physproj.warp.batch as B
+
+    hum, ref = _clip("walk", 0.4)
+    run = lambda: track_batch_warp([hum.model] * 2, [ref] * 2, method="qp", device=DEV)  # noqa: E731
+    skip = run()
+    monkeypatch.setattr(B, "_SKIP_IDLE_QP", False)
+    every = run()
+    for a, b in zip(skip, every):
+        assert a.success and a.num_steps == ref.num_steps
+        if DEV == "cpu":
+            np.testing.assert_array_equal(a.qpos, b.qpos)
+            np.testing.assert_array_equal(a.torques, b.torques)
+        else:  # MuJoCo Warp's atomics on CUDA: runs differ by round-off that grows along the clip
+            np.testing.assert_allclose(a.qpos, b.qpos, atol=1e-3)
+            np.testing.assert_allclose(a.torques, b.torques, atol=0.05 * np.abs(b.torques).max())
+    assert np.abs(skip[0].torques[1:] - skip[0].torques[:-1]).max() > 0  # torques do change (not all held)
+
+
 def test_qp_tracks_stand_and_walks_longer_than_pd():
     """Whole tracker: a 1 s stand to the end, with no root actuation and torques within limits;
     a 3 s procedural walk tracked further than by the Warp PD tracker (1.36 s when measured)."""

@@ -243,6 +243,9 @@ def _prepare_job(args: tuple[mujoco.MjModel, Reference, dict[str, Any]]) -> _Cli
 _PARK_HEIGHT = K.PARK_HEIGHT
 #: re-planning on the device (``max_replans``), as physproj.projection.track_with_replanning: at
 #: least this many steps since the last re-plan, root at least this fraction of the reference's height
+#: launch only the QP's setup kernel on the steps between control steps (the host counts steps:
+#: every world of a batch steps from 0 together); tests turn it off to check the results are the same
+_SKIP_IDLE_QP = True
 _REPLAN_MIN_STEPS = 25
 _REPLAN_HEIGHT_RATIO = 0.8
 #: capacity overflows that invalidate a world (the solver's iteration limits do not: C MuJoCo
@@ -383,6 +386,9 @@ def _run_group(
         forbid = bool(criteria.forbid_floor_contact)
         nrec = max(nq, nv)
 
+        host_step = [0]  # body() calls since reset(): the step of every world
+        qp_every = int(qp.ctrl_every) if dqp is not None else 1
+
         def reset() -> None:
             dd.qpos.assign(q_init)
             dd.qvel.assign(v_init)
@@ -395,6 +401,7 @@ def _run_group(
             if dqp is not None:
                 dqp.reset()
             bad_body.fill_(K.NO_BODY)
+            host_step[0] = 0
 
         def body() -> None:
             mjw.step1(dm, dd)
@@ -428,9 +435,11 @@ def _run_group(
                 ],
             )
             if dqp is not None:
+                # every world steps from 0 together (done ones are parked), so the host knows the
+                # control steps; the graph's chunk is a multiple of ctrl_every, so replays keep it
                 dqp.launch(
                     dm, dd, mjm, root_body, root_d, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo,
-                    ctrl_hi, fpc, rec_force, shift, body_col,
+                    ctrl_hi, fpc, rec_force, shift, body_col, control=(host_step[0] % qp_every == 0) if _SKIP_IDLE_QP else None,
                 )
             else:
                 wp.launch(
@@ -443,6 +452,7 @@ def _run_group(
                     ],
                     outputs=[dd.ctrl, rec_force],
                 )
+            host_step[0] += 1
             mjw.step2(dm, dd)
             wp.launch(
                 K._post,
@@ -451,7 +461,7 @@ def _run_group(
                 outputs=[dd.qpos, dd.qvel, dd.qacc_warmstart, dd.qfrc_applied, step, rec_cforce],
             )
 
-        loop = StepLoop(body, device, graph=graph, chunk=chunk)
+        loop = StepLoop(body, device, graph=graph, chunk=-(-int(chunk) // qp_every) * qp_every)
         tim["upload_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         if loop.use_graph:
@@ -577,7 +587,7 @@ def track_batch_warp(
             world); defaults in :mod:`physproj.warp.backend`. A world that overflows them fails
             with an ``overflow`` reason.
         graph: replay the step loop as a CUDA graph (default: on CUDA devices).
-        chunk: steps per captured graph.
+        chunk: steps per captured graph (with the QP rounded up to a multiple of its ``ctrl_every``).
         workers: processes for the per-clip host setup (1: in this process).
         qp_options: :class:`~physproj.warp.qp.QPOptions` of method ``"qp"`` (default: its
             defaults, the CPU QP's gains and weights); the PD options then only set the failure

@@ -341,17 +341,26 @@ class DeviceQP:
         self.nsat.zero_()
         self.anchor.zero_()
 
-    def launch(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force, shift=None, body_col=None) -> None:  # noqa: ANN001
+    def launch(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force, shift=None, body_col=None, control=None) -> None:  # noqa: ANN001
         """:func:`._touching` (one thread per contact), then the QP's phase kernels (module
         docstring of :mod:`._qp_kernels`) on MuJoCo Warp model ``dm`` / data ``dd`` after ``step1``; the other
         arguments are the batch tracker's tables (``shift (nworld,) vec4``: the monitor's
         re-anchoring transforms (yaw, tx, ty, count), none if ``None``; ``body_col (nrow, nbody)``:
         each body's contact-body column or -1, the monitor's; ``None``: every contact body counts
-        as touching)."""
+        as touching).
+
+        ``control``: whether this is a control step for every world still running (the caller
+        knows when all worlds step together from step 0, as :func:`.batch.track_batch_warp`'s do):
+        ``False`` launches only the setup kernel (it records the held actuator forces), skipping
+        the ~45 launches that would return at once; ``None``: launch everything, each kernel
+        checks ``step % ctrl_every`` per world."""
         import warp as wp
 
         from . import _qp_kernels as QK
 
+        if control is False:
+            self._tasks(dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift, setup_only=True)
+            return
         if body_col is None:
             self.touch.fill_(1)
         else:
@@ -373,8 +382,9 @@ class DeviceQP:
             self._force_round(dm, dd, step, done, ref_row, act_coef, ctrl_lo, ctrl_hi)
         self._finish(dm, dd, step, nstep, done, ref_row, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force)
 
-    def _tasks(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift) -> None:  # noqa: ANN001
-        """Phases 1-4: setup, Jacobian columns, task targets, the task Hessian's rows."""
+    def _tasks(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift, setup_only=False) -> None:  # noqa: ANN001
+        """Phases 1-4: setup, Jacobian columns, task targets, the task Hessian's rows (only the
+        setup with ``setup_only``)."""
         import warp as wp
 
         from . import _qp_kernels as QK
@@ -401,6 +411,8 @@ class DeviceQP:
             outputs=[self.act, self.Xp, self.U, self.tw, self.tt, self.tr, self.need, self.anchor, dd.ctrl, rec_force],
             block_dim=int(o.block_dim),
         )
+        if setup_only:
+            return
         wp.launch(
             QK._qp_jac,
             dim=(nworld, nv),
