@@ -317,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
             f"nv {m0.nv}, nu {m0.nu}, ngeom {m0.ngeom}; solver Newton, iterations {m0.opt.iterations}, "
             f"ls_iterations {m0.opt.ls_iterations}, pyramidal cone, implicitfast",
             f"- nconmax {a.nconmax or DEFAULT_NCONMAX} (per world, pooled), njmax {a.njmax or DEFAULT_NJMAX}; "
-            f"CUDA graphs {'on, ' + str(a.chunk) + ' steps per graph' if graph else 'off'}; warm-up (compile/load) {warm_s:.1f} s",
+            f"CUDA graphs {'on, ' + str(a.chunk) + ' steps per graph (the QP rows: rounded up to a multiple of ctrl_every, 21)' if graph else 'off'}; warm-up (compile/load) {warm_s:.1f} s",
             f"- bare step: mujoco_warp.step only, reference start pose, ctrl = 0, {a.bare_steps} steps, same batch",
             f"- agreement with the CPU tracker on this device (first 0.5 s of the {rows_wanted[0][1]}, Warp / CPU): {agree}",
             "- tracked clip-s / s: clip-seconds of the worlds that tracked to the end per second of the device loop; "
