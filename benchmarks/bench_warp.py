@@ -73,11 +73,15 @@ VARIANTS = {
     "qprounds2": ("2 parallel rounds of limit re-solves, the rest serial (QPOptions.limit_rounds)", {"qp": {"limit_rounds": 2}}),
     "qpres54": ("up to 54 limit re-solves (QPOptions.max_resolves; before session 8) instead of 4", {"qp": {"max_resolves": 54}}),
     "qpres8": ("up to 8 limit re-solves (QPOptions.max_resolves) instead of 4", {"qp": {"max_resolves": 8}}),
+    "qpiters64": ("up to 64 active-set iterations per force solve (QPOptions.iters; before session 9)", {"qp": {"iters": 64}}),
+    "qpiters12": ("up to 12 active-set iterations per force solve (QPOptions.iters)", {"qp": {"iters": 12}}),
+    "qpiters16": ("up to 16 active-set iterations per force solve (QPOptions.iters)", {"qp": {"iters": 16}}),
+    "qplaunchall": ("every QP phase kernel launched at every step, each returning off control steps (before session 9)", {"skip_idle": False}),
     "qptree": ("task Hessian factored on the kinematic tree, one thread per world (QPOptions.factor; CUDA default tile)", {"qp": {"factor": "tree"}}),
 }
 
 #: keys of VARIANTS that are track_batch_warp arguments rather than model options
-_RUN_KEYS = ("nconmax", "njmax", "chunk", "qp")
+_RUN_KEYS = ("nconmax", "njmax", "chunk", "qp", "skip_idle")
 
 #: row labels -> (track_batch_warp method, extra options)
 LABELS = {"qp": ("qp", {}), "pd": ("pd", {}), "pd+balance": ("pd", {"balance": 1.0}), "pd+residual": ("pd+residual", {})}
@@ -189,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=10.0, help="clip length, s")
     ap.add_argument("--rows", default=",".join(f"{m}:{k}" for m, k in ROWS), help="method:clip pairs, comma-separated")
     ap.add_argument("--variants", default="", help=f"comma-separated, at the largest batch: {', '.join(VARIANTS)}")
+    ap.add_argument("--variant-batches", default="", help="comma-separated batch sizes for the variants (default: the largest of --batches)")
     ap.add_argument("--bare-steps", type=int, default=500, help="steps of the bare-step measurement")
     ap.add_argument("--nconmax", type=int, default=None)
     ap.add_argument("--njmax", type=int, default=None)
@@ -262,6 +267,9 @@ def main(argv: list[str] | None = None) -> int:
         ro = _run_opts(variant, a)
         meth, extra = LABELS[m]
         qp_fields = ro.pop("qp", None)
+        import physproj.warp.batch as pwb
+
+        pwb._SKIP_IDLE_QP = bool(ro.pop("skip_idle", True))
         if qp_fields is not None:
             from physproj.warp.qp import QPOptions
 
@@ -281,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
                 stops[k] = stops.get(k, 0) + 1
         first_fail = next((x.fail_reason for x in res if not x.success), None)
         # the QP's own options leave the model and the bare step as they are
-        key = (kind, B, None if variant and set(VARIANTS[variant][1]) == {"qp"} else variant)
+        key = (kind, B, None if variant and set(VARIANTS[variant][1]) <= {"qp", "skip_idle"} else variant)
         if key not in bare_cache:
             bare_cache[key] = bare_step(
                 wp, mjw, model, r, B, a.bare_steps, dev, graph=graph, nconmax=ro["nconmax"], njmax=ro["njmax"]
@@ -354,10 +362,12 @@ def main(argv: list[str] | None = None) -> int:
     for m, kind in rows_wanted:
         for B in batches:
             measure(m, kind, B)
-    for v in variants:
-        for m, kind in rows_wanted:
-            if (m, kind) in TRACKING_ROWS and (m == "qp" or "qp" not in VARIANTS[v][1]):
-                measure(m, kind, max(batches), v)
+    vbatches = [int(b) for b in a.variant_batches.split(",") if b] or [max(batches)]
+    for VB in vbatches:
+        for v in variants:
+            for m, kind in rows_wanted:
+                if (m, kind) in TRACKING_ROWS and (m == "qp" or not {"qp", "skip_idle"} & set(VARIANTS[v][1])):
+                    measure(m, kind, VB, v)
 
     text = render(rows, cpu_rows)
     print(text)

@@ -52,8 +52,15 @@ class QPOptions:
     mean body deviation 7.0 mm and mean |torque| 7.1 N m with 1e-7, 0.1 mm and 1.8 N m with 1e-5
     (1e-4: 0.1 mm, 1.76; the CPU QP: 1.8 N m); the 3 s and 10 s walks tracked to the end with all three);
     ``ctrl_every``: simulation steps per QP solve (3: 167 Hz at 2 ms, the CPU default);
-    ``iters``: most active-set iterations over the force coefficients per solve (warm-started;
-    an iteration frees or bounds one coefficient);
+    ``iters``: most active-set iterations over the force coefficients per solve (warm-started
+    from the last solve's forces; an iteration frees or bounds one coefficient; a solve stopped
+    there keeps its feasible forces, and the next one goes on from them). Default 16 since
+    session 9 (was 64): over a 10 s walk and a 4 s run (Warp's CPU device) the first solve of a
+    control step took 3.7 iterations on average, 2 at the median, 9 at p90 but 32 at p99 (46 at
+    most), and on a GPU the batch's slowest world sets the force kernel's time; sweep sets
+    (Warp's CPU device, benchmarks/results/tracking_sweep.md) 28/50 (0.783) + 24/34 (0.880)
+    tracked with 16, 26/50 (0.775) + 20/34 (0.818) with 12, 27/50 (0.780) + 20/34 (0.848) with 64;
+    tests of the solve's optimum pass 64;
     ``contact_tol``: support points below this height (m) carry force; ``mu_scale``: fraction of
     MuJoCo's friction coefficient the pyramids use (both the CPU QP's); ``max_saturated``: most
     actuators held at their torque limit as equality rows per solve (the rest are clipped);
@@ -91,7 +98,7 @@ class QPOptions:
     gains: QPGains = QPGains()
     weights: QPWeights = QPWeights(force=1.0e-5)
     ctrl_every: int = 3
-    iters: int = 64
+    iters: int = 16
     contact_tol: float = 0.005
     mu_scale: float = 0.8
     max_saturated: int = 12
