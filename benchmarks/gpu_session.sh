@@ -5,7 +5,7 @@
 #                                               after staging as docs/warp.md says; writes under $OUT)
 #
 # Order (session 9's open points first): the QP table at 1024/256/32/1 worlds with the session-9 changes'
-# same-run baselines at 1024 and 256 (bench_warp.py variants qpiters64, qplaunchall, qpiters12), the per-kernel profile
+# same-run baselines at 1024 and 256 (bench_warp.py variants qpiters64, qplaunchall at 256), the per-kernel profile
 # at 256 worlds, the Warp QP's GPU tests, the profile at 1024, the DDIM timing with the QP projector, clean
 # --backend warp on a folder, then Warp's kernel cache (to carry into the next session's first call as .devwc).
 # The device returns at most 8 files: the logs come back as logs.tar.xz. A step that does not fit in the time left is skipped;
@@ -35,8 +35,8 @@ step() {  # step NAME NEEDS_SECONDS COMMAND...
   echo "gpu_session: $name rc $? in $(( $(date +%s) - s0 )) s"
 }
 
-step bench_warp 200 python3 benchmarks/bench_warp.py --rows qp:walk --batches 1024,256,32,1 --duration 10 \
-  --no-cpu-baseline --variants qpiters64,qplaunchall,qpiters12 --variant-batches 1024,256 --out "$out/bench_warp.md"
+step bench_warp 200 python3 benchmarks/bench_warp.py --rows qp:walk --batches 256,1024,32,1 --duration 10 \
+  --no-cpu-baseline --variants qpiters64,qplaunchall --variant-batches 256 --out "$out/bench_warp.md"
 step profile256 40 python3 benchmarks/profile_warp.py --worlds 256 --out "$out/profile256.md"
 step gpu_tests 60 bash -c "cd /tmp && PHYSPROJ_WARP_TEST_DEVICE=cuda:0 python3 -m pytest -q -p no:cacheprovider \
   $repo/tests/test_warp_qp.py -k 'skipping_idle or solves_the_qp or limit_rounds'"
