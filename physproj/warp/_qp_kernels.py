@@ -205,7 +205,8 @@ def _nnqp(
     variables' system (Cholesky); if a variable would turn negative, step to the bound and fix
     it there; otherwise free the bound variable whose gradient most wants it to grow. The free set
     is kept in the order freed, so a freed variable extends the factor by one row (O(nf^2)); only a
-    variable leaving the set makes it factor again (O(nf^3)). Returns the
+    variable leaving the set makes it factor again (O(nf^3)); the gradient sums over the free set
+    only (O(nf) per coefficient: every nonzero coefficient is free). Returns the
     number of iterations (``max_iter`` if the KKT conditions were not met)."""
     scale = float(0.0)
     for a in range(NB):
@@ -275,12 +276,9 @@ def _nnqp(
                 if free[w, a] != 0:
                     continue
                 g = rl[w, a]
-                for kb in range(NP):
-                    if act[w, kb] != 0:
-                        for jb in range(4):
-                            b = 4 * kb + jb
-                            if beta[w, b] != 0.0:
-                                g -= R[w, a, b] * beta[w, b]
+                for i in range(nf):  # the nonzero coefficients are all in the free set
+                    b = idx[w, i]
+                    g -= R[w, a, b] * beta[w, b]
                 if g > best:
                     best = g
                     add = a
