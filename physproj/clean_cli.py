@@ -70,6 +70,16 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
     d.set_defaults(func=cmd_diff)
 
 
+def _warp_warnings_only() -> None:
+    """Warp's start-up banner and its line per module loaded (dozens per run) would bury the CLI's
+    own output: keep Warp's warnings and errors only (unless its log level is set higher already)."""
+    try:
+        import warp as wp
+    except ImportError:  # the backend says so itself, with the install hint
+        return
+    wp.config.log_level = max(int(wp.config.log_level), int(wp.LOG_WARNING))
+
+
 def cmd_clean(a: argparse.Namespace) -> int:
     from .clean import CleanOptions, clean
     from .cli import _read_options
@@ -88,6 +98,8 @@ def cmd_clean(a: argparse.Namespace) -> int:
     check_gains(a.gains, a.method, a.backend)  # and --gains
     if a.batch < 1:
         raise UsageError(f"--batch must be at least 1, got {a.batch}")
+    if a.backend == "warp":
+        _warp_warnings_only()
     report = Path(a.report) if a.report else None
     if report is not None and not (report.parent if str(report.parent) else Path(".")).is_dir():
         raise UsageError(f"{report}: report folder {report.parent} does not exist")

@@ -139,3 +139,21 @@ def test_clean_refuses_a_batch_below_one(tmp_path, clips, capsys):
     save([clips[0]], f, "npz")
     assert main(["clean", str(f), "-o", str(tmp_path / "o.npz"), "--backend", "warp", "--batch", "0"]) == 2
     assert "--batch must be at least 1, got 0" in capsys.readouterr().err
+
+
+def test_clean_on_the_warp_backend_keeps_warps_log_out_of_the_output(tmp_path, clips):
+    """``physproj clean --backend warp`` in a fresh process: Warp's start-up banner and its line per
+    module loaded (Warp prints them to stdout, where the CLI lists the files it wrote) are not
+    printed; stdout is the written file's path alone."""
+    import subprocess
+    import sys
+
+    f = tmp_path / "walk.npz"
+    save([clips[0]], f, "npz")
+    p = subprocess.run([sys.executable, "-m", "physproj", "clean", str(f), "-o", str(tmp_path / "o.npz"), "--backend", "warp", "--method", "pd+residual"],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert (tmp_path / "o.npz").is_file()
+    for stream in (p.stdout, p.stderr):
+        assert "load on device" not in stream and "initialized:" not in stream, stream[:2000]
+    assert p.stdout.splitlines() == [str(tmp_path / "o.npz")], p.stdout[:2000]
