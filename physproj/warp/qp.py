@@ -59,8 +59,8 @@ class QPOptions:
     control step took 3.7 iterations on average, 2 at the median, 9 at p90 but 32 at p99 (46 at
     most), and on a GPU the batch's slowest world sets the force kernel's time; sweep sets
     (Warp's CPU device, benchmarks/results/tracking_sweep.md) 28/50 (0.783) + 24/34 (0.880)
-    tracked with 16, 26/50 (0.775) + 20/34 (0.818) with 12, 27/50 (0.780) + 20/34 (0.848) with 64;
-    tests of the solve's optimum pass 64;
+    tracked with 16, 26/50 (0.775) + 20/34 (0.818) with 12, 27/50 (0.780) + 20/34 (0.848) with 64
+    (27/50 + 22/34 with 16 and the later free-set gradient); tests of the solve's optimum pass 64;
     ``contact_tol``: support points below this height (m) carry force; ``mu_scale``: fraction of
     MuJoCo's friction coefficient the pyramids use (both the CPU QP's); ``max_saturated``: most
     actuators held at their torque limit as equality rows per solve (the rest are clipped);
