@@ -241,11 +241,11 @@ def _prepare_job(args: tuple[mujoco.MjModel, Reference, dict[str, Any]]) -> _Cli
 
 
 _PARK_HEIGHT = K.PARK_HEIGHT
-#: re-planning on the device (``max_replans``), as physproj.projection.track_with_replanning: at
-#: least this many steps since the last re-plan, root at least this fraction of the reference's height
 #: launch only the QP's setup kernel on the steps between control steps (the host counts steps:
 #: every world of a batch steps from 0 together); tests turn it off to check the results are the same
 _SKIP_IDLE_QP = True
+#: re-planning on the device (``max_replans``), as physproj.projection.track_with_replanning: at
+#: least this many steps since the last re-plan, root at least this fraction of the reference's height
 _REPLAN_MIN_STEPS = 25
 _REPLAN_HEIGHT_RATIO = 0.8
 #: capacity overflows that invalidate a world (the solver's iteration limits do not: C MuJoCo
