@@ -208,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     import warp as wp
 
     import physproj.warp as pw
+    import physproj.warp.batch as pwb
+    from physproj.warp.qp import QPOptions
 
     wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
     from physproj.humanoid import build_humanoid
@@ -267,12 +269,8 @@ def main(argv: list[str] | None = None) -> int:
         ro = _run_opts(variant, a)
         meth, extra = LABELS[m]
         qp_fields = ro.pop("qp", None)
-        import physproj.warp.batch as pwb
-
-        pwb._SKIP_IDLE_QP = bool(ro.pop("skip_idle", True))
+        pwb._SKIP_IDLE_QP = bool(ro.pop("skip_idle", True))  # variant qplaunchall: False for its row only
         if qp_fields is not None:
-            from physproj.warp.qp import QPOptions
-
             extra = {**extra, "qp_options": QPOptions(**qp_fields)}
         t0 = time.perf_counter()
         res = pw.track_batch_warp([model] * B, [r] * B, method=meth, device=dev, graph=graph, **ro, **extra)
@@ -325,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
             f"nv {m0.nv}, nu {m0.nu}, ngeom {m0.ngeom}; solver Newton, iterations {m0.opt.iterations}, "
             f"ls_iterations {m0.opt.ls_iterations}, pyramidal cone, implicitfast",
             f"- nconmax {a.nconmax or DEFAULT_NCONMAX} (per world, pooled), njmax {a.njmax or DEFAULT_NJMAX}; "
-            f"CUDA graphs {'on, ' + str(a.chunk) + ' steps per graph (the QP rows: rounded up to a multiple of ctrl_every, 21)' if graph else 'off'}; warm-up (compile/load) {warm_s:.1f} s",
+            f"CUDA graphs {'on, ' + str(a.chunk) + ' steps per graph (the QP rows: rounded up to a multiple of QPOptions.ctrl_every, ' + str(-(-a.chunk // QPOptions().ctrl_every) * QPOptions().ctrl_every) + ' by default)' if graph else 'off'}; warm-up (compile/load) {warm_s:.1f} s",
             f"- bare step: mujoco_warp.step only, reference start pose, ctrl = 0, {a.bare_steps} steps, same batch",
             f"- agreement with the CPU tracker on this device (first 0.5 s of the {rows_wanted[0][1]}, Warp / CPU): {agree}",
             "- tracked clip-s / s: clip-seconds of the worlds that tracked to the end per second of the device loop; "

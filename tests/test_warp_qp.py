@@ -272,24 +272,30 @@ def test_limit_rows_warm_start_from_the_last_control_step(factor):
 
 def test_skipping_idle_qp_launches_changes_nothing(monkeypatch):
     """Between control steps the batch tracker launches only the QP's setup kernel (it records
-    the held actuator forces): the same trajectory and torques, bit for bit, as launching every
-    phase kernel each step and letting each return; two worlds, a 0.4 s walk (67 control steps)."""
+    the held actuator forces): the same trajectories, torques and outcomes, bit for bit, as
+    launching every phase kernel each step and letting each return. Three worlds of two lengths
+    (a 0.6 s walk twice, a 0.3 s stand that ends and is parked first) with a tight drift limit
+    (2 cm) and one re-plan allowed: the walks re-plan once, then fail on drift before their end."""
     import physproj.warp.batch as B
 
-    hum, ref = _clip("walk", 0.4)
-    run = lambda: track_batch_warp([hum.model] * 2, [ref] * 2, method="qp", device=DEV)  # noqa: E731
+    hw, rw = _clip("walk", 0.6)
+    hs, rs = _clip("stand", 0.3)
+    crit = FailureCriteria(max_root_drift=0.02)
+    run = lambda: track_batch_warp([hw.model, hw.model, hs.model], [rw, rw, rs], method="qp", device=DEV, criteria=crit, max_replans=1)  # noqa: E731
     skip = run()
     monkeypatch.setattr(B, "_SKIP_IDLE_QP", False)
     every = run()
+    assert skip[2].success and skip[2].num_steps == rs.num_steps < rw.num_steps
+    assert any(r.info["replans"] >= 1 for r in skip[:2]) and not skip[0].success  # re-planned, then failed
     for a, b in zip(skip, every):
-        assert a.success and a.num_steps == ref.num_steps
+        assert (a.success, a.frames_tracked, a.num_steps, a.info["replans"]) == (b.success, b.frames_tracked, b.num_steps, b.info["replans"])
         if DEV == "cpu":
             np.testing.assert_array_equal(a.qpos, b.qpos)
             np.testing.assert_array_equal(a.torques, b.torques)
         else:  # MuJoCo Warp's atomics on CUDA: runs differ by round-off that grows along the clip
             np.testing.assert_allclose(a.qpos, b.qpos, atol=1e-3)
             np.testing.assert_allclose(a.torques, b.torques, atol=0.05 * np.abs(b.torques).max())
-    assert np.abs(skip[0].torques[1:] - skip[0].torques[:-1]).max() > 0  # torques do change (not all held)
+    assert np.abs(skip[2].torques[1:] - skip[2].torques[:-1]).max() > 0  # torques do change (not all held)
 
 
 def test_qp_tracks_stand_and_walks_longer_than_pd():
