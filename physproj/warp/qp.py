@@ -366,7 +366,7 @@ class DeviceQP:
         from . import _qp_kernels as QK
 
         if control is False:
-            self._tasks(dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift, setup_only=True)
+            self._setup(dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift)
             return
         if body_col is None:
             self.touch.fill_(1)
@@ -389,17 +389,15 @@ class DeviceQP:
             self._force_round(dm, dd, step, done, ref_row, act_coef, ctrl_lo, ctrl_hi)
         self._finish(dm, dd, step, nstep, done, ref_row, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force)
 
-    def _tasks(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift, setup_only=False) -> None:  # noqa: ANN001
-        """Phases 1-4: setup, Jacobian columns, task targets, the task Hessian's rows (only the
-        setup with ``setup_only``)."""
+    def _setup(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift) -> None:  # noqa: ANN001
+        """Phase 1 (:func:`._qp_setup`; off control steps it records the held actuator forces)."""
         import warp as wp
 
         from . import _qp_kernels as QK
 
         o, g, w = self.opts, self.opts.gains, self.opts.weights
         ksp, ksd = g.kp_kd(g.swing)
-        ce = int(o.ctrl_every)
-        nworld, nv = dd.nworld, mjm.nv
+        nworld = dd.nworld
         wp.launch(
             QK._qp_setup,
             dim=nworld,
@@ -410,7 +408,7 @@ class DeviceQP:
                 self.ref_quat, self.ref_low, self.sup_bits, self.cb_body, self.fwd_axis, self.fwd_sign, sched_bits,
                 self.w_dof, self.kp_dof, self.kd_dof, self.pts_body, self.pts_local, self.pts_col, self.pts_kind,
                 self.pts_geom, self.mass, self.body_mass, force_per_ctrl, float(self.com_kp), float(self.com_kd),
-                float(w.stance), float(g.pose_ff), float(o.contact_tol), int(bool(o.hull)), ce, float(w.swing),
+                float(w.stance), float(g.pose_ff), float(o.contact_tol), int(bool(o.hull)), int(o.ctrl_every), float(w.swing),
                 float(ksp), float(ksd), float(g.step_adjust), float(g.step_adjust_forward), float(g.step_adjust_max),
                 int(bool(g.flight_adjust)), float(g.anchor), float(self.anchor_alpha), float(g.anchor_swing),
                 shift if shift is not None else wp.zeros(nworld, dtype=wp.vec4), self.touch,
@@ -418,8 +416,18 @@ class DeviceQP:
             outputs=[self.act, self.Xp, self.U, self.tw, self.tt, self.tr, self.need, self.anchor, dd.ctrl, rec_force],
             block_dim=int(o.block_dim),
         )
-        if setup_only:
-            return
+
+    def _tasks(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift) -> None:  # noqa: ANN001
+        """Phases 1-4: setup, Jacobian columns, task targets, the task Hessian's rows."""
+        import warp as wp
+
+        from . import _qp_kernels as QK
+
+        self._setup(dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, force_per_ctrl, rec_force, shift)
+        g, w = self.opts.gains, self.opts.weights
+        ksd = g.kp_kd(g.swing)[1]
+        ce = int(self.opts.ctrl_every)
+        nworld, nv = dd.nworld, mjm.nv
         wp.launch(
             QK._qp_jac,
             dim=(nworld, nv),
