@@ -400,6 +400,35 @@ def _nnqp_kernel(
     its[w] = QK._nnqp(w, R.shape[1], R, rl, act, max_iter, beta, free, idx, Lf, z)
 
 
+def _force_problems(seed: int, nw: int, P: int = 16, NB: int = 64):
+    """Random problems like the QP's reduced force problem (rank-deficient plus a small ridge, ~60 %
+    of ``P`` points active), world first: ``(rng, R (nw, NB, NB), r (nw, NB), act (nw, P))``."""
+    rng = np.random.default_rng(seed)
+    r = rng.normal(size=(NB, nw)) * 3.0
+    act = (rng.random((P, nw)) < 0.6).astype(np.int32)
+    R = np.zeros((nw, NB, NB))
+    for w in range(nw):
+        A = rng.normal(size=(12, NB))
+        R[w] = A.T @ A + 1e-2 * np.eye(NB)
+    return rng, R, np.ascontiguousarray(r.T), np.ascontiguousarray(act.T)
+
+
+def _run_nnqp(R, r, act, beta, max_iter: int) -> np.ndarray:
+    """``_nnqp`` on every world of the problems ``(R, r, act)`` (numpy, world first) from ``beta``
+    (a device array, updated in place); returns the iterations per world."""
+    nw, NB = r.shape
+    f32 = np.float32
+    its = wp.zeros(nw, dtype=int, device=DEV)
+    wp.launch(
+        _nnqp_kernel, dim=nw, device=DEV,
+        inputs=[wp.array(R.astype(f32), dtype=float, device=DEV), wp.array(r.astype(f32), dtype=float, device=DEV),
+                wp.array(act, dtype=int, device=DEV), beta, wp.zeros((nw, NB), dtype=int, device=DEV),
+                wp.zeros((nw, NB), dtype=int, device=DEV), wp.zeros((nw, NB, NB), dtype=float, device=DEV),
+                wp.zeros((nw, 1, NB), dtype=float, device=DEV), its, int(max_iter)],
+    )
+    return its.numpy()
+
+
 @pytest.mark.parametrize("warm", [False, True])
 def test_active_set_force_solve_reaches_the_optimum(warm):
     """The QP's bound-constrained solve over the force coefficients (``_nnqp``, Lawson-Hanson with
@@ -409,33 +438,19 @@ def test_active_set_force_solve_reaches_the_optimum(warm):
     coefficient >= 0, inactive points' coefficients 0."""
     from scipy.optimize import nnls
 
-    rng = np.random.default_rng(11)
-    P, NB, nw = 16, 64, 64
-    Rs = np.zeros((NB, NB, nw))
-    rls = rng.normal(size=(NB, nw)) * 3.0
-    acts = (rng.random((P, nw)) < 0.6).astype(np.int32)
-    for w in range(nw):
-        A = rng.normal(size=(12, NB))
-        Rs[:, :, w] = A.T @ A + 1e-2 * np.eye(NB)
+    rng, Rs, rls, acts = _force_problems(11, 64)
+    nw, NB = rls.shape
     beta0 = np.abs(rng.normal(size=(NB, nw))) * (rng.random((NB, nw)) < 0.3) if warm else np.zeros((NB, nw))
-    f32 = np.float32
-    beta = wp.array(beta0.T.astype(f32), dtype=float, device=DEV)  # world-first scratch
-    its = wp.zeros(nw, dtype=int, device=DEV)
-    wp.launch(
-        _nnqp_kernel, dim=nw, device=DEV,
-        inputs=[wp.array(np.moveaxis(Rs, -1, 0).astype(f32), dtype=float, device=DEV), wp.array(rls.T.astype(f32), dtype=float, device=DEV),
-                wp.array(np.ascontiguousarray(acts.T), dtype=int, device=DEV), beta, wp.zeros((nw, NB), dtype=int, device=DEV),
-                wp.zeros((nw, NB), dtype=int, device=DEV), wp.zeros((nw, NB, NB), dtype=float, device=DEV),
-                wp.zeros((nw, 1, NB), dtype=float, device=DEV), its, 64],
-    )
-    b = beta.numpy().T.astype(np.float64)
-    assert np.all(its.numpy() < 64)
+    beta = wp.array(beta0.T.astype(np.float32), dtype=float, device=DEV)  # world-first scratch
+    its = _run_nnqp(Rs, rls, acts, beta, 64)
+    b = beta.numpy().astype(np.float64)
+    assert np.all(its < 64)
     for w in range(nw):
-        a = np.repeat(acts[:, w].astype(bool), 4)
-        opt = _nnls_optimum(Rs[:, :, w], rls[:, w], a, nnls)
-        got = 0.5 * b[:, w] @ Rs[:, :, w] @ b[:, w] - rls[:, w] @ b[:, w]
+        a = np.repeat(acts[w].astype(bool), 4)
+        opt = _nnls_optimum(Rs[w], rls[w], a, nnls)
+        got = 0.5 * b[w] @ Rs[w] @ b[w] - rls[w] @ b[w]
         assert got <= opt + 1e-5 * abs(opt), (w, got, opt)
-        assert np.all(b[:, w] >= 0.0) and np.all(b[~a, w] == 0.0)
+        assert np.all(b[w] >= 0.0) and np.all(b[w, ~a] == 0.0)
 
 
 def _nnls_optimum(R, r, a, nnls):
@@ -453,32 +468,20 @@ def test_capped_force_solves_stay_feasible_and_continue_to_the_optimum():
     problems with 16 points, ~60 % active, in passes of 12 iterations."""
     from scipy.optimize import nnls
 
-    rng = np.random.default_rng(12)
-    P, NB, nw = 16, 64, 32
-    Rs = np.zeros((nw, NB, NB))
-    rls = rng.normal(size=(nw, NB)) * 3.0
-    acts = (rng.random((nw, P)) < 0.6).astype(np.int32)
-    for w in range(nw):
-        A = rng.normal(size=(12, NB))
-        Rs[w] = A.T @ A + 1e-2 * np.eye(NB)
-    f32 = np.float32
-    arr = lambda x, dt=float: wp.array(x, dtype=dt, device=DEV)  # noqa: E731
-    R, rl, act = arr(Rs.astype(f32)), arr(rls.astype(f32)), arr(acts, int)
+    _, Rs, rls, acts = _force_problems(12, 32)
+    nw, NB = rls.shape
     beta = wp.zeros((nw, NB), dtype=float, device=DEV)
-    scratch = [wp.zeros((nw, NB), dtype=int, device=DEV), wp.zeros((nw, NB), dtype=int, device=DEV),
-               wp.zeros((nw, NB, NB), dtype=float, device=DEV), wp.zeros((nw, 1, NB), dtype=float, device=DEV)]
-    its = wp.zeros(nw, dtype=int, device=DEV)
     cost = lambda b: np.einsum("wi,wij,wj->w", b, Rs, b) / 2 - np.einsum("wi,wi->w", rls, b)  # noqa: E731
     last = np.zeros(nw)
     capped = 0
     for _ in range(8):
-        wp.launch(_nnqp_kernel, dim=nw, device=DEV, inputs=[R, rl, act, beta, *scratch, its, 12])
+        its = _run_nnqp(Rs, rls, acts, beta, 12)
         b = beta.numpy().astype(np.float64)
         assert np.all(b >= 0.0) and np.all(b[np.repeat(acts == 0, 4, axis=1)] == 0.0)
         c = cost(b)
         assert np.all(c <= last + 1e-5 * np.abs(last) + 1e-9), (c - last).max()
         last = c
-        capped += int(np.sum(its.numpy() == 12))
+        capped += int(np.sum(its == 12))
     assert capped >= nw // 2  # the cap did stop solves (cold starts need ~1 iteration per freed variable)
     opt = np.array([_nnls_optimum(Rs[w], rls[w], np.repeat(acts[w].astype(bool), 4), nnls) for w in range(nw)])
     assert np.all(last <= opt + 1e-5 * np.abs(opt)), (last - opt).max()
