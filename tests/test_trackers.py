@@ -675,6 +675,45 @@ def test_early_contact_flags_match_a_brute_force_window():
         np.testing.assert_array_equal(flags_within(st, L), want)
 
 
+def test_running_steps_match_a_brute_force_window():
+    """A step runs when a flight step (no body scheduled down) lies within the window either side;
+    a schedule without flight (a walk) never runs."""
+    from physproj.trackers.qp import running_steps
+
+    rng = np.random.default_rng(4)
+    st = rng.random((300, 2)) < 0.9
+    flight = ~st.any(axis=1)
+    assert 0 < flight.sum() < 30
+    for window, dt in ((0.0, 0.002), (0.01, 0.002), (0.1, 0.002), (0.05, 0.01)):
+        L = int(round(window / dt))
+        want = np.array([flight[max(i - L, 0) : i + L + 1].any() for i in range(300)])
+        np.testing.assert_array_equal(running_steps(st, dt, window), want)
+    walk = np.zeros((100, 2), bool)
+    walk[:60, 0] = walk[40:, 1] = True  # double support 40-59, never both up
+    assert not running_steps(walk, 0.002, 0.4).any()
+
+
+@pytest.mark.parametrize("run_gain, tracked", [(1.5, True), (0.6, False)])
+def test_a_bandai_run_tracks_with_the_run_forward_gain(run_gain, tracked):
+    """Bandai dataset-1_run_childish_001 (4 s): with the forward foot-placement gain of runs (1.5,
+    the default) the QP tracks it to the end; with the walks' 0.6 (the default before session 10)
+    the run gains speed each stance and the root drifts off 1.5 s in."""
+    from physproj.io import load
+    from physproj.projection import project
+    from physproj.trackers.qp import QPGains
+
+    f = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bvh" / "bandai" / "dataset-1_run_childish_001.bvh"
+    if not f.is_file():
+        pytest.skip(f"{f} not found: shared data absent")
+    m = load(f)[0]
+    m = m.slice(0, min(m.num_frames, int(4 * m.fps)))
+    r = project(m, method="qp", metrics=False, gains=QPGains(step_adjust_forward_run=run_gain))
+    assert r.residual_force_max == 0.0
+    assert r.success is tracked, (r.frames_tracked, r.frames, r.fail_reason)
+    if not tracked:
+        assert r.frames_tracked < 0.6 * r.frames
+
+
 def test_reference_contact_bodies_are_the_feet_for_a_walk_and_more_for_a_crawl(model):
     from physproj.procedural import generate
     from physproj.projection import prepare_reference

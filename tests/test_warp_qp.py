@@ -660,3 +660,25 @@ def test_ddim_hook_projects_batch_with_the_warp_qp(mdm_joint_batch):
         dev_w = 1e3 * np.linalg.norm(o.positions - m.positions, axis=-1).mean()
         assert abs(dev_w - cpu.deviation_mm) < 0.15 * cpu.deviation_mm, (dev_w, cpu.deviation_mm)
         assert dev_w > 5.0  # the projection moved it
+
+
+def test_running_steps_reach_the_device_as_bit_30_of_the_support_bits():
+    """``qp_tables``: bit RUN_BIT (30) of ``sup_bits`` is ``trackers.qp.running_steps`` of the
+    schedule (the run forward gain's switch in ``_qp_setup``), and the contact bodies' bits below
+    it are unchanged; a procedural run has flight steps, a walk none."""
+    from physproj.trackers import contact_schedule, model_layout
+    from physproj.trackers.qp import running_steps
+    from physproj.warp.qp import RUN_BIT, qp_tables
+
+    for kind, runs in (("run", True), ("walk", False)):
+        hum, ref = _clip(kind, 1.0)
+        sched = contact_schedule(hum.model, ref)
+        opts = QPOptions()
+        qt = qp_tables(hum.model, model_layout(hum.model), ref, sched, opts)
+        want = running_steps(sched.steps, ref.dt, opts.gains.run_window)
+        assert bool(want.any()) == runs
+        np.testing.assert_array_equal((qt.sup_bits >> RUN_BIT) & 1, want.astype(np.int64))
+        body_bits = qt.sup_bits & ((1 << RUN_BIT) - 1)
+        bit = 1 << np.arange(sched.steps.shape[1])
+        assert np.all((body_bits & (bit.sum())) == body_bits)  # nothing between the bodies' bits and bit 30
+        assert np.all(((body_bits[:, None] & bit) != 0) >= sched.steps)  # scheduled bodies are set

@@ -156,6 +156,16 @@ class QPGains:
     alone with forward 0: 1/10 runs, forward 0.6 in stance only: 25/50). A runner that lands its
     foot behind the CoM cannot brake without pitching forward; stepping further ahead when too
     fast is the only way back (Raibert's foot placement).
+    ``step_adjust_forward_run``: the forward gain where the reference runs: a flight phase (no
+    contact body scheduled) lies within ``run_window`` seconds of the step (:func:`running_steps`);
+    walks keep ``step_adjust_forward``. Session 10: a run's stance added forward speed that the
+    0.6 gain's footfalls could not take back (a 10-run subset of each sweep set: 2/10 and 5/10
+    tracked to the end; vertical and CoM gains, stance and pose weights changed nothing there),
+    while 1.4 everywhere tracked 7/10 + 7/10 runs but made 6 walks fall. Sweep sets a / b,
+    tracked to the end (mean fraction), forward 0.6 at walks: run gain 0.6 (before) 27/50
+    (0.792) + 24/34 (0.869); 1.0: 30 + 24; 1.2: 32 + 25; 1.4: 34 + 27; **1.5: 36/50 (0.870) +
+    27/34 (0.929)**; 1.6: 35 + 27; 1.8: 30 + 27; 1.4 with window 0.2 / 0.8 s: 34 + 25 / 32 + 27.
+    Mean deviation of the tracked clips 89 / 89 -> 115 / 94 mm (more runs among them).
     ``anchor``: fraction of the stance feet's horizontal offset from the reference added to the
     CoM, root and swing targets; ``anchor_tau``: its low-pass time constant (s);
     ``anchor_swing``: the fraction of that offset the swing-foot targets take (the CoM and root
@@ -191,6 +201,8 @@ class QPGains:
     step_adjust: float = 1.0
     step_adjust_max: float = 0.4
     step_adjust_forward: float = 0.6
+    step_adjust_forward_run: float = 1.5
+    run_window: float = 0.4
     anchor: float = 1.0
     anchor_tau: float = 0.1
     anchor_swing: float = 0.8
@@ -240,6 +252,18 @@ class QPSolution:
     solve_s: float
     build_s: float
     status: str
+
+
+def running_steps(steps: np.ndarray, dt: float, window: float) -> np.ndarray:
+    """``(N,)`` bool: a flight phase (no contact body scheduled) of the schedule ``steps (N, B)``
+    lies within ``window`` seconds of simulation step ``i``: the reference runs (or hops) there,
+    and the swing foot's forward placement takes ``QPGains.step_adjust_forward_run``."""
+    flight = ~np.asarray(steps, bool).any(axis=1)
+    if window <= 0 or not flight.any():
+        return flight
+    from scipy.ndimage import maximum_filter1d
+
+    return maximum_filter1d(flight.astype(np.uint8), size=2 * int(round(window / dt)) + 1, mode="nearest").astype(bool)
 
 
 def _rot_err(q_ref: np.ndarray, q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -292,6 +316,7 @@ class QPController:
         self.sched = schedule
         self.w = weights or QPWeights()
         self.g = gains or QPGains()
+        self.running = running_steps(schedule.steps, reference.dt, self.g.run_window)
         self.solver = solver
         self.tol = float(contact_tol)
         self.ctrl_every = int(ctrl_every)
@@ -510,7 +535,8 @@ class QPController:
             fwd = self.fwd_sign * d.xmat[lay.root_body].reshape(3, 3)[:2, self.fwd_axis]
             fwd = fwd / max(float(np.linalg.norm(fwd)), 1e-9)
             side = np.array([-fwd[1], fwd[0]])
-            step_shift = g.step_adjust * side * float(side @ e_cp) + g.step_adjust_forward * fwd * float(fwd @ e_cp)
+            k_fwd = g.step_adjust_forward_run if self.running[i] else g.step_adjust_forward
+            step_shift = g.step_adjust * side * float(side @ e_cp) + k_fwd * fwd * float(fwd @ e_cp)
             nrm = float(np.linalg.norm(step_shift))
             if nrm > g.step_adjust_max:
                 step_shift *= g.step_adjust_max / nrm

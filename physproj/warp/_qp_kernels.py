@@ -31,8 +31,8 @@ reference quantity is read through the world's re-anchoring transform ``shift`` 
 monitor's re-plans, :func:`._kernels._xf_point`). As in the CPU QP: the CoM and root targets move by
 the low-passed offset of the stance feet from their reference positions (support anchoring, state
 ``anchor``); the swing targets by ``anchor_swing`` of it plus the capture-point shift (sideways
-``step_adjust``, forward ``step_forward``, capped at ``step_max``; also in flight with
-``flight_adjust``), grounded (a scheduled foot 2 mm into the floor). The joint torques follow from
+``step_adjust``, forward ``step_forward``, or ``step_forward_run`` where ``sup_bits``' bit 30 marks
+the reference running, capped at ``step_max``; also in flight with ``flight_adjust``), grounded (a scheduled foot 2 mm into the floor). The joint torques follow from
 the joint rows, ``tau = (M qacc + c - sum_p J_p^T f_p)_joints``. ``Jdot qvel`` is MuJoCo Warp's
 ``jac_dot_dof``. Not modelled: the CPU QP's weak angular-momentum task (weight 0.05) and its torque
 regularisation (1e-8 per (N m)^2).
@@ -601,6 +601,7 @@ def _qp_setup(
     sw_kd: float,
     step_adjust: float,
     step_forward: float,
+    step_forward_run: float,
     step_max: float,
     flight_adjust: int,
     anchor_gain: float,
@@ -744,8 +745,11 @@ def _qp_setup(
         sy = fx
         es = sx * ex + sy * ey
         ef = fx * ex + fy * ey
-        shx = step_adjust * sx * es + step_forward * fx * ef
-        shy = step_adjust * sy * es + step_forward * fy * ef
+        kf = step_forward
+        if (sbits >> 30) & 1 != 0:  # RUN_BIT (physproj.warp.qp): the reference runs here
+            kf = step_forward_run
+        shx = step_adjust * sx * es + kf * fx * ef
+        shy = step_adjust * sy * es + kf * fy * ef
         nrm = wp.sqrt(shx * shx + shy * shy)
         if nrm > step_max:
             shx = shx * step_max / nrm

@@ -15,7 +15,8 @@ the device tables each; ``K`` control steps, ``B`` contact bodies)::
     ref_body (K, B, 5, 3)          contact bodies' reference position, angular and linear velocity and
                                    acceleration (world); ref_quat (K, B, 4) their orientation
     ref_low (N, B)                 their lowest geom point in the reference (grounding of swing targets)
-    sup_bits (N,)                  bit k: body k scheduled down or landing within early_contact
+    sup_bits (N,)                  bit k: body k scheduled down or landing within early_contact; bit
+                                   RUN_BIT (30): the reference runs there (trackers.qp.running_steps)
     cb_body (B,)                   their body ids
     w_dof, kp_dof, kd_dof (nv,)    pose-task weight and PD gains per dof (root rows: root task)
     pts_body (P,), pts_local (P, 3), pts_col (P,), pts_kind (P,), pts_geom (P,)   candidate support
@@ -37,8 +38,10 @@ from physproj.errors import UsageError
 from physproj.trackers.base import SAFE_QVEL, ModelLayout
 from physproj.trackers.contacts import ContactSchedule
 from physproj.trackers.pd import floor_friction
-from physproj.trackers.qp import QPController, QPGains, QPWeights, flags_within
+from physproj.trackers.qp import QPController, QPGains, QPWeights, flags_within, running_steps
 from physproj.trackers.reference import Reference
+
+RUN_BIT = 30  # sup_bits: the bit after the contact bodies' (at most 30) that marks running steps
 
 __all__ = ["QPOptions", "QPTables", "qp_tables", "DeviceQP"]
 
@@ -196,8 +199,8 @@ def _sole_corners(model: mujoco.MjModel, ref: Reference, geo: Any, steps: np.nda
 
 def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: ContactSchedule, opts: QPOptions) -> QPTables:
     """The tables of one clip (module docstring), from the CPU controller's own setup."""
-    if len(sched.body_ids) > 30:
-        raise UsageError(f"the Warp QP takes at most 30 contact bodies, got {len(sched.body_ids)}")
+    if len(sched.body_ids) > RUN_BIT:
+        raise UsageError(f"the Warp QP takes at most {RUN_BIT} contact bodies, got {len(sched.body_ids)}")
     ctl = QPController(
         model, lay, ref, sched, weights=opts.weights, gains=opts.gains, contact_tol=opts.contact_tol,
         mu_scale=opts.mu_scale, ctrl_every=opts.ctrl_every,
@@ -225,6 +228,7 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
     c = ctl.cache
     sup = steps | flags_within(steps, int(round(g.early_contact / ref.dt)))
     bit = np.int64(1) << np.arange(steps.shape[1], dtype=np.int64)
+    run = running_steps(steps, ref.dt, g.run_window).astype(np.int64) << RUN_BIT
     return QPTables(
         ref_qvel=np.clip(vr, -SAFE_QVEL[1], SAFE_QVEL[1]),
         ref_qacc=np.where(wild, 0.0, np.asarray(ref.qacc, float)),
@@ -232,7 +236,7 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
         ref_body=np.stack([c.bpos, c.bvel[..., :3], c.bvel[..., 3:], c.bacc[..., :3], c.bacc[..., 3:]], axis=2),
         ref_quat=np.asarray(c.bquat, float),
         ref_low=np.asarray(ctl.ref_low, float),
-        sup_bits=(sup.astype(np.int64) * bit).sum(axis=1),
+        sup_bits=(sup.astype(np.int64) * bit).sum(axis=1) | run,
         cb_body=np.asarray(sched.body_ids, np.int64),
         w_dof=w_dof,
         kp_dof=kp_dof,
@@ -409,7 +413,8 @@ class DeviceQP:
                 self.w_dof, self.kp_dof, self.kd_dof, self.pts_body, self.pts_local, self.pts_col, self.pts_kind,
                 self.pts_geom, self.mass, self.body_mass, force_per_ctrl, float(self.com_kp), float(self.com_kd),
                 float(w.stance), float(g.pose_ff), float(o.contact_tol), int(bool(o.hull)), int(o.ctrl_every), float(w.swing),
-                float(ksp), float(ksd), float(g.step_adjust), float(g.step_adjust_forward), float(g.step_adjust_max),
+                float(ksp), float(ksd), float(g.step_adjust), float(g.step_adjust_forward),
+                float(g.step_adjust_forward_run), float(g.step_adjust_max),
                 int(bool(g.flight_adjust)), float(g.anchor), float(self.anchor_alpha), float(g.anchor_swing),
                 shift if shift is not None else wp.zeros(nworld, dtype=wp.vec4), self.touch,
             ],
