@@ -55,12 +55,17 @@ def main() -> int:
     ap.add_argument("--sets", nargs="*", default=list(SETS))
     ap.add_argument("--method", default="auto")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--gains", nargs="*", default=[], metavar="NAME=VALUE", help="QPGains fields for the QP tracker (e.g. a same-run baseline of a gain)")
     a = ap.parse_args()
     if not DATA.is_dir():
         print(f"{DATA} not found: shared data absent; nothing to benchmark")
         return 0
     from physproj.io import load
     from physproj.projection import project
+    from physproj.trackers.qp import QPGains
+
+    gains = {k: float(v) for k, v in (g.split("=", 1) for g in a.gains)}
+    opts = {"gains": QPGains(**gains)} if gains else {}
 
     rows = []
     detail = []
@@ -71,7 +76,7 @@ def main() -> int:
             for m in load(f)[:1]:
                 n = min(m.num_frames, int(a.max_seconds * m.fps))
                 m = m.slice(0, n) if n < m.num_frames else m
-                r = project(m, method=a.method)
+                r = project(m, method=a.method, **opts)
                 model = mujoco.MjModel.from_xml_string(r.motion.mjcf)
                 steps = r.qpos.shape[0]
                 bare = bare_sim_seconds(model, r.qpos[0], steps)
@@ -106,7 +111,7 @@ def main() -> int:
     head = (
         f"# Projection benchmark\n\nDate: {datetime.date.today()}  \nMachine: {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, Python {platform.python_version()}, mujoco {mujoco.__version__}  \n"
-        f"Method: `{a.method}`; first {a.per_set} clips per set, trimmed to {a.max_seconds:g} s; one process, one core.\n\n"
+        f"Method: `{a.method}`{f', QPGains {gains}' if gains else ''}; first {a.per_set} clips per set, trimmed to {a.max_seconds:g} s; one process, one core.\n\n"
         "Columns: success = tracked to the end without a fall; deviation = MPJPE to the input (mm); joint metrics (mm) "
         "and unexplained force (fraction of body weight) before -> after; wall s per clip-second (whole projection: "
         "humanoid, IK, tracking attempts; metrics excluded); tracking time over a bare `mj_step` simulation of the same "
