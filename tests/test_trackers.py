@@ -691,6 +691,15 @@ def test_running_steps_match_a_brute_force_window():
     walk = np.zeros((100, 2), bool)
     walk[:60, 0] = walk[40:, 1] = True  # double support 40-59, never both up
     assert not running_steps(walk, 0.002, 0.4).any()
+    # with a speed: the mean over the same window must reach min_speed (a hop in place does not)
+    speed = np.linspace(0.0, 3.0, 300)
+    for window, dt in ((0.0, 0.002), (0.1, 0.002), (0.05, 0.01)):
+        L = int(round(window / dt))
+        near = np.array([flight[max(i - L, 0) : i + L + 1].any() for i in range(300)])
+        pad = np.r_[np.full(L, speed[0]), speed, np.full(L, speed[-1])]
+        mean = np.array([pad[i : i + 2 * L + 1].mean() for i in range(300)])
+        np.testing.assert_array_equal(running_steps(st, dt, window, speed, 1.5), near & (mean >= 1.5))
+    assert not running_steps(st, 0.002, 0.1, np.full(300, 1.0), 1.2).any()
 
 
 @pytest.mark.parametrize("run_gain, tracked", [(1.5, True), (0.6, False)])

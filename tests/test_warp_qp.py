@@ -664,8 +664,8 @@ def test_ddim_hook_projects_batch_with_the_warp_qp(mdm_joint_batch):
 
 def test_running_steps_reach_the_device_as_bit_30_of_the_support_bits():
     """``qp_tables``: bit RUN_BIT (30) of ``sup_bits`` is ``trackers.qp.running_steps`` of the
-    schedule (the run forward gain's switch in ``_qp_setup``), and the contact bodies' bits below
-    it are unchanged; a procedural run has flight steps, a walk none."""
+    schedule and the root's horizontal speed (the run forward gain's switch in ``_qp_setup``), and
+    the contact bodies' bits below it are unchanged; a procedural run (3 m/s) runs, a walk not."""
     from physproj.trackers import contact_schedule, model_layout
     from physproj.trackers.qp import running_steps
     from physproj.warp.qp import RUN_BIT, qp_tables
@@ -675,7 +675,9 @@ def test_running_steps_reach_the_device_as_bit_30_of_the_support_bits():
         sched = contact_schedule(hum.model, ref)
         opts = QPOptions()
         qt = qp_tables(hum.model, model_layout(hum.model), ref, sched, opts)
-        want = running_steps(sched.steps, ref.dt, opts.gains.run_window)
+        lay = model_layout(hum.model)
+        speed = np.linalg.norm(ref.qvel[:, list(lay.root_dofs[:2])], axis=1)
+        want = running_steps(sched.steps, ref.dt, opts.gains.run_window, speed, opts.gains.run_speed)
         assert bool(want.any()) == runs
         np.testing.assert_array_equal((qt.sup_bits >> RUN_BIT) & 1, want.astype(np.int64))
         body_bits = qt.sup_bits & ((1 << RUN_BIT) - 1)

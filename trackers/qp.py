@@ -157,15 +157,20 @@ class QPGains:
     foot behind the CoM cannot brake without pitching forward; stepping further ahead when too
     fast is the only way back (Raibert's foot placement).
     ``step_adjust_forward_run``: the forward gain where the reference runs: a flight phase (no
-    contact body scheduled) lies within ``run_window`` seconds of the step (:func:`running_steps`);
-    walks keep ``step_adjust_forward``. Session 10: a run's stance added forward speed that the
+    contact body scheduled) lies within ``run_window`` seconds of the step and the reference root's
+    horizontal speed, averaged over that window, is at least ``run_speed`` m/s
+    (:func:`running_steps`); walks, jumps in place, hops and rolls keep ``step_adjust_forward``. Session 10: a run's stance added forward speed that the
     0.6 gain's footfalls could not take back (a 10-run subset of each sweep set: 2/10 and 5/10
     tracked to the end; vertical and CoM gains, stance and pose weights changed nothing there),
     while 1.4 everywhere tracked 7/10 + 7/10 runs but made 6 walks fall. Sweep sets a / b,
     tracked to the end (mean fraction), forward 0.6 at walks: run gain 0.6 (before) 27/50
     (0.792) + 24/34 (0.869); 1.0: 30 + 24; 1.2: 32 + 25; 1.4: 34 + 27; **1.5: 36/50 (0.870) +
     27/34 (0.929)**; 1.6: 35 + 27; 1.8: 30 + 27; 1.4 with window 0.2 / 0.8 s: 34 + 25 / 32 + 27.
-    Mean deviation of the tracked clips 89 / 89 -> 115 / 94 mm (more runs among them).
+    Mean deviation of the tracked clips 89 / 89 -> 115 / 94 mm (more runs among them). Without
+    the speed test the projection benchmark lost CMU 01_01 (jumps, 0.7 m/s) and DeepMimic's roll
+    (0.65 m/s); with ``run_speed`` 1.2 (the default; runs move at 1.8-3.7 m/s): 35/50 (0.857) +
+    27/34 (0.941), the DeepMimic kick no longer tracked (it hops at 0.9 m/s) and walk_to_ready_mirror
+    0.70 tracked instead of 0.29.
     ``anchor``: fraction of the stance feet's horizontal offset from the reference added to the
     CoM, root and swing targets; ``anchor_tau``: its low-pass time constant (s);
     ``anchor_swing``: the fraction of that offset the swing-foot targets take (the CoM and root
@@ -203,6 +208,7 @@ class QPGains:
     step_adjust_forward: float = 0.6
     step_adjust_forward_run: float = 1.5
     run_window: float = 0.4
+    run_speed: float = 1.2
     anchor: float = 1.0
     anchor_tau: float = 0.1
     anchor_swing: float = 0.8
@@ -254,16 +260,25 @@ class QPSolution:
     status: str
 
 
-def running_steps(steps: np.ndarray, dt: float, window: float) -> np.ndarray:
-    """``(N,)`` bool: a flight phase (no contact body scheduled) of the schedule ``steps (N, B)``
-    lies within ``window`` seconds of simulation step ``i``: the reference runs (or hops) there,
-    and the swing foot's forward placement takes ``QPGains.step_adjust_forward_run``."""
+def running_steps(steps: np.ndarray, dt: float, window: float, speed: np.ndarray | None = None, min_speed: float = 0.0) -> np.ndarray:
+    """``(N,)`` bool: where the reference runs. A flight phase (no contact body scheduled) of the
+    schedule ``steps (N, B)`` lies within ``window`` seconds of simulation step ``i`` and, when
+    ``speed (N,)`` (the reference root's horizontal speed, m/s) is given, its mean over the same
+    window is at least ``min_speed``: jumps in place, hops and rolls have flight phases too, and
+    the run forward gain of :class:`QPGains` (``step_adjust_forward_run``) is for runs."""
     flight = ~np.asarray(steps, bool).any(axis=1)
-    if window <= 0 or not flight.any():
-        return flight
-    from scipy.ndimage import maximum_filter1d
+    L = int(round(window / dt)) if window > 0 else 0
+    out = flight
+    if L and flight.any():
+        from scipy.ndimage import maximum_filter1d
 
-    return maximum_filter1d(flight.astype(np.uint8), size=2 * int(round(window / dt)) + 1, mode="nearest").astype(bool)
+        out = maximum_filter1d(flight.astype(np.uint8), size=2 * L + 1, mode="nearest").astype(bool)
+    if speed is not None and min_speed > 0:
+        from scipy.ndimage import uniform_filter1d
+
+        sp = np.asarray(speed, float)
+        out = out & ((uniform_filter1d(sp, size=2 * L + 1, mode="nearest") if L else sp) >= min_speed)
+    return out
 
 
 def _rot_err(q_ref: np.ndarray, q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -316,7 +331,10 @@ class QPController:
         self.sched = schedule
         self.w = weights or QPWeights()
         self.g = gains or QPGains()
-        self.running = running_steps(schedule.steps, reference.dt, self.g.run_window)
+        self.running = running_steps(
+            schedule.steps, reference.dt, self.g.run_window,
+            np.linalg.norm(np.asarray(reference.qvel)[:, list(layout.root_dofs[:2])], axis=1), self.g.run_speed,
+        )
         self.solver = solver
         self.tol = float(contact_tol)
         self.ctrl_every = int(ctrl_every)

@@ -16,7 +16,7 @@ the device tables each; ``K`` control steps, ``B`` contact bodies)::
                                    acceleration (world); ref_quat (K, B, 4) their orientation
     ref_low (N, B)                 their lowest geom point in the reference (grounding of swing targets)
     sup_bits (N,)                  bit k: body k scheduled down or landing within early_contact; bit
-                                   RUN_BIT (30): the reference runs there (trackers.qp.running_steps)
+                                   RUN_BIT (30): the reference runs there (QPController.running)
     cb_body (B,)                   their body ids
     w_dof, kp_dof, kd_dof (nv,)    pose-task weight and PD gains per dof (root rows: root task)
     pts_body (P,), pts_local (P, 3), pts_col (P,), pts_kind (P,), pts_geom (P,)   candidate support
@@ -38,7 +38,7 @@ from physproj.errors import UsageError
 from physproj.trackers.base import SAFE_QVEL, ModelLayout
 from physproj.trackers.contacts import ContactSchedule
 from physproj.trackers.pd import floor_friction
-from physproj.trackers.qp import QPController, QPGains, QPWeights, flags_within, running_steps
+from physproj.trackers.qp import QPController, QPGains, QPWeights, flags_within
 from physproj.trackers.reference import Reference
 
 RUN_BIT = 30  # sup_bits: the bit after the contact bodies' (at most 30) that marks running steps
@@ -228,7 +228,7 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
     c = ctl.cache
     sup = steps | flags_within(steps, int(round(g.early_contact / ref.dt)))
     bit = np.int64(1) << np.arange(steps.shape[1], dtype=np.int64)
-    run = running_steps(steps, ref.dt, g.run_window).astype(np.int64) << RUN_BIT
+    run = ctl.running.astype(np.int64) << RUN_BIT
     return QPTables(
         ref_qvel=np.clip(vr, -SAFE_QVEL[1], SAFE_QVEL[1]),
         ref_qacc=np.where(wild, 0.0, np.asarray(ref.qacc, float)),
