@@ -156,21 +156,19 @@ class QPGains:
     alone with forward 0: 1/10 runs, forward 0.6 in stance only: 25/50). A runner that lands its
     foot behind the CoM cannot brake without pitching forward; stepping further ahead when too
     fast is the only way back (Raibert's foot placement).
-    ``step_adjust_forward_run``: the forward gain where the reference runs: a flight phase (no
-    contact body scheduled) lies within ``run_window`` seconds of the step and the reference root's
-    horizontal speed, averaged over that window, is at least ``run_speed`` m/s
-    (:func:`running_steps`); walks, jumps in place, hops and rolls keep ``step_adjust_forward``. Session 10: a run's stance added forward speed that the
-    0.6 gain's footfalls could not take back (a 10-run subset of each sweep set: 2/10 and 5/10
-    tracked to the end; vertical and CoM gains, stance and pose weights changed nothing there),
-    while 1.4 everywhere tracked 7/10 + 7/10 runs but made 6 walks fall. Sweep sets a / b,
-    tracked to the end (mean fraction), forward 0.6 at walks: run gain 0.6 (before) 27/50
-    (0.792) + 24/34 (0.869); 1.0: 30 + 24; 1.2: 32 + 25; 1.4: 34 + 27; **1.5: 36/50 (0.870) +
-    27/34 (0.929)**; 1.6: 35 + 27; 1.8: 30 + 27; 1.4 with window 0.2 / 0.8 s: 34 + 25 / 32 + 27.
-    Mean deviation of the tracked clips 89 / 89 -> 115 / 94 mm (more runs among them). Without
-    the speed test the projection benchmark lost CMU 01_01 (jumps, 0.7 m/s) and DeepMimic's roll
-    (0.65 m/s); with ``run_speed`` 1.2 (the default; runs move at 1.8-3.7 m/s): 35/50 (0.857) +
-    27/34 (0.941), the DeepMimic kick no longer tracked (it hops at 0.9 m/s) and walk_to_ready_mirror
-    0.70 tracked instead of 0.29.
+    ``step_adjust_forward_run``: the forward gain where the reference runs (:func:`running_steps`:
+    a flight phase, no contact body scheduled, within ``run_window`` seconds of the step, and the
+    reference root's horizontal speed, averaged over that window, at least ``run_speed`` m/s);
+    walks, jumps in place, hops and rolls keep ``step_adjust_forward``. Session 10: a run's stances
+    added forward speed that the 0.6 gain's footfalls could not take back (the 10 runs of each
+    sweep set: 2 + 5 tracked to the end; CoM and root gains, damping, stance and pose weights
+    changed nothing there); 1.4 everywhere tracked 7 + 7 runs but made 6 walks and turns fall.
+    Sweep sets a / b, tracked to the end (mean fraction), walks at 0.6: run gain 0.6 (before)
+    27/50 (0.792) + 24/34 (0.869); 1.0: 30 + 24; 1.2: 32 + 25; 1.4: 34 + 27; 1.5: 36 + 27; 1.6:
+    35 + 27; 1.8: 30 + 27 (all without the speed test); with ``run_speed`` 1.2 (runs move at
+    1.8-3.7 m/s; without it the projection benchmark lost CMU 01_01, jumps at 0.7 m/s, and
+    DeepMimic's roll, 0.65 m/s): **35/50 (0.857) + 27/34 (0.941)**. Mean deviation of the tracked
+    clips 106 / 94 mm against 89 / 89 (runs are among them now).
     ``anchor``: fraction of the stance feet's horizontal offset from the reference added to the
     CoM, root and swing targets; ``anchor_tau``: its low-pass time constant (s);
     ``anchor_swing``: the fraction of that offset the swing-foot targets take (the CoM and root

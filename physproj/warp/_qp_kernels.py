@@ -31,10 +31,10 @@ reference quantity is read through the world's re-anchoring transform ``shift`` 
 monitor's re-plans, :func:`._kernels._xf_point`). As in the CPU QP: the CoM and root targets move by
 the low-passed offset of the stance feet from their reference positions (support anchoring, state
 ``anchor``); the swing targets by ``anchor_swing`` of it plus the capture-point shift (sideways
-``step_adjust``, forward ``step_forward``, or ``step_forward_run`` where ``sup_bits``' bit 30 marks
-the reference running, capped at ``step_max``; also in flight with ``flight_adjust``), grounded (a scheduled foot 2 mm into the floor). The joint torques follow from
-the joint rows, ``tau = (M qacc + c - sum_p J_p^T f_p)_joints``. ``Jdot qvel`` is MuJoCo Warp's
-``jac_dot_dof``. Not modelled: the CPU QP's weak angular-momentum task (weight 0.05) and its torque
+``step_adjust``, forward ``step_forward``, or ``step_forward_run`` where ``sup_bits``' bit 30
+marks the reference running, capped at ``step_max``; also in flight with ``flight_adjust``),
+grounded (a scheduled foot 2 mm into the floor). The joint torques follow from the joint rows,
+``tau = (M qacc + c - sum_p J_p^T f_p)_joints``. ``Jdot qvel`` is MuJoCo Warp's ``jac_dot_dof``. Not modelled: the CPU QP's weak angular-momentum task (weight 0.05) and its torque
 regularisation (1e-8 per (N m)^2).
 
 Solve, exactly for the qacc part: with ``H = diag(w) + w_q I + w_st sum J_p^T J_p + w_sw sum J_b^T
