@@ -34,8 +34,9 @@ the low-passed offset of the stance feet from their reference positions (support
 ``step_adjust``, forward ``step_forward``, or ``step_forward_run`` where ``sup_bits``' bit 30
 marks the reference running, capped at ``step_max``; also in flight with ``flight_adjust``),
 grounded (a scheduled foot 2 mm into the floor). The joint torques follow from the joint rows,
-``tau = (M qacc + c - sum_p J_p^T f_p)_joints``. ``Jdot qvel`` is MuJoCo Warp's ``jac_dot_dof``. Not modelled: the CPU QP's weak angular-momentum task (weight 0.05) and its torque
-regularisation (1e-8 per (N m)^2).
+``tau = (M qacc + c - sum_p J_p^T f_p)_joints``. ``Jdot qvel`` is MuJoCo Warp's ``jac_dot_dof``.
+Not modelled: the CPU QP's weak angular-momentum task (weight 0.05) and its torque regularisation
+(1e-8 per (N m)^2).
 
 Solve, exactly for the qacc part: with ``H = diag(w) + w_q I + w_st sum J_p^T J_p + w_sw sum J_b^T
 J_b`` (factored ``L^T D L`` on the kinematic tree's sparsity, as MuJoCo factors ``M``:
