@@ -101,7 +101,7 @@ def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp(run
     model, ref = run_reference
     # session-2 gains, under which the premise holds (the QP falls and the MPC's hand-over
     # carries it further); the stitching is what is tested, not the gains (the defaults track it)
-    opts = {"gains": QPGains(step_adjust=0.5, step_adjust_max=0.25, step_adjust_forward=0.0, flight_adjust=False)}
+    opts = {"gains": QPGains(step_adjust=0.5, step_adjust_max=0.25, step_adjust_forward=0.0, step_adjust_forward_run=0.0, flight_adjust=False)}
     qp = track(model, ref, method="qp", **opts)
     assert not qp.success  # the premise: the QP alone falls on this run
     hy = track_hybrid(model, ref, 0, opts)
@@ -126,16 +126,16 @@ def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp(run
 
 def test_foot_placement_in_flight_keeps_a_run_on_its_feet(run_reference):
     """A runner's next footfall is placed in flight: with the capture-point step adjustment active
-    then, and forward too (QPGains.flight_adjust, step_adjust_forward 0.6), the QP tracks the
-    procedural run to the end; with the adjustment only while a foot stands and sideways only
-    (the session-3 gains) it speeds up stance by stance and falls."""
+    then, and forward too (QPGains.flight_adjust; step_adjust_forward_run 1.5 where the reference
+    runs, as here), the QP tracks the procedural run to the end; with the adjustment only while a
+    foot stands and sideways only (the session-3 gains) it speeds up stance by stance and falls."""
     from physproj.trackers import track
     from physproj.trackers.qp import QPGains
 
     model, ref = run_reference
     now = track(model, ref, method="qp")
     assert now.success, now.fail_reason
-    before = track(model, ref, method="qp", gains=QPGains(step_adjust_forward=0.0, flight_adjust=False))
+    before = track(model, ref, method="qp", gains=QPGains(step_adjust_forward=0.0, step_adjust_forward_run=0.0, flight_adjust=False))
     assert not before.success and before.frames_tracked < now.frames_tracked
     assert now.residual_force_max == 0.0
 
