@@ -674,8 +674,8 @@ def test_running_steps_reach_the_device_as_bit_30_of_the_support_bits():
         hum, ref = _clip(kind, 1.0)
         sched = contact_schedule(hum.model, ref)
         opts = QPOptions()
-        qt = qp_tables(hum.model, model_layout(hum.model), ref, sched, opts)
         lay = model_layout(hum.model)
+        qt = qp_tables(hum.model, lay, ref, sched, opts)
         speed = np.linalg.norm(ref.qvel[:, list(lay.root_dofs[:2])], axis=1)
         want = running_steps(sched.steps, ref.dt, opts.gains.run_window, speed, opts.gains.run_speed)
         assert bool(want.any()) == runs

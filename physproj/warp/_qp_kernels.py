@@ -31,8 +31,9 @@ reference quantity is read through the world's re-anchoring transform ``shift`` 
 monitor's re-plans, :func:`._kernels._xf_point`). As in the CPU QP: the CoM and root targets move by
 the low-passed offset of the stance feet from their reference positions (support anchoring, state
 ``anchor``); the swing targets by ``anchor_swing`` of it plus the capture-point shift (sideways
-``step_adjust``, forward ``step_forward``, or ``step_forward_run`` where ``sup_bits``' bit 30
-marks the reference running, capped at ``step_max``; also in flight with ``flight_adjust``),
+``step_adjust``, forward ``step_forward``, or ``step_forward_run`` where ``sup_bits``' bit
+``RUN_BIT`` marks the reference running, capped at ``step_max``; also in flight with
+``flight_adjust``),
 grounded (a scheduled foot 2 mm into the floor). The joint torques follow from the joint rows,
 ``tau = (M qacc + c - sum_p J_p^T f_p)_joints``. ``Jdot qvel`` is MuJoCo Warp's ``jac_dot_dof``.
 Not modelled: the CPU QP's weak angular-momentum task (weight 0.05) and its torque regularisation
@@ -94,6 +95,9 @@ from ._kernels import (
     _xf_quat,
     _xf_vec,
 )
+from .qp import RUN_BIT as _RUN_BIT
+
+RUN_BIT = wp.constant(_RUN_BIT)  # the bit of ``sup_bits`` that marks the reference running
 
 @wp.func
 def _cholesky(A: wp.array3d(dtype=float), w: int, n: int):
@@ -747,7 +751,7 @@ def _qp_setup(
         es = sx * ex + sy * ey
         ef = fx * ex + fy * ey
         kf = step_forward
-        if (sbits >> 30) & 1 != 0:  # RUN_BIT (physproj.warp.qp): the reference runs here
+        if (sbits >> RUN_BIT) & 1 != 0:  # the reference runs here
             kf = step_forward_run
         shx = step_adjust * sx * es + kf * fx * ef
         shy = step_adjust * sy * es + kf * fy * ef
