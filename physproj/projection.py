@@ -96,9 +96,18 @@ HYBRID_BACKUP_S = 0.3
 HYBRID_MPC_S = 1.0
 #: Hand-overs per clip before the hybrid gives up.
 HYBRID_MAX_SWITCHES = 8
+#: MPC runs per hand-over start, each with its own noise seed (:func:`mpc_seed`), until one tracks
+#: its whole span: the sampling MPC is stochastic, and one plan's luck decides a flip's landing.
+HYBRID_MPC_SEEDS = 3
 
 
-def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, backup_s: float = HYBRID_BACKUP_S, mpc_s: float = HYBRID_MPC_S, max_switches: int = HYBRID_MAX_SWITCHES) -> Any:
+def mpc_seed(seed: int, k: int) -> int:
+    """The noise seed of the ``k``-th MPC run (0: ``seed`` itself) of a hand-over start: distinct
+    for every ``(seed, k)`` and fixed by them, so the result stays deterministic per seed."""
+    return int(seed) if k == 0 else int(np.random.SeedSequence([int(seed), int(k)]).generate_state(1)[0])
+
+
+def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, backup_s: float = HYBRID_BACKUP_S, mpc_s: float = HYBRID_MPC_S, max_switches: int = HYBRID_MAX_SWITCHES, mpc_seeds: int = HYBRID_MPC_SEEDS) -> Any:
     """``qp+mpc``: the QP tracks; where it fails, the sampling MPC takes over for a while.
 
     When the QP fails at step ``f``, the simulation goes back to its own state at
@@ -122,6 +131,7 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
     """
     from .trackers import track
 
+    t_start = time.perf_counter()
     N = ref.num_steps
     back = max(1, int(round(backup_s / ref.dt)))
     span = max(1, int(round(mpc_s / ref.dt)))
@@ -170,15 +180,18 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
             # as re-planning does: the rest of the reference turned and moved on the floor to start
             # where the humanoid is, so the MPC is not asked to win back the QP's drift at once
             cur = _reanchored(cur, s1 - base, init[0])
-            mp = track(model, cur.slice_steps(0, stop - s1), method="mpc", seed=seed, **opts)
             switches += 1
-            cand = (s1, stop, mp, cand_pieces, cand_anchors + [(s1, cur)])
+            for k in range(max(1, int(mpc_seeds))):
+                mp = track(model, cur.slice_steps(0, stop - s1), method="mpc", seed=mpc_seed(seed, k), **opts)
+                cand = (s1, stop, mp, cand_pieces, cand_anchors + [(s1, cur)])
+                if mp.success:
+                    break
+                reach = s1 + int(mp.fail_step or 0)
+                if reach > fail and (partial is None or reach > partial[0] + int(partial[2].fail_step or 0)):
+                    partial = cand  # failed, but further than the QP did
             if mp.success:  # tracked its whole span: take the earliest such start
                 chosen = cand
                 break
-            reach = s1 + int(mp.fail_step or 0)
-            if reach > fail and (partial is None or reach > partial[0] + int(partial[2].fail_step or 0)):
-                partial = cand  # failed, but further than the QP did
         chosen = chosen or partial
         if chosen is None:
             # no hand-over got further than the QP: keep the QP's run to its own failure
@@ -195,8 +208,9 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
         init = (mp.qpos[used].copy(), mp.qvel[used].copy())
         start = floor = s1 + used
     last, s_last, _ = pieces[-1]
+    wall = time.perf_counter() - t_start  # with the MPC runs that were not kept
     if len(pieces) == 1:
-        return last
+        return dataclasses.replace(last, wall_s=wall)
     pieces = [p for p in pieces if p[2] > 0]
     cat = lambda name: np.concatenate([getattr(r, name)[:n] for r, _, n in pieces], axis=0)  # noqa: E731
     reason = last.fail_reason
@@ -220,7 +234,7 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
         worst_deviation=max(r.worst_deviation for r, _, _ in pieces),
         residual_force_max=max(r.residual_force_max for r, _, _ in pieces),
         residual_torque_max=max(r.residual_torque_max for r, _, _ in pieces),
-        wall_s=sum(r.wall_s for r, _, _ in pieces),
+        wall_s=wall,
         info={**dict(last.info), "segments": [(r.method, s0, n) for r, s0, n in pieces]},
     )
 
