@@ -96,8 +96,14 @@ HYBRID_BACKUP_S = 0.3
 HYBRID_MPC_S = 1.0
 #: Hand-overs per clip before the hybrid gives up.
 HYBRID_MAX_SWITCHES = 8
-#: MPC runs per hand-over start, each with its own noise seed (:func:`mpc_seed`), until one tracks
-#: its whole span: the sampling MPC is stochastic, and one plan's luck decides a flip's landing.
+#: Where ``qp+mpc`` fails, it runs once more (a new forward simulation from the clip's start, a
+#: separate :class:`Attempt`) with up to this many MPC noise seeds per hand-over start
+#: (:func:`mpc_seed`; :func:`track_hybrid` ``mpc_seeds``): the sampling MPC is stochastic, and
+#: one plan's luck decides a flip's landing. Session 14: the DeepMimic roll's optimum is tracked
+#: to the end with seed 1 and with the restarts, not with seed 0. Not in place of the first run: a
+#: hand-over that another seed carries through commits the run to it, and the DeepMimic spin,
+#: tracked with one seed per hand-over (its first run fails, re-plans and recovers), fails with
+#: three.
 HYBRID_MPC_SEEDS = 3
 
 
@@ -107,7 +113,7 @@ def mpc_seed(seed: int, k: int) -> int:
     return int(seed) if k == 0 else int(np.random.SeedSequence([int(seed), int(k)]).generate_state(1)[0])
 
 
-def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, backup_s: float = HYBRID_BACKUP_S, mpc_s: float = HYBRID_MPC_S, max_switches: int = HYBRID_MAX_SWITCHES, mpc_seeds: int = HYBRID_MPC_SEEDS) -> Any:
+def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, backup_s: float = HYBRID_BACKUP_S, mpc_s: float = HYBRID_MPC_S, max_switches: int = HYBRID_MAX_SWITCHES, mpc_seeds: int = 1) -> Any:
     """``qp+mpc``: the QP tracks; where it fails, the sampling MPC takes over for a while.
 
     When the QP fails at step ``f``, the simulation goes back to its own state at
@@ -125,9 +131,12 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
     ``mpc_s`` is kept; where none does, the one that got furthest, if further than the QP
     (session 13, the DeepMimic cartwheel's optimum: drifts at 2.10 and 2.32 s, a fall at 2.38 s;
     the MPC from 0.3 s before the fall fails sooner, from 0.3 s before the first drift it tracks
-    to the end; the DeepMimic spin needs the last start). Each hand-over re-anchors the
-    reference the same way. Returns a TrackResult whose ``info["segments"]`` lists ``(method,
-    start step, steps)``; its ``method`` is ``"qp+mpc"`` once the MPC was used.
+    to the end; the DeepMimic spin needs the last start). With ``mpc_seeds`` > 1, where no start
+    tracks its span with the clip's seed, every start is tried again with the next noise seed
+    (:func:`mpc_seed`), up to ``mpc_seeds`` in all, before the furthest failure is taken. Each
+    hand-over re-anchors the reference the same way. Returns a TrackResult whose
+    ``info["segments"]`` lists ``(method, start step, steps)``; its ``method`` is ``"qp+mpc"``
+    once the MPC was used.
     """
     from .trackers import track
 
@@ -170,7 +179,10 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
         starts = sorted({max(floor, first_drift - back), max(floor, fail - back), max(start, fail - back)})
         saved = (list(pieces), list(anchors))
         chosen = partial = None
-        for s1 in (k for k in starts if k < N - 1):
+        # seed-major: every start with the clip's seed first (earliest first), then every start
+        # again with the next noise seed, and so on
+        tries = [(k, s1) for k in range(max(1, int(mpc_seeds))) for s1 in starts if s1 < N - 1]
+        for k, s1 in tries:
             cand_pieces, init = _cut_pieces(saved[0] + [(qp, start, qp.num_steps)], s1)
             cand_anchors = [a for a in saved[1] if a[0] <= s1]
             base, cur = cand_anchors[-1]
@@ -180,18 +192,16 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
             # as re-planning does: the rest of the reference turned and moved on the floor to start
             # where the humanoid is, so the MPC is not asked to win back the QP's drift at once
             cur = _reanchored(cur, s1 - base, init[0])
-            switches += 1
-            for k in range(max(1, int(mpc_seeds))):
-                mp = track(model, cur.slice_steps(0, stop - s1), method="mpc", seed=mpc_seed(seed, k), **opts)
-                cand = (s1, stop, mp, cand_pieces, cand_anchors + [(s1, cur)])
-                if mp.success:
-                    break
-                reach = s1 + int(mp.fail_step or 0)
-                if reach > fail and (partial is None or reach > partial[0] + int(partial[2].fail_step or 0)):
-                    partial = cand  # failed, but further than the QP did
-            if mp.success:  # tracked its whole span: take the earliest such start
+            mp = track(model, cur.slice_steps(0, stop - s1), method="mpc", seed=mpc_seed(seed, k), **opts)
+            if k == 0:
+                switches += 1
+            cand = (s1, stop, mp, cand_pieces, cand_anchors + [(s1, cur)])
+            if mp.success:  # tracked its whole span: take the first such (start, seed)
                 chosen = cand
                 break
+            reach = s1 + int(mp.fail_step or 0)
+            if reach > fail and (partial is None or reach > partial[0] + int(partial[2].fail_step or 0)):
+                partial = cand  # failed, but further than the QP did
         chosen = chosen or partial
         if chosen is None:
             # no hand-over got further than the QP: keep the QP's run to its own failure
@@ -305,11 +315,11 @@ def check_options(methods: tuple[str, ...], options: dict[str, Any]) -> None:
         raise UsageError(f"unknown tracker option(s) {', '.join(bad)} for {'/'.join(methods)}; valid: {', '.join(sorted(names))}")
 
 
-def _track(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any]) -> Any:
+def _track(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any], mpc_seeds: int = 1) -> Any:
     from .trackers import track
 
     if method == "qp+mpc":
-        return track_hybrid(model, ref, seed, options)
+        return track_hybrid(model, ref, seed, options, mpc_seeds=mpc_seeds)
     opts = tracker_options(method, options)
     if method == "pd+residual":
         opts.pop("residual", None)
@@ -371,13 +381,13 @@ def _reanchored(ref: Any, start: int, q_sim: np.ndarray) -> Any:
     return dataclasses.replace(sub, qpos=move(sub.qpos), qpos_frames=move(sub.qpos_frames), qvel=turn(sub.qvel), qacc=turn(sub.qacc))
 
 
-def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any], max_replans: int = 25) -> tuple[Any, int]:
+def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any], max_replans: int = 25, mpc_seeds: int = 1) -> tuple[Any, int]:
     """Track ``ref``; when the humanoid drifts from the reference without falling, re-plan.
 
     Re-planning restarts the same tracker from the simulated state at the failure, on the rest of
     the reference turned and moved on the floor so its root starts where the humanoid is. The stitched
     trajectory is still one forward simulation (each segment starts from the previous one's
-    state). Returns ``(TrackResult, replans)``.
+    state). ``mpc_seeds``: of ``qp+mpc``, :func:`track_hybrid`'s. Returns ``(TrackResult, replans)``.
     """
     segs = []
     start = 0
@@ -388,7 +398,7 @@ def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options:
         opts = dict(options)
         if init_q is not None:
             opts.update(init_qpos=init_q, init_qvel=init_v)
-        tr = _track(method, model, sub, seed, opts)
+        tr = _track(method, model, sub, seed, opts, mpc_seeds)
         segs.append(tr)
         reason = tr.fail_reason or ""
         fs = tr.fail_step
@@ -758,9 +768,12 @@ def _track_chain(chain: Sequence[str], model: Any, ref: Any, seed: int, options:
     not end the chain: the first accepted success wins, else the success that drifted least,
     else the run that got furthest."""
     best, best_method = None, chain[0]
-    for m in chain:
-        tr, replans = track_with_replanning(m, model, ref, seed, dict(options))
-        attempts.append(Attempt(label + m, bool(tr.success), _input_frames(tr, motion, ref), tr.fail_reason, float(tr.wall_s), replans))
+    runs = [(m, 1) for m in chain]
+    while runs:
+        m, seeds = runs.pop(0)
+        tr, replans = track_with_replanning(m, model, ref, seed, dict(options), mpc_seeds=seeds)
+        note = f"restart: MPC hand-overs with up to {seeds} noise seeds per start" if seeds > 1 else None
+        attempts.append(Attempt(label + m, bool(tr.success), _input_frames(tr, motion, ref), tr.fail_reason, float(tr.wall_s), replans, note))
         if placed is None:
             better = best is None or (tr.success and not best.success) or (not best.success and tr.frames_tracked > best.frames_tracked)
         else:
@@ -769,9 +782,12 @@ def _track_chain(chain: Sequence[str], model: Any, ref: Any, seed: int, options:
             best, best_method = tr, (tr.method if m == "qp+mpc" else m)
         accepted = tr.success and (placed is None or placed(tr))
         if tr.success and not accepted:
-            attempts[-1] = dataclasses.replace(attempts[-1], note=f"tracked to the end, but its root strayed {placed.drift(tr):.2f} m from the input's (auto's bound {placed.bound:.2f} m): went on")
+            went_on = f"tracked to the end, but its root strayed {placed.drift(tr):.2f} m from the input's (auto's bound {placed.bound:.2f} m): went on"
+            attempts[-1] = dataclasses.replace(attempts[-1], note=went_on if note is None else f"{note}; {went_on}")
         if accepted:
             break
+        if m == "qp+mpc" and seeds == 1 and HYBRID_MPC_SEEDS > 1:
+            runs.insert(0, (m, HYBRID_MPC_SEEDS))  # the restarts: next, before the chain goes on
     assert best is not None
     return best, best_method
 

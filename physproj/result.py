@@ -22,7 +22,8 @@ class Attempt:
     fail_reason: str | None
     wall_s: float
     replans: int = 0
-    #: why ``auto`` went on after this run although it tracked to the end (its placement)
+    #: how the run differed from its method's first (``qp+mpc``'s restarts with more MPC noise
+    #: seeds) and why ``auto`` went on after it although it tracked to the end (its placement)
     note: str | None = None
 
 

@@ -267,6 +267,46 @@ def test_hybrid_backs_up_across_drift_reanchoring_on_the_cartwheel(shared_data):
     assert np.abs(d.qpos[:3] - res.qpos[300, :3]).max() < 2e-3
 
 
+def test_mpc_seeds_of_a_hand_over_are_fixed_and_distinct():
+    """The k-th MPC run of a hand-over start draws its noise from ``mpc_seed(seed, k)``: ``seed``
+    itself first, then seeds fixed by ``(seed, k)`` and distinct across both."""
+    from physproj.projection import HYBRID_MPC_SEEDS, mpc_seed
+
+    assert HYBRID_MPC_SEEDS >= 2
+    assert [mpc_seed(s, 0) for s in (0, 1, 7)] == [0, 1, 7]
+    seeds = {(s, k): mpc_seed(s, k) for s in range(4) for k in range(1, 4)}
+    assert len(set(seeds.values())) == len(seeds)
+    assert all(mpc_seed(s, k) == v for (s, k), v in seeds.items())
+    assert not set(seeds.values()) & set(range(4))
+
+
+def test_hybrid_tries_other_mpc_seeds_on_the_roll_optimum(shared_data):
+    """The DeepMimic roll's optimum (``trajopt+track``): ``qp+mpc`` with the clip's seed at every
+    hand-over falls near the end (at 1.72 s of 2.02; the MPC alone at 1.98, session 13); its
+    restart, with up to HYBRID_MPC_SEEDS noise seeds per hand-over start, tracks the clip to the
+    end (session 14). The result is one forward simulation of its torques."""
+    from physproj.io import load
+
+    f = shared_data / "deepmimic" / "humanoid3d_roll.txt"
+    if not f.is_file():
+        pytest.skip(f"{f} not in the shared data")
+    res = project(load(f)[0], method="trajopt+track", metrics=False)
+    assert res.success, res.fail_reason
+    first, restart = res.attempts[1], res.attempts[2]
+    assert [a.method for a in res.attempts] == ["trajopt", "trajopt+track:qp+mpc", "trajopt+track:qp+mpc"]
+    assert not first.success and first.note is None
+    assert restart.success and restart.note.startswith("restart: MPC hand-overs with up to")
+    assert res.residual_force_max == 0.0 and res.residual_torque_max == 0.0
+    model = mujoco.MjModel.from_xml_string(res.motion.mjcf)
+    d = mujoco.MjData(model)
+    d.qpos[:], d.qvel[:] = res.qpos[0], res.qvel[0]
+    gain = model.actuator_gainprm[:, 0]
+    for i in range(300):
+        d.ctrl[:] = res.torques[i] / gain
+        mujoco.mj_step(model, d)
+    assert np.abs(d.qpos[:3] - res.qpos[300, :3]).max() < 2e-3
+
+
 def test_auto_placement_bound_and_ranking():
     """``auto``'s placement check: the largest step-by-step horizontal root distance to the input's
     reference against max(AUTO_MAX_DRIFT_M, AUTO_MAX_DRIFT_FRACTION x the input root's path);
