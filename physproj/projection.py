@@ -220,7 +220,8 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
     last, s_last, _ = pieces[-1]
     wall = time.perf_counter() - t_start  # with the MPC runs that were not kept
     if len(pieces) == 1:
-        return dataclasses.replace(last, wall_s=wall)
+        # the MPC from the clip's first step on (the QP failed within backup_s) is still qp+mpc
+        return dataclasses.replace(last, wall_s=wall, method="qp+mpc" if last.method == "mpc" else last.method)
     pieces = [p for p in pieces if p[2] > 0]
     cat = lambda name: np.concatenate([getattr(r, name)[:n] for r, _, n in pieces], axis=0)  # noqa: E731
     reason = last.fail_reason
@@ -421,8 +422,11 @@ def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options:
     frames = ref.frames_before_step(steps) if not last.success else int(ref.num_frames)
     # the last segment's reason names its own step; say where that is in the clip
     reason = _globalise(last.fail_reason, sum(cut), ref.dt, note=f", after {replans} re-plan{'s' if replans != 1 else ''}")
+    used = {s.method for s in segs}
     out = dataclasses.replace(
         last,
+        # a re-planned qp+mpc run used the MPC if any segment did (its last may be the QP's or the MPC's)
+        method=("qp+mpc" if used & {"qp+mpc", "mpc"} else "qp") if method == "qp+mpc" else last.method,
         qpos=cat("qpos"),
         qvel=cat("qvel"),
         torques=cat("torques"),

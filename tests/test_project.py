@@ -382,4 +382,5 @@ def test_hybrid_keeps_the_earliest_mpc_start_that_tracks_its_span_on_the_spin(sh
     assert tr.success, tr.fail_reason
     segs = tr.info["segments"]
     assert [s[0] for s in segs].count("mpc") >= 2
+    assert tr.method == "qp+mpc"  # re-planned and stitched: still named for the method that ran
     assert tr.residual_force_max == 0.0
