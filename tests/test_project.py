@@ -170,8 +170,10 @@ def test_trajopt_track_counts_input_frames():
     assert not bad.success
     step = int(re.search(r"step (\d+)", bad.fail_reason).group(1))
     expect = int(np.ceil(step * 0.002 * 20 - 1e-9))
-    # every tracker of the chain was tried; the result is the one that went furthest
-    assert [a.method for a in bad.attempts] == ["trajopt"] + [f"trajopt+track:{m}" for m in ("qp+mpc", "mpc", "pd")]
+    # every tracker of the chain was tried (qp+mpc twice: its restart with more MPC seeds); the
+    # result is the one that went furthest
+    assert [a.method for a in bad.attempts] == ["trajopt"] + [f"trajopt+track:{m}" for m in ("qp+mpc", "qp+mpc", "mpc", "pd")]
+    assert bad.attempts[2].note.startswith("restart: MPC hand-overs with up to 3 noise seeds")
     assert 0 < bad.frames_tracked == max(a.frames_tracked for a in bad.attempts[1:]) == expect < bad.frames
     assert bad.frames_tracked < int(np.ceil(step * 0.002 * 30 - 1e-9))  # not the 30 Hz count
     assert bad.motion.num_frames == expect
@@ -190,11 +192,11 @@ def test_auto_escalates_to_trajopt_track_on_short_clips(monkeypatch):
     assert not P._auto_trajopt(P.retarget_to_humanoid(clip.motion)[0].model, clip.motion)  # 60 > 40 dofs
     monkeypatch.setattr(P, "AUTO_TRAJOPT_MAX_NV", 100)
     res = project(clip.motion, metrics=False, criteria=crit)
-    chain = ["qp+mpc", "mpc", "pd"]
+    chain = ["qp+mpc", "qp+mpc", "mpc", "pd"]  # qp+mpc and its restart with more MPC seeds
     # two optimisations (with and without the force smoothing), each tracked by the whole chain
     tt = ["trajopt"] + [f"trajopt+track:{m}" for m in chain]
     assert [a.method for a in res.attempts] == chain + tt + tt
-    assert res.attempts[3].success and res.attempts[7].success and not res.success
+    assert res.attempts[4].success and res.attempts[9].success and not res.success
     # the result is the attempt that got furthest, in input frames
     assert res.frames_tracked == max(a.frames_tracked for a in res.attempts if a.method != "trajopt")
     monkeypatch.setattr(P, "AUTO_TRAJOPT_MAX_S", 0.5)  # the clip is 0.6 s long
