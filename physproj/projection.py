@@ -107,13 +107,36 @@ HYBRID_MAX_SWITCHES = 8
 HYBRID_MPC_SEEDS = 3
 
 
+def _memo_track(memo: dict | None, model: Any, ref: Any, method: str, seed: int, opts: dict[str, Any]) -> Any:
+    """``track(model, ref, method=..., seed=..., **opts)``, looked up in ``memo`` first (None: no
+    memo). The key is the reference's content, the method, the seed and the start state; the other
+    options must be the same for every call on one memo (they are: one chain's). A tracker run is
+    deterministic in these, so ``qp+mpc``'s restart takes its prefix (every run up to the first
+    hand-over whose starts all failed with the clip's seed) from the first run instead of
+    simulating it again."""
+    from .trackers import track
+
+    if memo is None:
+        return track(model, ref, method=method, seed=seed, **opts)
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    for a in (ref.qpos_frames, ref.qpos, ref.qvel, ref.qacc, opts.get("init_qpos"), opts.get("init_qvel")):
+        h.update(b"-" if a is None else np.ascontiguousarray(a, dtype=float).tobytes())
+    key = (method, int(seed), float(ref.fps), float(ref.dt), ref.qpos.shape, h.hexdigest())
+    out = memo.get(key)
+    if out is None:
+        out = memo[key] = track(model, ref, method=method, seed=seed, **opts)
+    return out
+
+
 def mpc_seed(seed: int, k: int) -> int:
     """The noise seed of the ``k``-th MPC run (0: ``seed`` itself) of a hand-over start: distinct
     for every ``(seed, k)`` and fixed by them, so the result stays deterministic per seed."""
     return int(seed) if k == 0 else int(np.random.SeedSequence([int(seed), int(k)]).generate_state(1)[0])
 
 
-def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, backup_s: float = HYBRID_BACKUP_S, mpc_s: float = HYBRID_MPC_S, max_switches: int = HYBRID_MAX_SWITCHES, mpc_seeds: int = 1) -> Any:
+def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, backup_s: float = HYBRID_BACKUP_S, mpc_s: float = HYBRID_MPC_S, max_switches: int = HYBRID_MAX_SWITCHES, mpc_seeds: int = 1, memo: dict | None = None) -> Any:
     """``qp+mpc``: the QP tracks; where it fails, the sampling MPC takes over for a while.
 
     When the QP fails at step ``f``, the simulation goes back to its own state at
@@ -134,7 +157,8 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
     to the end; the DeepMimic spin needs the last start). With ``mpc_seeds`` > 1, where no start
     tracks its span with the clip's seed, every start is tried again with the next noise seed
     (:func:`mpc_seed`), up to ``mpc_seeds`` in all, before the furthest failure is taken. Each
-    hand-over re-anchors the reference the same way. Returns a TrackResult whose
+    hand-over re-anchors the reference the same way. ``memo``: a dict shared by runs of one chain
+    (:func:`_memo_track`). Returns a TrackResult whose
     ``info["segments"]`` lists ``(method, start step, steps)``; its ``method`` is ``"qp+mpc"``
     once the MPC was used.
     """
@@ -156,7 +180,7 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
         if init is not None:
             opts.update(init_qpos=init[0], init_qvel=init[1])
         sub = cur if start == base else cur.slice_steps(start - base)
-        qp = track(model, sub, method="qp", seed=seed, **opts)
+        qp = _memo_track(memo, model, sub, "qp", seed, opts)
         if qp.success or qp.fail_step is None or switches >= max_switches:
             pieces.append((qp, start, qp.num_steps))
             break
@@ -192,7 +216,7 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
             # as re-planning does: the rest of the reference turned and moved on the floor to start
             # where the humanoid is, so the MPC is not asked to win back the QP's drift at once
             cur = _reanchored(cur, s1 - base, init[0])
-            mp = track(model, cur.slice_steps(0, stop - s1), method="mpc", seed=mpc_seed(seed, k), **opts)
+            mp = _memo_track(memo, model, cur.slice_steps(0, stop - s1), "mpc", mpc_seed(seed, k), opts)
             if k == 0:
                 switches += 1
             cand = (s1, stop, mp, cand_pieces, cand_anchors + [(s1, cur)])
@@ -316,11 +340,11 @@ def check_options(methods: tuple[str, ...], options: dict[str, Any]) -> None:
         raise UsageError(f"unknown tracker option(s) {', '.join(bad)} for {'/'.join(methods)}; valid: {', '.join(sorted(names))}")
 
 
-def _track(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any], mpc_seeds: int = 1) -> Any:
+def _track(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any], mpc_seeds: int = 1, memo: dict | None = None) -> Any:
     from .trackers import track
 
     if method == "qp+mpc":
-        return track_hybrid(model, ref, seed, options, mpc_seeds=mpc_seeds)
+        return track_hybrid(model, ref, seed, options, mpc_seeds=mpc_seeds, memo=memo)
     opts = tracker_options(method, options)
     if method == "pd+residual":
         opts.pop("residual", None)
@@ -382,13 +406,13 @@ def _reanchored(ref: Any, start: int, q_sim: np.ndarray) -> Any:
     return dataclasses.replace(sub, qpos=move(sub.qpos), qpos_frames=move(sub.qpos_frames), qvel=turn(sub.qvel), qacc=turn(sub.qacc))
 
 
-def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any], max_replans: int = 25, mpc_seeds: int = 1) -> tuple[Any, int]:
+def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options: dict[str, Any], max_replans: int = 25, mpc_seeds: int = 1, memo: dict | None = None) -> tuple[Any, int]:
     """Track ``ref``; when the humanoid drifts from the reference without falling, re-plan.
 
     Re-planning restarts the same tracker from the simulated state at the failure, on the rest of
     the reference turned and moved on the floor so its root starts where the humanoid is. The stitched
     trajectory is still one forward simulation (each segment starts from the previous one's
-    state). ``mpc_seeds``: of ``qp+mpc``, :func:`track_hybrid`'s. Returns ``(TrackResult, replans)``.
+    state). ``mpc_seeds``, ``memo``: of ``qp+mpc``, :func:`track_hybrid`'s. Returns ``(TrackResult, replans)``.
     """
     segs = []
     start = 0
@@ -399,7 +423,7 @@ def track_with_replanning(method: str, model: Any, ref: Any, seed: int, options:
         opts = dict(options)
         if init_q is not None:
             opts.update(init_qpos=init_q, init_qvel=init_v)
-        tr = _track(method, model, sub, seed, opts, mpc_seeds)
+        tr = _track(method, model, sub, seed, opts, mpc_seeds, memo)
         segs.append(tr)
         reason = tr.fail_reason or ""
         fs = tr.fail_step
@@ -773,9 +797,10 @@ def _track_chain(chain: Sequence[str], model: Any, ref: Any, seed: int, options:
     else the run that got furthest."""
     best, best_method = None, chain[0]
     runs = [(m, 1) for m in chain]
+    memo: dict = {}  # qp+mpc's runs, shared with its restart (_memo_track)
     while runs:
         m, seeds = runs.pop(0)
-        tr, replans = track_with_replanning(m, model, ref, seed, dict(options), mpc_seeds=seeds)
+        tr, replans = track_with_replanning(m, model, ref, seed, dict(options), mpc_seeds=seeds, memo=memo if m == "qp+mpc" else None)
         note = f"restart: MPC hand-overs with up to {seeds} noise seeds per start" if seeds > 1 else None
         attempts.append(Attempt(label + m, bool(tr.success), _input_frames(tr, motion, ref), tr.fail_reason, float(tr.wall_s), replans, note))
         if placed is None:
@@ -792,6 +817,8 @@ def _track_chain(chain: Sequence[str], model: Any, ref: Any, seed: int, options:
             break
         if m == "qp+mpc" and seeds == 1 and HYBRID_MPC_SEEDS > 1:
             runs.insert(0, (m, HYBRID_MPC_SEEDS))  # the restarts: next, before the chain goes on
+        elif m == "qp+mpc":
+            memo.clear()  # the restart ran: nothing else reuses these runs
     assert best is not None
     return best, best_method
 

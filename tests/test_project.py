@@ -309,6 +309,41 @@ def test_hybrid_tries_other_mpc_seeds_on_the_roll_optimum(shared_data):
     assert np.abs(d.qpos[:3] - res.qpos[300, :3]).max() < 2e-3
 
 
+def test_qp_mpc_restart_reuses_the_first_runs_prefix(monkeypatch):
+    """``qp+mpc``'s restart runs the same tracker calls as its first run up to the first hand-over
+    whose starts all failed with the clip's seed: the chain's memo serves them, so the restart
+    simulates fewer runs, and the result is the same as without the memo, byte for byte."""
+    from physproj import projection as P
+    from physproj import trackers
+    from physproj.trackers import FailureCriteria
+
+    clip = generate("walk", duration=0.6, fps=20)
+    opts: dict = {"criteria": FailureCriteria(max_pose_error=0.02)}
+    c = P._prepare_clip(clip.motion, "qp+mpc", True, 0.0, opts)
+    calls = []
+    real = trackers.track
+
+    def counted(*a, **k):
+        calls.append(k["method"])
+        return real(*a, **k)
+
+    monkeypatch.setattr(trackers, "track", counted)
+    runs = {}
+    for name in ("memo", "none"):
+        if name == "none":
+            memo_track = P._memo_track
+            monkeypatch.setattr(P, "_memo_track", lambda memo, *a: memo_track(None, *a))
+        calls.clear()
+        att: list = []
+        best, _ = P._track_chain(("qp+mpc",), c.model, c.ref, 0, opts, c.motion, att)
+        runs[name] = (best, list(calls), att)
+    (b1, c1, a1), (b2, c2, a2) = runs["memo"], runs["none"]
+    assert [a.method for a in a1] == ["qp+mpc", "qp+mpc"] and not a1[0].success
+    assert len(c1) < len(c2)
+    assert np.array_equal(b1.qpos, b2.qpos) and np.array_equal(b1.torques, b2.torques)
+    assert [(a.success, a.frames_tracked, a.fail_reason) for a in a1] == [(a.success, a.frames_tracked, a.fail_reason) for a in a2]
+
+
 def test_auto_placement_bound_and_ranking():
     """``auto``'s placement check: the largest step-by-step horizontal root distance to the input's
     reference against max(AUTO_MAX_DRIFT_M, AUTO_MAX_DRIFT_FRACTION x the input root's path);
