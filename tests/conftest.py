@@ -1,3 +1,13 @@
+import os
+
+# One BLAS / OpenMP thread for the whole suite, set before numpy, scipy or casadi load their
+# libraries: Ipopt's MUMPS and numpy's BLAS sum in a thread-count-dependent order, and a clip's
+# outcome (tracked to the end or not) can turn on that round-off (session 14: the DeepMimic roll's
+# optimum, tracked by qp+mpc's first run with two threads, by its restart with one). The suite
+# then gives the same outcomes on every machine and shell (a caller's setting is overridden).
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
 from pathlib import Path
 
 import pytest
