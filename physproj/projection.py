@@ -162,8 +162,6 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
     ``info["segments"]`` lists ``(method, start step, steps)``; its ``method`` is ``"qp+mpc"``
     once the MPC was used.
     """
-    from .trackers import track
-
     t_start = time.perf_counter()
     N = ref.num_steps
     back = max(1, int(round(backup_s / ref.dt)))
