@@ -1008,7 +1008,6 @@ def _build(sk: Skeleton, ref: Motion | None, mass: float | None, joint_types: Ma
     kind_of = ["none"] * J
     axis_of = np.zeros((J, 3))
     actuators: list[tuple[str, int, list[float], float]] = []
-    ranges: dict[int, Any] = {}
     ref_rot = quat_normalize(ref.rotations) if (ref is not None and ref.rotations is not None) else None
 
     for j in bodies:

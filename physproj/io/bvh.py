@@ -569,7 +569,6 @@ def to_motion(bvh: BvhData, options: ReadOptions, path: Path | None = None) -> M
     """Convert parsed file content to a Motion (Z-up, metres) with the layout in ``meta``."""
     up, units = _check_options(options)
     root_f, quat_f, trans_f = _file_pose(bvh)
-    J = len(bvh.joints)
     parents = np.array([b.parent for b in bvh.joints])
     offsets_f = np.stack([b.offset for b in bvh.joints])
     end = np.array([b.end_site for b in bvh.joints])

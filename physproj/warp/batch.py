@@ -315,7 +315,7 @@ def _run_group(
     nworld = len(world_rows)
     c0 = clips[0]
     mjm = c0.model
-    nq, nv, nu, nbody = mjm.nq, mjm.nv, mjm.nu, mjm.nbody
+    nq, nv, nu = mjm.nq, mjm.nv, mjm.nu
     T = max(c.reference.num_steps for c in clips)
     ncol = max(len(c.schedule.body_ids) + 1 for c in clips)
     every = int(criteria.check_every)
