@@ -19,6 +19,7 @@ Pipeline:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import re
 import time
 from collections.abc import Sequence
@@ -118,8 +119,6 @@ def _memo_track(memo: dict | None, model: Any, ref: Any, method: str, seed: int,
 
     if memo is None:
         return track(model, ref, method=method, seed=seed, **opts)
-    import hashlib
-
     h = hashlib.blake2b(digest_size=16)
     for a in (ref.qpos_frames, ref.qpos, ref.qvel, ref.qacc, opts.get("init_qpos"), opts.get("init_qvel")):
         h.update(b"-" if a is None else np.ascontiguousarray(a, dtype=float).tobytes())

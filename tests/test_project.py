@@ -38,19 +38,24 @@ def test_default_method_succeeds_without_residual(result):
     assert result.residual_force_max == 0.0 and result.residual_torque_max == 0.0
 
 
+def _replayed_root(res, n: int) -> np.ndarray:
+    """``(3,)`` root position after replaying the first ``n`` recorded torques of a projection
+    from its first state, in C MuJoCo on the output's own MJCF."""
+    model = mujoco.MjModel.from_xml_string(res.motion.mjcf)
+    data = mujoco.MjData(model)
+    data.qpos[:], data.qvel[:] = res.qpos[0], res.qvel[0]
+    gain = model.actuator_gainprm[:, 0]
+    for i in range(n):
+        data.ctrl[:] = res.torques[i] / gain
+        mujoco.mj_step(model, data)
+    return data.qpos[:3].copy()
+
+
 def test_output_is_a_forward_simulation_of_its_torques(result):
     """Replaying the recorded torques from the first state in C MuJoCo reproduces the trajectory."""
-    model = mujoco.MjModel.from_xml_string(result.motion.mjcf)
-    data = mujoco.MjData(model)
-    data.qpos[:] = result.qpos[0]
-    data.qvel[:] = result.qvel[0]
-    gain = model.actuator_gainprm[:, 0]
     n = 200
-    for i in range(n):
-        data.ctrl[:] = result.torques[i] / gain
-        mujoco.mj_step(model, data)
     # the MJCF text rounds masses to 6 digits, so allow a small drift over 200 steps
-    assert np.abs(data.qpos[:3] - result.qpos[n, :3]).max() < 2e-3
+    assert np.abs(_replayed_root(result, n) - result.qpos[n, :3]).max() < 2e-3
 
 
 def test_torques_within_limits_and_root_unactuated(result):
@@ -259,14 +264,7 @@ def test_hybrid_backs_up_across_drift_reanchoring_on_the_cartwheel(shared_data):
     res = project(load(f)[0], method="trajopt+track", spacetime=SpacetimeOptions(w_dforce=0.0), metrics=False)
     assert res.success, res.fail_reason
     assert res.residual_force_max == 0.0 and res.residual_torque_max == 0.0
-    model = mujoco.MjModel.from_xml_string(res.motion.mjcf)
-    d = mujoco.MjData(model)
-    d.qpos[:], d.qvel[:] = res.qpos[0], res.qvel[0]
-    gain = model.actuator_gainprm[:, 0]
-    for i in range(300):
-        d.ctrl[:] = res.torques[i] / gain
-        mujoco.mj_step(model, d)
-    assert np.abs(d.qpos[:3] - res.qpos[300, :3]).max() < 2e-3
+    assert np.abs(_replayed_root(res, 300) - res.qpos[300, :3]).max() < 2e-3
 
 
 def test_mpc_seeds_of_a_hand_over_are_fixed_and_distinct():
@@ -299,14 +297,7 @@ def test_hybrid_tries_other_mpc_seeds_on_the_roll_optimum(shared_data):
     assert not first.success and first.note is None
     assert restart.success and restart.note.startswith("restart: MPC hand-overs with up to")
     assert res.residual_force_max == 0.0 and res.residual_torque_max == 0.0
-    model = mujoco.MjModel.from_xml_string(res.motion.mjcf)
-    d = mujoco.MjData(model)
-    d.qpos[:], d.qvel[:] = res.qpos[0], res.qvel[0]
-    gain = model.actuator_gainprm[:, 0]
-    for i in range(300):
-        d.ctrl[:] = res.torques[i] / gain
-        mujoco.mj_step(model, d)
-    assert np.abs(d.qpos[:3] - res.qpos[300, :3]).max() < 2e-3
+    assert np.abs(_replayed_root(res, 300) - res.qpos[300, :3]).max() < 2e-3
 
 
 def test_qp_mpc_restart_reuses_the_first_runs_prefix(monkeypatch):
