@@ -21,6 +21,12 @@ tracker change is judged on the count over a set, and confirmed on the second, d
   hook passes; ``--gains`` override its fields). Session 11: 2/26 tracked to the end of 4 s, mean
   tracked fraction 0.249, nearly every failure ``pose`` within 0.2-1.7 s.
 
+``--feasibility`` projects nothing: it prints, per clip, the contact-feasibility check
+(:func:`physproj.metrics.feasibility.contact_feasibility`) of the reference the tracker would follow (retargeted and
+grounded, as ``project`` prepares it): the unexplained force mean / p95 and torque mean in body weights (body weight x
+1 m), i.e. how far the clip is from anything floor contacts can produce (session 16: set g's generated dances
+0.16-0.63 mean force and 0.14-0.30 torque; MDM running_in_circle 0.05 / 0.04).
+
 Each clip is trimmed to ``--seconds`` (4) and projected with ``project(method=--method)`` (``qp``
 by default: the QP with re-planning, no MPC hand-over), two worker processes. Prints one line
 per clip and a summary: clips tracked to the end, mean tracked fraction, mean deviation (MPJPE to
@@ -117,6 +123,20 @@ def _one(args: tuple[Path, dict[str, float], dict[str, float], dict[str, float],
     return f.name, bool(r.success), r.frames_tracked / r.frames, float(r.deviation_mm), time.perf_counter() - t0, r.fail_reason or ""
 
 
+def _feasibility(args: tuple[Path, float]) -> tuple[str, float, float, float]:
+    f, seconds = args
+    from physproj.io import load
+    from physproj.metrics.feasibility import contact_feasibility
+    from physproj.projection import prepare_reference
+
+    m = load(f)[0]
+    n = min(m.num_frames, int(seconds * m.fps))
+    m = m.slice(0, n) if n < m.num_frames else m
+    hum, m, _, _, grounded = prepare_reference(m)
+    r = contact_feasibility(hum.model, grounded.qpos, m.fps)
+    return f.name, float(r.unexplained_force), float(r.unexplained_force_p95), float(r.unexplained_torque)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--set", default="a", choices=("a", "b", "c", "g"))
@@ -127,6 +147,7 @@ def main() -> int:
     ap.add_argument("--options", nargs="*", default=[], metavar="NAME=VALUE", help="other tracker keyword arguments (ctrl_every, mu_scale, contact_tol; on the warp backend any QPOptions field)")
     ap.add_argument("--only", default="", metavar="SUBSTRING", help="only the set's clips whose file name contains this (e.g. _run_)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--feasibility", action="store_true", help="print the contact feasibility of each clip's grounded reference instead of tracking")
     ap.add_argument("--backend", default="mujoco", choices=("mujoco", "warp"), help="warp: MuJoCo Warp on Warp's CPU device, one clip per call (no re-planning)")
     a = ap.parse_args()
     if not DATA.is_dir():
@@ -134,6 +155,14 @@ def main() -> int:
         return 0
     files = [f for f in clips(a.set) if a.only in f.name]
     gains, weights, extra = _parse(a.gains), _parse(a.weights), _parse(a.options)
+    if a.feasibility:
+        with Pool(a.workers) as pool:
+            feas = pool.map(_feasibility, [(f, a.seconds) for f in files], chunksize=1)
+        for name, fm, fp, tm in feas:
+            print(f"{name[:45]:45s} unexplained force {fm:.3f} (p95 {fp:.3f}) torque {tm:.3f} body weights")
+        n = max(len(feas), 1)
+        print(f"set {a.set}: reference unexplained force mean {sum(r[1] for r in feas) / n:.3f}, torque mean {sum(r[3] for r in feas) / n:.3f} body weights")
+        return 0
     with Pool(a.workers) as pool:
         res = pool.map(_one, [(f, gains, weights, extra, a.method, a.seconds, a.backend, a.set == "g") for f in files], chunksize=1)
     for name, ok, frac, dev, wall, why in res:
