@@ -173,7 +173,7 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
     drifts: list[int] = []  # absolute steps where the QP drifted and the reference was re-anchored
     while True:
         base, cur = anchors[-1]
-        opts = tracker_options("qp", options)
+        opts = _schedule_from(tracker_options("qp", options), ref, start)
         if init is not None:
             opts.update(init_qpos=init[0], init_qvel=init[1])
         sub = cur if start == base else cur.slice_steps(start - base)
@@ -208,7 +208,7 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
             cand_anchors = [a for a in saved[1] if a[0] <= s1]
             base, cur = cand_anchors[-1]
             stop = min(N, s1 + span)
-            opts = tracker_options("mpc", options)
+            opts = _schedule_from(tracker_options("mpc", options), ref, s1, stop)
             opts.update(init_qpos=init[0], init_qvel=init[1])
             # as re-planning does: the rest of the reference turned and moved on the floor to start
             # where the humanoid is, so the MPC is not asked to win back the QP's drift at once
@@ -269,6 +269,16 @@ def track_hybrid(model: Any, ref: Any, seed: int, options: dict[str, Any], *, ba
         wall_s=wall,
         info={**dict(last.info), "segments": [(r.method, s0, n) for r, s0, n in pieces]},
     )
+
+
+def _schedule_from(opts: dict[str, Any], ref: Any, start: int, stop: int | None = None) -> dict[str, Any]:
+    """``opts`` with a given contact ``schedule`` (of ``ref``) cut to steps ``start:stop``, for a
+    tracker run on that slice of ``ref`` (windowed tracking passes each window's schedule)."""
+    if opts.get("schedule") is not None and (start or stop is not None):
+        from .trackers.contacts import slice_schedule
+
+        opts = dict(opts, schedule=slice_schedule(opts["schedule"], ref, start, stop))
+    return opts
 
 
 def _cut_pieces(pieces: list[tuple[Any, int, int]], step: int) -> tuple[list[tuple[Any, int, int]], tuple[np.ndarray, np.ndarray]]:

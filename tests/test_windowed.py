@@ -170,3 +170,31 @@ def test_failure_reasons_are_clip_global():
     r = "pose: mean body error 0.311 m (> 0.3 m) at t = 1.000 s (step 500)"
     assert _globalise(r, 10000, 0.002) == "pose: mean body error 0.311 m (> 0.3 m) at t = 21.000 s (step 10500)"
     assert _globalise(r, 0, 0.002) == r and _globalise(None, 5, 0.002) is None
+
+
+def test_hybrid_cuts_a_given_schedule_to_each_slice():
+    """Windowed tracking hands each window's contact schedule to ``qp+mpc``, whose hand-overs and
+    re-anchorings run on slices of the window: each run must get the schedule of its slice (clips
+    over 60 s crashed there: a QP built from 9301 reference steps and 10001 schedule steps)."""
+    from physproj.projection import prepare_reference, track_hybrid
+    from physproj.trackers import FailureCriteria
+    from physproj.trackers.contacts import contact_schedule, slice_schedule
+
+    from physproj.procedural import Artifacts
+
+    clip = generate("walk", duration=2.0, fps=30, artifacts=Artifacts(skate=0.3, float=0.04, jitter=0.003), seed=1).motion
+    hum, motion, _, _, grounded = prepare_reference(clip)
+    ref = Reference.from_qpos(hum.model, grounded.qpos, motion.fps)
+    sched = contact_schedule(hum.model, ref)
+    part = slice_schedule(sched, ref, 300, 700)
+    sub = ref.slice_steps(300, 700)
+    assert part.steps.shape[0] == sub.num_steps and np.array_equal(part.steps, sched.steps[300:700])
+    assert part.frames.shape[0] == sub.num_frames and np.array_equal(part.heights, sched.heights[ref.frame_of_step(300) : ref.frame_of_step(700) + 1])
+    with pytest.raises(UsageError, match="steps"):
+        slice_schedule(part, ref, 0, 10)
+    # a fall test so strict that the QP fails within the first second: the MPC takes over on a slice
+    crit = FailureCriteria(min_height_ratio=0.98, min_fall_drop=0.0)
+    tr = track_hybrid(hum.model, ref, 0, {"schedule": sched, "criteria": crit}, mpc_s=0.1, max_switches=2)
+    segs = tr.info.get("segments", [])
+    assert len(segs) >= 2 and segs[1][1] > 0  # a run started past step 0, on a slice
+    assert tr.qpos.shape[0] == sum(n for _, _, n in segs)

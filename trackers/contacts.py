@@ -32,7 +32,7 @@ count.
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
@@ -44,6 +44,7 @@ from .reference import Reference, kinematics
 __all__ = [
     "ContactSchedule",
     "contact_schedule",
+    "slice_schedule",
     "default_contact_bodies",
     "reference_contact_bodies",
     "contact_groups",
@@ -274,6 +275,21 @@ class ContactSchedule:
     h_off: float
     v_on: float
     v_off: float
+
+
+def slice_schedule(schedule: ContactSchedule, reference: Reference, start: int, stop: int | None = None) -> ContactSchedule:
+    """``schedule`` (of ``reference``) cut to simulation steps ``start:stop``, matching
+    :meth:`Reference.slice_steps` of the same steps: ``steps`` sliced exactly, the per-frame arrays
+    to the frames that overlap the slice (a tracker handed a sliced reference with a schedule of
+    the whole one would read flags of the wrong steps)."""
+    if schedule.steps.shape[0] != reference.num_steps:
+        raise UsageError(f"schedule has {schedule.steps.shape[0]} steps but the reference {reference.num_steps}")
+    f0 = int(reference.frame_of_step(start))
+    f1 = None if stop is None else int(reference.frame_of_step(stop)) + 1
+    return replace(
+        schedule, frames=schedule.frames[f0:f1], heights=schedule.heights[f0:f1], speeds=schedule.speeds[f0:f1],
+        steps=schedule.steps[start:stop],
+    )
 
 
 def contact_schedule(
