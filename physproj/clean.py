@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import InputError, PhysProjError, UsageError
-from .io import ReadOptions, detect_format, dump, format_for_extension, load
+from .errors import InputError, PhysProjError, UsageError, with_path
+from .io import ReadOptions, detect_format, dump, load, output_format
 from .io.atomic import check_not_input, write_atomic
 from .paths import OutputTarget, collect_inputs, resolve_output
 
@@ -46,6 +46,8 @@ class CleanOptions:
     gains: str = "auto"
     batch: int = 256
     max_resets: int = 0
+    #: the input format (``--from``); None: detected per file
+    from_format: str | None = None
 
 
 @dataclass(frozen=True)
@@ -96,21 +98,28 @@ def plan_jobs(inputs: Sequence[str | Path], output: str | Path, options: CleanOp
         raise UsageError(f"{target.path}: {len(items)} inputs need an output folder, not a file name")
     for f, rel in items:
         try:
-            in_fmt = detect_format(f)
+            in_fmt = options.from_format or detect_format(f)
         except InputError as e:
             if strict:
                 raise
             failed.append({"input": str(f), "index": 0, "output": None, "status": "failed", "error": str(e), "success": False})
             continue
         if target.is_file:
-            fmt = options.to or format_for_extension(target.path, default=in_fmt if target.path.suffix.lower() == ".npy" else None)
+            fmt = options.to or output_format(target.path, in_fmt)
             jobs.append(FileJob(f, rel, in_fmt, target.path, fmt))
         else:
             fmt = options.to or in_fmt
             jobs.append(FileJob(f, rel, in_fmt, output_path(f, rel, target.path, fmt), fmt))
+    first: dict[Path, Path] = {}
+    for j in jobs:
+        prev = first.setdefault(j.output, j.input)
+        if prev is not j.input:
+            same = Path(prev).resolve() == Path(j.input).resolve()
+            raise UsageError(
+                f"{j.input}: given twice" if same else
+                f"{j.input}: would write the same output file {j.output} as {prev}; rename one or use separate output folders"
+            )
     outs = [j.output for j in jobs]
-    if len(set(outs)) != len(outs):
-        raise UsageError("two inputs would write the same output file; rename one or use separate output folders")
     check_not_input(outs, [j.input for j in jobs])
     return jobs, target, failed
 
@@ -177,9 +186,12 @@ def _project_clip(motion: Any, options: CleanOptions, in_format: str) -> Any:
 
 
 def run_job(job: FileJob, options: CleanOptions) -> FileOutcome:
-    """Load, project every clip, and encode the outputs (no disk writes)."""
-    motions = load(job.input, job.in_format, options.read)
-    return _outcome(job, motions, [_project_clip(m, options, job.in_format) for m in motions], options)
+    """Load, project every clip, and encode the outputs (no disk writes); an error names the input."""
+    try:
+        motions = load(job.input, job.in_format, options.read)
+        return _outcome(job, motions, [_project_clip(m, options, job.in_format) for m in motions], options)
+    except PhysProjError as e:
+        raise with_path(e, job.input) from None
 
 
 def _outcome(job: FileJob, motions: list, results: list, options: CleanOptions) -> FileOutcome:
@@ -191,20 +203,35 @@ def _outcome(job: FileJob, motions: list, results: list, options: CleanOptions) 
         rec["status"] = "ok" if res.success else "failed"
         rec["error"] = None if res.success else (res.fail_reason or "projection failed")
         records.append(rec)
-    keep = [r.motion for r in results if r.success or options.keep_failed]
+    kept = [i for i, r in enumerate(results) if r.success or options.keep_failed]
     files: dict[Path, bytes] = {}
-    if keep:
-        files = dump(keep, job.output, job.out_format)
+    if kept and len(kept) < len(results) and job.out_format != "mdm":
+        # some clips left out of a one-clip-per-file format: the kept ones keep the names they
+        # have when all are written (sample 2's file stays NAME_002 when sample 1 failed)
+        every = dump([r.motion for r in results], job.output, job.out_format, _write_options(options))
+        if len(every) == len(results):
+            names = list(every)
+            files = {names[i]: every[names[i]] for i in kept}
+            for i in kept:
+                records[i]["output"] = str(names[i])
+            kept = []
+    if kept:
+        files = dump([results[i].motion for i in kept], job.output, job.out_format, _write_options(options))
         names = sorted(files)
-        k = 0
-        for rec, r in zip(records, results):
-            if r.success or options.keep_failed:
-                rec["output"] = str(names[min(k, len(names) - 1)])
-                k += 1
+        for k, i in enumerate(kept):
+            records[i]["output"] = str(names[min(k, len(names) - 1)])
     plots: dict[Path, bytes] = {}
     if options.plot:
         plots = _plots(job, motions, results, options)
     return FileOutcome(job, records, files, plots)
+
+
+def _write_options(options: CleanOptions) -> Any:
+    """Write options of a clean run: normalised 263 features are written with the ``--mean`` /
+    ``--std`` they were read with (as ``physproj convert`` does)."""
+    from .io import WriteOptions
+
+    return WriteOptions(mean=options.read.mean, std=options.read.std)
 
 
 def _plots(job: FileJob, motions: list, results: list, options: CleanOptions) -> dict[Path, bytes]:
@@ -256,6 +283,9 @@ def _settings(options: CleanOptions) -> dict[str, Any]:
         "method": options.method, "seed": options.seed, "backend": options.backend, "to": options.to,
         "window_s": options.window_s, "smooth_hz": options.smooth_hz, "keep_failed": options.keep_failed,
         "gains": options.gains, "max_resets": options.max_resets,
+        # how the input was read decides the output as much (--units mm vs auto moves it by metres)
+        "from": options.from_format, "units": options.read.units, "up": options.read.up,
+        "skeleton": options.read.skeleton, "mean": options.read.mean, "std": options.read.std,
     }
 
 
@@ -339,7 +369,7 @@ def _run_warp(
             )
         except PhysProjError as e:
             if len(batch) == 1:
-                on_done(batch[0][0], e)
+                on_done(batch[0][0], with_path(e, batch[0][0].input))
                 return
             for item in batch:  # one file's clips spoilt the run: each file alone, so only that one fails
                 pending, count = [item], len(item[1])
@@ -418,12 +448,22 @@ def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOption
     written: list[Path] = []
     order = {j.input: k for k, j in enumerate(jobs)}
 
+    owner: dict[Path, Path] = {}  # output file -> the input that wrote it in this run
+
     def on_done(job: FileJob, res: FileOutcome | BaseException) -> None:
         if isinstance(res, BaseException):
             if single:
                 raise res
             records.append({"input": str(job.input), "index": 0, "output": None, "status": "failed", "error": str(res), "success": False})
             return
+        clash = [(p, owner[p.resolve()]) for p in list(res.files) + list(res.plots) if owner.get(p.resolve(), job.input) != job.input]
+        if clash:  # numbered outputs of one input landing on another's (m.npy's sample 1 and m_001.npz)
+            p, other = clash[0]
+            why = f"{p}: also an output of {other} in this run; rename one of the inputs or use --to / separate folders"
+            records.extend(dict(r, output=None, status="failed", error=why) for r in res.records)
+            return
+        for p in list(res.files) + list(res.plots):
+            owner[p.resolve()] = job.input
         for p in list(res.files) + list(res.plots):
             p.parent.mkdir(parents=True, exist_ok=True)
         if res.files:

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from .errors import UsageError
 from .io import FORMATS
@@ -14,7 +15,7 @@ __all__ = ["add_clean_parser"]
 
 
 def add_clean_parser(sub: argparse._SubParsersAction) -> None:
-    from .cli import _add_read_options
+    from .cli import _add_read_options, seed_type
     from .clean import GAIN_PRESETS
     from .projection import METHODS
 
@@ -33,7 +34,7 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--to", choices=FORMATS, help="output format (default: the input's, or the output file's extension)")
     c.add_argument("--backend", default="mujoco", choices=("mujoco", "warp"), help="simulator: C MuJoCo (default) or MuJoCo Warp (methods qp, the default there, pd, pd+residual)")
     c.add_argument("--report", help="write the per-clip JSON report here")
-    c.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    c.add_argument("--seed", type=seed_type, default=0, help="random seed, a non-negative integer (default 0)")
     c.add_argument("--keep-failed", action="store_true", help="write clips that failed too (marked failed in the report)")
     c.add_argument("--plot", help="write a visual diff per clip: .png, .gif, .mp4, .html file or a folder")
     c.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
@@ -96,7 +97,10 @@ def cmd_clean(a: argparse.Namespace) -> int:
     if a.window is not None:
         from .windowed import _window_option
 
-        _window_option(a.window)  # a bad --window is refused before any clip is read
+        try:  # a bad --window is refused before any clip is read
+            _window_option(a.window)
+        except UsageError as e:
+            raise UsageError(str(e).replace("window_s", "--window", 1)) from None
     from .projection import smooth_option
 
     smooth_option(a.smooth)  # likewise --smooth
@@ -132,7 +136,9 @@ def cmd_clean(a: argparse.Namespace) -> int:
         gains=a.gains,
         batch=a.batch,
         max_resets=a.max_resets,
+        from_format=a.from_format,
     )
+    _check_side_outputs(a, opts, report)  # --report / --plot refused before any clip is tracked
     summary = clean(a.inputs, a.output, opts, log=lambda s: print(s, file=sys.stderr) if sys.stderr.isatty() else None)
     if report is not None:
         from .io.atomic import write_atomic
@@ -141,10 +147,51 @@ def cmd_clean(a: argparse.Namespace) -> int:
         write_atomic({report: (json.dumps({"clips": clips}, indent=2) + "\n").encode()}, inputs=[Path(i) for i in a.inputs])
     for p in summary.written:
         print(p)
-    n_bad = sum(1 for r in summary.records if r.get("status") == "failed")
-    if n_bad:
-        print(f"physproj: {n_bad} of {len(summary.records)} clips failed (see the report)", file=sys.stderr)
+    bad = [r for r in summary.records if r.get("status") == "failed"]
+    for r in bad:  # one line per failed clip: which input, which sample, why
+        where = r.get("input") if len(summary.records) == 1 or not r.get("index") else f"{r.get('input')} [clip {r.get('index')}]"
+        why = str(r.get("error") or "failed")
+        print(f"physproj: {why if why.startswith(str(r.get('input'))) else f'{where}: {why}'}", file=sys.stderr)
+    if len(bad) > 1 or (bad and len(summary.records) > 1):
+        print(f"physproj: {len(bad)} of {len(summary.records)} clips failed" + (f" (report: {report})" if report else ""), file=sys.stderr)
     return summary.exit_code
+
+
+def _check_side_outputs(a: argparse.Namespace, opts: Any, report: Path | None) -> None:
+    """UsageError/OutputError for a ``--report`` or ``--plot`` path that would overwrite an input,
+    a clip's output, the resume manifest or each other, or that is no file it can be (checked
+    before any work, so a bad one leaves nothing written)."""
+    from .clean import _manifest_path, plan_jobs
+    from .io.atomic import check_not_input
+
+    jobs, target, _ = plan_jobs(a.inputs, a.output, opts, strict=False)
+    taken = {j.output.resolve(): f"the output of {j.input}" for j in jobs}
+    manifest = _manifest_path(target)
+    if manifest is not None:
+        taken[manifest.resolve()] = "the resume manifest"
+    inputs = [j.input for j in jobs]
+    if report is not None:
+        if report.is_dir():
+            raise UsageError(f"{report}: --report names a folder; give a .json file name")
+        check_not_input([report], inputs)
+        if report.resolve() in taken:
+            raise UsageError(f"{report}: --report would overwrite {taken[report.resolve()]}; choose another name")
+        taken[report.resolve()] = "the report"
+    if a.plot:
+        plot = Path(a.plot)
+        if plot.suffix and not plot.is_dir():
+            from .plots.diff import EXTENSIONS
+
+            if plot.suffix.lower() not in EXTENSIONS:
+                raise UsageError(f"{plot}: unknown --plot type {plot.suffix!r}; choose one of: {', '.join(EXTENSIONS)}, or a folder")
+            if len(jobs) > 1:
+                raise UsageError(f"{plot}: --plot FILE takes one input; give a folder for {len(jobs)} inputs (one diff per clip)")
+            parent = plot.parent if str(plot.parent) else Path(".")
+            if not parent.is_dir():
+                raise UsageError(f"{plot}: plot folder {parent} does not exist")
+            check_not_input([plot], inputs)
+            if plot.resolve() in taken:
+                raise UsageError(f"{plot}: --plot would overwrite {taken[plot.resolve()]}; choose another name")
 
 
 def cmd_diff(a: argparse.Namespace) -> int:
@@ -152,12 +199,15 @@ def cmd_diff(a: argparse.Namespace) -> int:
     from .io import load
     from .plots import diff
 
+    from .io.atomic import check_not_input
+
     opts = _read_options(a)
-    before = load(a.before, None, opts)
-    after = load(a.after, None, opts)
     out = Path(a.output)
+    check_not_input([out], [Path(a.before), Path(a.after)])
     if not (out.parent if str(out.parent) else Path(".")).is_dir():
         raise UsageError(f"{out}: output folder {out.parent} does not exist")
+    before = load(a.before, a.from_format, opts)
+    after = load(a.after, a.from_format, opts)
     if len(before) != len(after):
         raise UsageError(f"{a.before} holds {len(before)} clips but {a.after} holds {len(after)}")
     written = []

@@ -15,8 +15,8 @@ from pathlib import Path
 
 from . import __version__
 from .errors import PhysProjError, UsageError
-from .io import FORMATS, ReadOptions, WriteOptions, format_for_extension, load, save
-from .paths import collect_inputs, resolve_output
+from .io import FORMATS, ReadOptions, WriteOptions, load, output_format, save
+from .paths import FILE_EXTENSIONS, collect_inputs, resolve_output
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE, EXIT_PARTIAL = 0, 1, 2, 3
 
@@ -43,9 +43,24 @@ def _add_read_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--std", help="HumanML3D std .npy for normalised 263 features")
 
 
+def seed_type(text: str) -> int:
+    """argparse type of ``--seed``: a non-negative integer (numpy's generators refuse others)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
+    return v
+
+
 def _read_options(a: argparse.Namespace) -> ReadOptions:
     if (a.mean is None) != (a.std is None):
         raise UsageError("--mean and --std come together")
+    from .units import UNITS
+
+    if a.units != "auto" and a.units not in UNITS:
+        raise UsageError(f"unknown --units {a.units!r}; choose one of: auto, {', '.join(UNITS)}")
     return ReadOptions(units=a.units, up=a.up, skeleton=a.skeleton, mean=a.mean, std=a.std)
 
 
@@ -64,7 +79,7 @@ def cmd_convert(a: argparse.Namespace) -> int:
     motions = load(inp, in_fmt, opts)
     target = resolve_output(a.output, create=False)
     if target.is_file:
-        fmt = a.to or format_for_extension(target.path, default=in_fmt if target.path.suffix == ".npy" else None)
+        fmt = a.to or output_format(target.path, in_fmt)
         out = target.path
     else:
         fmt = a.to or in_fmt
@@ -85,6 +100,8 @@ def cmd_humanoid(a: argparse.Namespace) -> int:
         parent = out.parent if str(out.parent) else Path(".")
         if not parent.is_dir():
             raise UsageError(f"{out}: output folder {parent} does not exist")
+    elif out.is_file() or (out.suffix.lower() in FILE_EXTENSIONS and not out.is_dir()):
+        raise UsageError(f"{out}: the humanoid is written as MJCF; give a .xml (or .mjcf) file name or a folder")
     else:
         out = resolve_output(a.output).path / (inp.stem + ".xml")
     from .io.atomic import write_atomic
@@ -156,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="run the main job on an embedded procedural clip")
     d.add_argument("-o", "--output", default="physproj-demo", help="output folder (default: physproj-demo)")
     d.add_argument("--kind", default="walk", help="procedural clip: walk, run, jump, stand (default: walk)")
-    d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    d.add_argument("--seed", type=seed_type, default=0, help="random seed, a non-negative integer (default 0)")
     d.set_defaults(func=cmd_demo)
 
     _register_optional(sub)

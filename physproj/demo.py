@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from .errors import OutputError
+from .errors import OutputError, UsageError
 
 __all__ = ["run_demo", "DEMO_SMOOTH_HZ"]
 
@@ -27,6 +27,12 @@ def run_demo(folder: Path, *, seed: int = 0, kind: str = "walk", duration: float
     from .procedural import Artifacts, generate
     from .projection import project
 
+    from .procedural import KINDS
+
+    if kind not in KINDS:  # before the output folder is created
+        raise UsageError(f"unknown procedural clip {kind!r}; choose one of: {', '.join(KINDS)}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise UsageError(f"the seed must be a non-negative integer, got {seed!r}")
     target = resolve_output(folder)
     if target.is_file:
         raise OutputError(f"{folder}: the demo writes a folder; give a folder name")

@@ -15,6 +15,7 @@ __all__ = [
     "UsageError",
     "OutputError",
     "SimulationError",
+    "with_path",
 ]
 
 
@@ -61,3 +62,27 @@ class SimulationError(PhysProjError):
     """A simulation diverged (NaN, exploding velocities) and could not be recovered."""
 
     exit_code = 1
+
+
+class _PathError(PhysProjError):
+    """A :class:`PhysProjError` raised without a file name, re-raised naming the file it came from
+    (same message after ``"<path>: "``, same exit code)."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+    def __reduce__(self):  # picklable across worker processes (local pool, Ray)
+        return (type(self), (str(self), self.exit_code))
+
+
+def with_path(err: PhysProjError, path: str | PathLike[str]) -> PhysProjError:
+    """``err`` if its message names ``path`` already, else an error of the same exit code whose
+    message starts with ``"<path>: "`` (the CLI's line for a file must say which file)."""
+    name = str(path)
+    msg = str(err)
+    if msg.startswith(name) or (isinstance(err, InputError) and err.path is not None):
+        return err
+    if isinstance(err, InputError):
+        return type(err)(path, err.problem) if type(err) in (InputError, FormatError) else _PathError(f"{name}: {msg}", err.exit_code)
+    return _PathError(f"{name}: {msg}", err.exit_code)

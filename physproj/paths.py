@@ -28,6 +28,8 @@ class OutputTarget:
 
 
 def resolve_output(out: str | Path, *, allow_file: bool = True, create: bool = True) -> OutputTarget:
+    if not str(out).strip():
+        raise UsageError("the output path is empty; name an output file or folder")
     p = Path(out)
     if p.suffix.lower() in FILE_EXTENSIONS and not p.is_dir():
         if not allow_file:
@@ -58,9 +60,13 @@ def collect_inputs(inputs: Sequence[str | Path]) -> list[tuple[Path, Path]]:
     """
     out: list[tuple[Path, Path]] = []
     for raw in inputs:
+        if not str(raw).strip():
+            raise UsageError("an input path is empty; name a motion file or folder")
         p = Path(raw)
         if not p.exists():
             raise InputError(p, "no such file or folder")
+        if not (p.is_dir() or p.is_file()):
+            raise InputError(p, "not a regular file or folder (a device, socket or pipe)")
         if p.is_dir():
             found = sorted(
                 f

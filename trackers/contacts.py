@@ -106,7 +106,10 @@ def default_contact_bodies(model: mujoco.MjModel) -> tuple[str, ...]:
         if not anc:
             chosen.append(b)
     if not chosen:
-        raise UsageError("no contact bodies found (no body named foot/toe/ankle/heel, no box geoms); pass bodies=")
+        raise UsageError(
+            "no contact bodies found: the skeleton has no foot, toe, ankle or heel and no box geoms, so the humanoid "
+            "has nothing to stand on (the API's contact_bodies= names them)"
+        )
     return tuple(_body_name(model, b) for b in chosen)
 
 

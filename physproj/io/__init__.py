@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import FormatError, InputError, UsageError
 from ..motion import Motion
 from .atomic import write_atomic
-from .common import MAX_COORDINATE, MAX_FPS, MAX_JOINTS, ReadOptions, WriteOptions, one_line, read_bytes
+from .common import BODY_EXTENT_RANGE, MAX_COORDINATE, MAX_FPS, MAX_JOINTS, MIN_FPS, ReadOptions, WriteOptions, one_line, read_bytes
 
 __all__ = [
     "FORMATS",
@@ -25,6 +25,8 @@ __all__ = [
     "dump",
     "detect_format",
     "check_motion",
+    "output_format",
+    "NPY_FORMATS",
     "ReadOptions",
     "WriteOptions",
     "format_module",
@@ -110,12 +112,12 @@ def _one_line_error(e: InputError) -> InputError:
 
 def check_motion(path: str | Path | None, m: Motion, where: str = "") -> None:
     """Raise :class:`InputError` unless ``m``'s arrays are finite and of human scale (see :func:`load`)."""
-    if not (np.isfinite(m.fps) and 0 < m.fps <= MAX_FPS):
-        raise InputError(path, f"{where}frame rate {m.fps:.6g} fps is outside (0, {MAX_FPS:.0f}]")
+    if not (np.isfinite(m.fps) and MIN_FPS <= m.fps <= MAX_FPS):
+        raise InputError(path, f"{where}frame rate {m.fps:.6g} fps is outside [{MIN_FPS:.0f}, {MAX_FPS:.0f}] (frame time {_frame_time(m.fps)})")
     if m.skeleton.num_joints > MAX_JOINTS:
         raise InputError(path, f"{where}{m.skeleton.num_joints} joints; at most {MAX_JOINTS} are supported")
-    if m.qpos_fps is not None and not (np.isfinite(m.qpos_fps) and 0 < m.qpos_fps <= MAX_FPS):
-        raise InputError(path, f"{where}qpos rate {m.qpos_fps:.6g} fps is outside (0, {MAX_FPS:.0f}]")
+    if m.qpos_fps is not None and not (np.isfinite(m.qpos_fps) and MIN_FPS <= m.qpos_fps <= MAX_FPS):
+        raise InputError(path, f"{where}qpos rate {m.qpos_fps:.6g} fps is outside [{MIN_FPS:.0f}, {MAX_FPS:.0f}]")
     arrays = (
         ("skeleton offsets", m.skeleton.offsets, True),
         ("joint positions", m.positions, True),
@@ -145,6 +147,30 @@ def check_motion(path: str | Path | None, m: Motion, where: str = "") -> None:
                 path, f"{where}{what} reach {big:.3g} m from the origin (more than {MAX_COORDINATE:.0e} m): "
                 "corrupt values or wrong units"
             )
+    if m.skeleton.num_joints < 2:
+        raise InputError(path, f"{where}the skeleton has {m.skeleton.num_joints} joint: a body needs at least a pelvis and legs")
+    lo, hi = BODY_EXTENT_RANGE
+    span = body_extent(m)
+    if not lo <= span <= hi:
+        raise InputError(
+            path, f"{where}the body's joints span {span:.3g} m, not a human between {lo:g} and {hi:g} m: "
+            "wrong units? (--units sets them for BVH; HumanML3D/MDM data is in metres)"
+        )
+
+
+def _frame_time(fps: float) -> str:
+    with np.errstate(all="ignore"):
+        return f"{1.0 / fps:.6g} s" if np.isfinite(fps) and fps > 0 else "not positive"
+
+
+def body_extent(m: Motion, frames: int = 64) -> float:
+    """Median over (up to ``frames`` evenly spaced) frames of the diagonal of the box the joints span, m."""
+    P = m.positions
+    if P.shape[0] == 0 or P.shape[1] < 2:
+        return 0.0
+    idx = np.unique(np.linspace(0, P.shape[0] - 1, min(frames, P.shape[0])).astype(int))
+    box = P[idx].max(axis=1) - P[idx].min(axis=1)
+    return float(np.median(np.linalg.norm(box, axis=-1)))
 
 
 def dump(motions: Sequence[Motion], path: str | Path, format: str, options: WriteOptions | None = None) -> dict[Path, bytes]:
@@ -164,6 +190,19 @@ def save(
     name = format or format_for_extension(p)
     files = dump(motions, p, name, options)
     return write_atomic(files, [Path(i) for i in inputs])
+
+
+#: formats stored as ``.npy`` files: a ``.npy`` output of one of them keeps it
+NPY_FORMATS = ("hml-joints", "hml263", "mdm")
+
+
+def output_format(path: str | Path, in_format: str) -> str:
+    """The format of an output file named ``path`` for an input of ``in_format``: from the
+    extension; a ``.npy`` output keeps the input's ``.npy`` format (HumanML3D features stay
+    features, an MDM results file stays one) and holds HumanML3D joint positions otherwise."""
+    if Path(path).suffix.lower() == ".npy":
+        return in_format if in_format in NPY_FORMATS else "hml-joints"
+    return format_for_extension(path)
 
 
 def format_for_extension(path: str | Path, default: str | None = None) -> str:

@@ -22,7 +22,8 @@ from pathlib import Path
 
 from ..errors import InputError
 
-__all__ = ["ReadOptions", "WriteOptions", "read_bytes", "read_text", "numbered_paths", "MAX_INPUT_BYTES", "MAX_FPS", "MAX_COORDINATE",
+__all__ = ["ReadOptions", "WriteOptions", "read_bytes", "read_text", "numbered_paths", "MAX_INPUT_BYTES", "MAX_FPS", "MIN_FPS", "MAX_COORDINATE",
+           "BODY_EXTENT_RANGE",
            "MAX_JOINTS", "MAX_JSON_DEPTH",
            "one_line", "parse_json", "nested_deeper_than"]
 
@@ -30,6 +31,14 @@ __all__ = ["ReadOptions", "WriteOptions", "read_bytes", "read_text", "numbered_p
 MAX_INPUT_BYTES = 2 * 1024**3
 #: Highest frame rate a reader accepts (mocap runs at up to ~1 kHz; more is a corrupt frame time).
 MAX_FPS = 100_000.0
+#: Lowest frame rate a reader accepts: a clip with more than a second between frames is no motion
+#: capture (a corrupt frame time such as 1e30 s would otherwise ask the simulator for 1e31 s).
+MIN_FPS = 1.0
+#: The span (m) of a body's joints, median over frames, that a clip may have: a human from a
+#: small child to a giant. Outside it the data is in other units than its reader assumed (a
+#: clip in millimetres read as metres spans ~1700 m; one in metres read as millimetres ~2 mm)
+#: and no humanoid of that size can be built.
+BODY_EXTENT_RANGE = (0.1, 10.0)
 #: Largest coordinate (metres, after unit conversion) a loaded clip may reach. Larger values are
 #: corrupt data or wrong units, and would overflow to inf in squared distances downstream.
 MAX_COORDINATE = 1e6

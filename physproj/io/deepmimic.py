@@ -154,7 +154,7 @@ def _frames_array(path: Any, frames: Any, char: Character) -> np.ndarray:
         out[r] = row
     if not np.all(np.isfinite(out)):
         r, k = np.argwhere(~np.isfinite(out))[0]
-        raise InputError(path, f"Frames row {r} value {k} is not finite ({out[r, k]!r})")
+        raise InputError(path, f"Frames row {r} value {k} is not finite ({float(out[r, k])})")
     return out
 
 
@@ -176,9 +176,9 @@ def parse(
     dur = F[:, 0]
     if N > 1 and np.any(dur[:-1] <= 0):
         r = int(np.nonzero(dur[:-1] <= 0)[0][0])
-        raise InputError(path, f"Frames row {r} has a non-positive duration {dur[r]!r}")
+        raise InputError(path, f"Frames row {r} has a non-positive duration {float(dur[r]):g}")
     if dur[-1] < 0:
-        raise InputError(path, f"Frames row {N - 1} (the last) has a negative duration {dur[-1]!r}")
+        raise InputError(path, f"Frames row {N - 1} (the last) has a negative duration {float(dur[-1]):g}")
     with np.errstate(all="ignore"):  # 1 / 5e-324 is inf: refused just below
         if N > 1:
             med = float(np.median(dur[:-1]))
@@ -190,7 +190,7 @@ def parse(
     if not (np.isfinite(fps) and fps <= MAX_FPS):
         typical = float(np.median(dur[:-1])) if N > 1 else float(dur[0])
         raise InputError(
-            path, f"frame durations are too short ({typical!r} s: more than {MAX_FPS:.0f} frames per second)"
+            path, f"frame durations are too short ({float(typical):.3g} s: more than {MAX_FPS:.0f} frames per second)"
         )
     if not uniform:
         span = float(np.sum(dur[:-1]))

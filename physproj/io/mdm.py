@@ -51,13 +51,13 @@ def _lengths(path: Path, raw: Any, N: int, T: int) -> np.ndarray:
     whole_floats = arr.dtype.kind == "f" and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr))
     if arr.dtype.kind not in "iu" and not whole_floats:
         raise InputError(path, f"MDM 'lengths' must be integers, got {arr.dtype}")
-    arr = arr.reshape(-1).astype(np.int64) if arr.ndim <= 1 else arr
-    if arr.shape != (N,):
+    flat = arr.reshape(-1) if arr.ndim <= 1 else arr
+    if flat.shape != (N,):
         raise InputError(path, f"MDM 'lengths' has shape {np.shape(raw)}, expected ({N},) for {N} samples")
-    for i, L in enumerate(arr):
+    for i, L in enumerate(flat.tolist()):  # Python numbers: a uint64 above 2**63 stays positive
         if L < 1 or L > T:
             raise InputError(path, f"MDM 'lengths'[{i}] = {int(L)} is outside 1..{T} (the padded length of 'motion')")
-    return arr
+    return flat.astype(np.int64)
 
 
 def _texts(raw: Any, N: int) -> list[str | None]:
@@ -175,7 +175,7 @@ def build_results(motions: Sequence[Motion], path: Path | None = None) -> dict[s
     out["lengths"] = lengths
     old_text = base.get("text")
     texts = [mt.get("text") for mt in metas]
-    if isinstance(old_text, (list, tuple)) and len(old_text) != N and all(mt for mt in metas):
+    if isinstance(old_text, (list, tuple)) and len(old_text) != N and not all("text" in mt for mt in metas):
         pass  # a per-sample prompt list that cannot be matched clip by clip: keep it as it was
     elif "text" in base or any(t is not None for t in texts):
         new = [("" if t is None else t) for t in texts]
@@ -183,7 +183,23 @@ def build_results(motions: Sequence[Motion], path: Path | None = None) -> dict[s
     if not metas[0]:
         out.setdefault("num_samples", N)
         out.setdefault("num_repetitions", 1)
+    src = [mt.get("index") for mt in metas]
+    total = _sample_count(base)
+    if metas[0] and total is not None and total != N:
+        # a subset of the file's samples (those a projection kept): the samples-by-repetitions
+        # layout no longer holds, so every clip is its own sample; source_index says which
+        # sample of the input each one is
+        out["num_samples"], out["num_repetitions"] = N, 1
+        out["source_index"] = np.array([int(i) if isinstance(i, int) else -1 for i in src], dtype=np.int64)
     return out
+
+
+def _sample_count(base: dict[str, Any]) -> int | None:
+    """``num_samples x num_repetitions`` of an input results dict (None where absent or odd)."""
+    try:
+        return int(base["num_samples"]) * int(base["num_repetitions"])
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def dump(motions: Sequence[Motion], path: Path, options: WriteOptions) -> dict[Path, bytes]:

@@ -35,6 +35,8 @@ Several motions: ``dump([m0, m1], "out/NAME.npz")`` -> ``out/NAME_000.npz``, ``o
 
 from __future__ import annotations
 
+import re
+
 import io
 import json
 import zipfile
@@ -313,6 +315,7 @@ def decode(arrays: Mapping[str, np.ndarray], path: Any = None) -> Motion:
             raise InputError(path, f"qpos_fps must be positive, got {qpos_fps}")
     if "mjcf" in arrays:
         mjcf = _text(path, "mjcf", arrays["mjcf"])
+        _check_mjcf(path, mjcf, None if qpos is None else qpos.shape[1])
     meta: dict[str, Any] = {}
     if "meta_json" in arrays:
         try:
@@ -373,3 +376,24 @@ def read(path: Path, options: ReadOptions | None = None) -> list[Motion]:
         kind = "a single .npy array" if data.startswith(b"\x93NUMPY") else "not a zip archive"
         raise InputError(p, f"not an npz file ({kind})")
     return [decode(_read_entries(p, data), p)]
+
+
+#: MJCF elements and attributes that make MuJoCo open other files: a model stored in a clip must
+#: be self-contained (physproj's humanoids are: primitive geoms only), so a stored one that asks
+#: for files (``<include file="/etc/passwd"/>``, meshes, textures) is refused before it is parsed
+_MJCF_FILE_REFS = re.compile(r"<\s*include\b|\bfile\s*=|\bmeshdir\s*=|\btexturedir\s*=|\bassetdir\s*=", re.IGNORECASE)
+
+
+def _check_mjcf(path: Path, xml: str, nq: int | None) -> None:
+    """InputError unless ``xml`` is a self-contained MJCF that compiles (with ``nq`` position
+    coordinates where the file holds ``qpos``)."""
+    if _MJCF_FILE_REFS.search(xml):
+        raise InputError(path, "mjcf refers to other files (include, file=, asset folders); a stored model must be self-contained")
+    import mujoco
+
+    try:
+        model = mujoco.MjModel.from_xml_string(xml)
+    except ValueError as e:
+        raise InputError(path, f"mjcf does not compile: {one_line(e)}") from None
+    if nq is not None and model.nq != nq:
+        raise InputError(path, f"qpos has {nq} columns but the stored mjcf's model has nq = {model.nq}")
