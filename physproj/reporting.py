@@ -9,6 +9,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from .errors import InputError
 from .io import ReadOptions, load
 from .metrics import compute_metrics, foot_joints, pooled_joint_metrics
 from .motion import Motion
@@ -74,6 +75,8 @@ def metrics_report(
             r = None
             if ref is not None:
                 r = ref[min(i, len(ref) - 1)]
+            if r is not None and r.skeleton.num_joints != m.skeleton.num_joints:
+                raise InputError(path, f"--ref has {r.skeleton.num_joints} joints but this clip {m.skeleton.num_joints}: deviation (MPJPE) needs the same skeleton")
             met = clip_metrics(m, physics=physics, ref=r)
             idx = int(m.meta.get("index", i)) if isinstance(m.meta.get("index", i), (int, np.integer)) else i
             clips.append({"path": str(path), "index": idx, "frames": m.num_frames, "fps": m.fps, "metrics": _clean(met)})

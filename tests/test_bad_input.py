@@ -212,6 +212,7 @@ CASES: dict[str, tuple[str, object, str]] = {
     "bvh-inf": ("clip.bvh", _bvh_rows(lambda rs: rs[:2] + ["-inf" + rs[2][1:]]), "non-finite value -inf"),
     "bvh-frame-time-huge": ("clip.bvh", _bvh(_B.replace("Frame Time: 0.0333333", "Frame Time: 1e30")), r"outside \[1, "),
     "bvh-frame-time-100s": ("clip.bvh", _bvh(_B.replace("Frame Time: 0.0333333", "Frame Time: 100")), r"frame time 100 s"),
+    "bvh-teleport": ("clip.bvh", _bvh_rows(lambda rs: [rs[0], "100000 " + rs[1].split(" ", 1)[1], rs[2]]), r"moves .* m between frames [01] and [12]"),
     "bvh-offset-inf": ("clip.bvh", _bvh(_B.replace("OFFSET 0 20 0", "OFFSET 0 1e999 0")), "not finite"),
     "bvh-frame-time-tiny": ("clip.bvh", _bvh(_B.replace("0.0333333", "1e-320")), "frame time"),
     "bvh-frame-time-zero": ("clip.bvh", _bvh(_B.replace("0.0333333", "0")), "positive"),

@@ -422,3 +422,12 @@ def test_bad_input_raises_input_error(case: str, tmp_path: Path) -> None:
     # The registry path (format detection by extension) reports the same kind of error.
     with pytest.raises(InputError):
         load(p)
+
+
+def test_cr_only_line_ends_read_like_lf(tmp_path: Path) -> None:
+    """Old-Mac CR-only files: the MOTION line was not found (a contradictory "unexpected 'MOTION'
+    ...; no MOTION section" error); they read exactly as the same text with LF line ends."""
+    lf = SIX_CHANNEL_CRLF.lstrip("\ufeff").replace("\r\n", "\n")
+    a = bvh.read(_write(tmp_path, lf, "lf.bvh"), ReadOptions(units="cm"))[0]
+    b = bvh.read(_write(tmp_path, lf.replace("\n", "\r"), "cr.bvh"), ReadOptions(units="cm"))[0]
+    assert a.skeleton.names == b.skeleton.names and np.array_equal(a.positions, b.positions)

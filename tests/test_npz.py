@@ -91,12 +91,19 @@ def test_translations_qpos_mjcf_round_trip(tmp_path):
     rng = np.random.default_rng(1)
     base = rot_motion(T=5)
     tr = rng.normal(size=(5, 5, 3))
-    mjcf = '<mujoco model="h\u00e9"><worldbody/></mujoco>'
+    # a stored model must compile with qpos's width (nq = 7 + 28 hinges = 35)
+    hinges = "".join(f'<body><joint type="hinge"/><geom size="0.1"/>' for _ in range(28)) + "</body>" * 28
+    mjcf = f'<mujoco model="h\u00e9"><worldbody><body><freejoint/><geom size="0.1"/>{hinges}</body></worldbody></mujoco>'
     m = Motion.from_rotations(base.skeleton, 30, base.root_pos, base.rotations, tr, base.meta,
                               qpos=rng.normal(size=(11, 35)), qpos_fps=60.0, mjcf=mjcf)
     m2 = roundtrip(m, tmp_path)
     assert_same(m, m2)
     assert m2.mjcf == mjcf and m2.qpos.shape == (11, 35)
+    # one that does not is refused on reading, naming the file
+    bad = m.replace(mjcf='<mujoco model="x"><worldbody/></mujoco>')
+    (tmp_path / "bad.npz").write_bytes(npz.dump([bad], tmp_path / "bad.npz", WriteOptions())[tmp_path / "bad.npz"])
+    with pytest.raises(InputError, match="bad.npz: qpos has 35 columns but the stored mjcf's model has nq = 0"):
+        npz.read(tmp_path / "bad.npz", ReadOptions())
 
 
 def test_position_only_round_trip(tmp_path):

@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import FormatError, InputError, UsageError
 from ..motion import Motion
 from .atomic import write_atomic
-from .common import BODY_EXTENT_RANGE, MAX_COORDINATE, MAX_FPS, MAX_JOINTS, MIN_FPS, ReadOptions, WriteOptions, one_line, read_bytes
+from .common import BODY_EXTENT_RANGE, MAX_COORDINATE, MAX_FPS, MAX_JOINT_SPEED, MAX_JOINTS, MIN_FPS, ReadOptions, WriteOptions, one_line, read_bytes
 
 __all__ = [
     "FORMATS",
@@ -156,6 +156,15 @@ def check_motion(path: str | Path | None, m: Motion, where: str = "") -> None:
             path, f"{where}the body's joints span {span:.3g} m, not a human between {lo:g} and {hi:g} m: "
             "wrong units? (--units sets them for BVH; HumanML3D/MDM data is in metres)"
         )
+    P = m.positions
+    if P.shape[0] > 1:
+        step = np.linalg.norm(np.diff(P, axis=0), axis=-1)  # (T-1, J) metres per frame
+        t, j = np.unravel_index(int(np.argmax(step)), step.shape)
+        if step[t, j] * m.fps > MAX_JOINT_SPEED:
+            raise InputError(
+                path, f"{where}joint {m.skeleton.names[j]!r} moves {step[t, j]:.3g} m between frames {t} and {t + 1} "
+                f"(faster than {MAX_JOINT_SPEED:.0f} m/s): corrupt frames"
+            )
 
 
 def _frame_time(fps: float) -> str:

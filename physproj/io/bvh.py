@@ -376,6 +376,8 @@ def parse(path: Path, text: str) -> BvhData:
     """Parse BVH ``text`` (from ``path``, used in messages). Raises :class:`InputError`."""
     if text.startswith("\ufeff"):
         text = text[1:]
+    if "\r" in text:  # CRLF and old-Mac CR-only line ends read as LF (line numbers stay right)
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
     if not text.strip():
         raise InputError(path, "file is empty")
     if "\x00" in text:

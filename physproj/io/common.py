@@ -23,7 +23,7 @@ from pathlib import Path
 from ..errors import InputError
 
 __all__ = ["ReadOptions", "WriteOptions", "read_bytes", "read_text", "numbered_paths", "MAX_INPUT_BYTES", "MAX_FPS", "MIN_FPS", "MAX_COORDINATE",
-           "BODY_EXTENT_RANGE",
+           "BODY_EXTENT_RANGE", "MAX_JOINT_SPEED",
            "MAX_JOINTS", "MAX_JSON_DEPTH",
            "one_line", "parse_json", "nested_deeper_than"]
 
@@ -39,6 +39,10 @@ MIN_FPS = 1.0
 #: clip in millimetres read as metres spans ~1700 m; one in metres read as millimetres ~2 mm)
 #: and no humanoid of that size can be built.
 BODY_EXTENT_RANGE = (0.1, 10.0)
+#: Fastest a joint may move between two frames (m/s). The fastest human segments reach ~40 m/s,
+#: mocap glitches and spliced rest poses a few hundred; a clip whose root jumps 100 km in a frame
+#: is corrupt, and projecting it "succeeded" by re-anchoring the reference at the jump.
+MAX_JOINT_SPEED = 1000.0
 #: Largest coordinate (metres, after unit conversion) a loaded clip may reach. Larger values are
 #: corrupt data or wrong units, and would overflow to inf in squared distances downstream.
 MAX_COORDINATE = 1e6
