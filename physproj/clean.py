@@ -19,7 +19,7 @@ from .io import ReadOptions, detect_format, dump, load, output_format
 from .io.atomic import check_not_input, write_atomic
 from .paths import OutputTarget, collect_inputs, resolve_output
 
-__all__ = ["CleanOptions", "FileJob", "FileOutcome", "output_path", "plan_jobs", "run_job", "clean", "CleanSummary", "ENGINES"]
+__all__ = ["CleanOptions", "FileJob", "FileOutcome", "output_path", "plan_jobs", "run_job", "clean", "CleanSummary", "ENGINES", "InternalJobError"]
 
 ENGINES = ("local", "ray")
 _EXT = {"bvh": ".bvh", "npz": ".npz", "hml-joints": ".npy", "hml263": ".npy", "mdm": ".npy"}
@@ -324,9 +324,16 @@ def _run_local(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[Fi
     if options.workers <= 1 or len(jobs) <= 1:
         for j in jobs:
             try:
-                on_done(j, run_job(j, options))
+                res: FileOutcome | BaseException = run_job(j, options)
             except PhysProjError as e:
-                on_done(j, e)
+                res = e
+            except Exception as e:  # a bug on one clip: the batch goes on, the run exits 1
+                import os
+
+                if len(jobs) <= 1 or os.environ.get("PHYSPROJ_DEBUG"):
+                    raise  # one input: the CLI's own internal-error line (and traceback on request)
+                res = InternalJobError(j.input, e)
+            on_done(j, res)
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -395,11 +402,32 @@ def _run_warp(
     flush()
 
 
+class InternalJobError(PhysProjError):
+    """An unexpected exception (a bug) while cleaning one input of a batch: recorded as that
+    input's failure so the other inputs are still written; the run then exits 1."""
+
+    exit_code = 1
+
+    def __init__(self, path: Path | str, err: BaseException | str):
+        text = err if isinstance(err, str) else f"{type(err).__name__}: {err}"
+        super().__init__(f"{path}: internal error: {text} (set PHYSPROJ_DEBUG=1 and run this input alone for a traceback)")
+        self.path, self.text = str(path), text
+
+    def __reduce__(self):  # picklable across worker processes (local pool, Ray)
+        return (type(self), (self.path, self.text))
+
+
 def _job_or_error(job: FileJob, options: CleanOptions) -> FileOutcome | PhysProjError:
     try:
         return run_job(job, options)
     except PhysProjError as e:
         return e
+    except Exception as e:
+        import os
+
+        if os.environ.get("PHYSPROJ_DEBUG"):
+            raise
+        return InternalJobError(job.input, e)
 
 
 def _run_ray(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[FileJob, FileOutcome | BaseException], None]) -> None:
@@ -450,10 +478,14 @@ def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOption
 
     owner: dict[Path, Path] = {}  # output file -> the input that wrote it in this run
 
+    internal: list[Path] = []
+
     def on_done(job: FileJob, res: FileOutcome | BaseException) -> None:
         if isinstance(res, BaseException):
             if single:
                 raise res
+            if isinstance(res, InternalJobError):
+                internal.append(job.input)
             records.append({"input": str(job.input), "index": 0, "output": None, "status": "failed", "error": str(res), "success": False})
             return
         clash = [(p, owner[p.resolve()]) for p in list(res.files) + list(res.plots) if owner.get(p.resolve(), job.input) != job.input]
@@ -487,4 +519,4 @@ def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOption
         lines = "".join(json.dumps(_manifest_line(r, settings), sort_keys=False) + "\n" for r in records)
         write_atomic({manifest: lines.encode()})
     bad = [r for r in records if r.get("status") == "failed"]
-    return CleanSummary(records, written, 3 if bad else 0)
+    return CleanSummary(records, written, 1 if internal else 3 if bad else 0)

@@ -169,3 +169,23 @@ def test_normalised_features_are_written_normalised(shared_data, tmp_path):
     # read as raw features the output is no human (it holds normalised ones)
     with pytest.raises(InputError, match="not a human"):
         load(out, "hml263")
+
+
+def test_an_internal_error_on_one_input_does_not_lose_the_others(tmp_path, inputs, capsys, monkeypatch):
+    """A bug while cleaning one input of a batch used to abort the run (nothing written for the
+    inputs after it, no manifest): now it is that input's failure and the run exits 1."""
+    import physproj.clean as C
+
+    real = C._project_clip
+
+    def flaky(motion, options, in_format):
+        if in_format == "mdm":
+            raise ZeroDivisionError("a bug")
+        return real(motion, options, in_format)
+
+    monkeypatch.setattr(C, "_project_clip", flaky)
+    out = tmp_path / "o"
+    rc = main(["clean", str(inputs / "results.npy"), str(inputs / "sample_joints.npy"), "-o", str(out), "--method", "pd+residual"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "results.npy: internal error: ZeroDivisionError: a bug" in err
+    assert (out / "sample_joints.npy").is_file() and (out / "manifest.jsonl").is_file()
