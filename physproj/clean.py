@@ -9,6 +9,7 @@ the clip, the options and the seed, so results are identical whatever the engine
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -205,21 +206,21 @@ def _outcome(job: FileJob, motions: list, results: list, options: CleanOptions) 
         records.append(rec)
     kept = [i for i, r in enumerate(results) if r.success or options.keep_failed]
     files: dict[Path, bytes] = {}
+    outputs: dict[int, Path] = {}  # clip -> its output file
     if kept and len(kept) < len(results) and job.out_format != "mdm":
         # some clips left out of a one-clip-per-file format: the kept ones keep the names they
         # have when all are written (sample 2's file stays NAME_002 when sample 1 failed)
         every = dump([r.motion for r in results], job.output, job.out_format, _write_options(options))
         if len(every) == len(results):
             names = list(every)
-            files = {names[i]: every[names[i]] for i in kept}
-            for i in kept:
-                records[i]["output"] = str(names[i])
-            kept = []
-    if kept:
+            outputs = {i: names[i] for i in kept}
+            files = {p: every[p] for p in outputs.values()}
+    if kept and not files:
         files = dump([results[i].motion for i in kept], job.output, job.out_format, _write_options(options))
         names = sorted(files)
-        for k, i in enumerate(kept):
-            records[i]["output"] = str(names[min(k, len(names) - 1)])
+        outputs = {i: names[min(k, len(names) - 1)] for k, i in enumerate(kept)}
+    for i, p in outputs.items():
+        records[i]["output"] = str(p)
     plots: dict[Path, bytes] = {}
     if options.plot:
         plots = _plots(job, motions, results, options)
@@ -328,8 +329,6 @@ def _run_local(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[Fi
             except PhysProjError as e:
                 res = e
             except Exception as e:  # a bug on one clip: the batch goes on, the run exits 1
-                import os
-
                 if len(jobs) <= 1 or os.environ.get("PHYSPROJ_DEBUG"):
                     raise  # one input: the CLI's own internal-error line (and traceback on request)
                 res = InternalJobError(j.input, e)
@@ -423,8 +422,6 @@ def _job_or_error(job: FileJob, options: CleanOptions) -> FileOutcome | PhysProj
     except PhysProjError as e:
         return e
     except Exception as e:
-        import os
-
         if os.environ.get("PHYSPROJ_DEBUG"):
             raise
         return InternalJobError(job.input, e)
@@ -450,13 +447,20 @@ def _run_ray(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[File
             ray.shutdown()
 
 
-def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOptions, *, log: Callable[[str], None] | None = None) -> CleanSummary:
-    """Project every clip of ``inputs`` into ``output``; see the module docstring."""
+def clean(
+    inputs: Sequence[str | Path], output: str | Path, options: CleanOptions, *, log: Callable[[str], None] | None = None,
+    check: Callable[[list[FileJob], OutputTarget], None] | None = None,
+) -> CleanSummary:
+    """Project every clip of ``inputs`` into ``output``; see the module docstring. ``check`` is
+    called with the planned jobs and output target before anything is read or written (the CLI
+    refuses side outputs, ``--report`` / ``--plot``, that would overwrite them)."""
     if options.engine not in ENGINES:
         raise UsageError(f"unknown engine {options.engine!r}; choose one of: {', '.join(ENGINES)}")
     items = collect_inputs(inputs)
     single = len(items) == 1 and Path(inputs[0]).is_file() if len(inputs) == 1 else False
     jobs, target, failed = plan_jobs(inputs, output, options, strict=single)
+    if check is not None:
+        check(jobs, target)
     # Validate single-input runs fully before creating anything (bad input: exit 2, nothing written).
     if single:
         load(jobs[0].input, jobs[0].in_format, options.read)
@@ -496,7 +500,6 @@ def clean(inputs: Sequence[str | Path], output: str | Path, options: CleanOption
             return
         for p in list(res.files) + list(res.plots):
             owner[p.resolve()] = job.input
-        for p in list(res.files) + list(res.plots):
             p.parent.mkdir(parents=True, exist_ok=True)
         if res.files:
             written.extend(write_atomic(res.files, inputs=[j.input for j in jobs]))

@@ -138,8 +138,10 @@ def cmd_clean(a: argparse.Namespace) -> int:
         max_resets=a.max_resets,
         from_format=a.from_format,
     )
-    _check_side_outputs(a, opts, report)  # --report / --plot refused before any clip is tracked
-    summary = clean(a.inputs, a.output, opts, log=lambda s: print(s, file=sys.stderr) if sys.stderr.isatty() else None)
+    summary = clean(
+        a.inputs, a.output, opts, log=lambda s: print(s, file=sys.stderr) if sys.stderr.isatty() else None,
+        check=lambda jobs, target: _check_side_outputs(a.plot, report, jobs, target),  # before any clip is tracked
+    )
     if report is not None:
         from .io.atomic import write_atomic
 
@@ -157,14 +159,13 @@ def cmd_clean(a: argparse.Namespace) -> int:
     return summary.exit_code
 
 
-def _check_side_outputs(a: argparse.Namespace, opts: Any, report: Path | None) -> None:
+def _check_side_outputs(plot_arg: str | None, report: Path | None, jobs: list[Any], target: Any) -> None:
     """UsageError/OutputError for a ``--report`` or ``--plot`` path that would overwrite an input,
-    a clip's output, the resume manifest or each other, or that is no file it can be (checked
-    before any work, so a bad one leaves nothing written)."""
-    from .clean import _manifest_path, plan_jobs
+    a clip's output (of the planned ``jobs``), the resume manifest or each other, or that is no
+    file it can be (checked before any work, so a bad one leaves nothing written)."""
+    from .clean import _manifest_path
     from .io.atomic import check_not_input
 
-    jobs, target, _ = plan_jobs(a.inputs, a.output, opts, strict=False)
     taken = {j.output.resolve(): f"the output of {j.input}" for j in jobs}
     manifest = _manifest_path(target)
     if manifest is not None:
@@ -177,8 +178,8 @@ def _check_side_outputs(a: argparse.Namespace, opts: Any, report: Path | None) -
         if report.resolve() in taken:
             raise UsageError(f"{report}: --report would overwrite {taken[report.resolve()]}; choose another name")
         taken[report.resolve()] = "the report"
-    if a.plot:
-        plot = Path(a.plot)
+    if plot_arg:
+        plot = Path(plot_arg)
         if plot.suffix and not plot.is_dir():
             from .plots.diff import EXTENSIONS
 
@@ -197,9 +198,8 @@ def _check_side_outputs(a: argparse.Namespace, opts: Any, report: Path | None) -
 def cmd_diff(a: argparse.Namespace) -> int:
     from .cli import _read_options
     from .io import load
-    from .plots import diff
-
     from .io.atomic import check_not_input
+    from .plots import diff
 
     opts = _read_options(a)
     out = Path(a.output)

@@ -27,18 +27,14 @@ def run_demo(folder: Path, *, seed: int = 0, kind: str = "walk", duration: float
     from .procedural import Artifacts, generate
     from .projection import project
 
-    from .procedural import KINDS
-
-    if kind not in KINDS:  # before the output folder is created
-        raise UsageError(f"unknown procedural clip {kind!r}; choose one of: {', '.join(KINDS)}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise UsageError(f"the seed must be a non-negative integer, got {seed!r}")
-    target = resolve_output(folder)
+    art = Artifacts(skate=0.3, float=0.04, jitter=0.004)
+    clip = generate(kind, duration=duration, fps=30.0, artifacts=art, seed=seed)  # refuses an unknown kind
+    target = resolve_output(folder)  # created only after the clip exists
     if target.is_file:
         raise OutputError(f"{folder}: the demo writes a folder; give a folder name")
     out = target.path
-    art = Artifacts(skate=0.3, float=0.04, jitter=0.004)
-    clip = generate(kind, duration=duration, fps=30.0, artifacts=art, seed=seed)
     written = save([clip.motion], out / "input.npz", "npz")
     written += save([clip.clean], out / "ground_truth.npz", "npz")
     # the input carries 4 mm of per-frame jitter (``art``), so it is low-passed before tracking,

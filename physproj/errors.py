@@ -79,10 +79,8 @@ class _PathError(PhysProjError):
 def with_path(err: PhysProjError, path: str | PathLike[str]) -> PhysProjError:
     """``err`` if its message names ``path`` already, else an error of the same exit code whose
     message starts with ``"<path>: "`` (the CLI's line for a file must say which file)."""
-    name = str(path)
-    msg = str(err)
-    if msg.startswith(name) or (isinstance(err, InputError) and err.path is not None):
+    if str(err).startswith(str(path)) or (isinstance(err, InputError) and err.path is not None):
         return err
-    if isinstance(err, InputError):
-        return type(err)(path, err.problem) if type(err) in (InputError, FormatError) else _PathError(f"{name}: {msg}", err.exit_code)
-    return _PathError(f"{name}: {msg}", err.exit_code)
+    if type(err) in (InputError, FormatError):
+        return type(err)(path, err.problem)
+    return _PathError(f"{path}: {err}", err.exit_code)

@@ -183,13 +183,13 @@ def build_results(motions: Sequence[Motion], path: Path | None = None) -> dict[s
     if not metas[0]:
         out.setdefault("num_samples", N)
         out.setdefault("num_repetitions", 1)
-    src = [mt.get("index") for mt in metas]
     total = _sample_count(base)
     if metas[0] and total is not None and total != N:
         # a subset of the file's samples (those a projection kept): the samples-by-repetitions
         # layout no longer holds, so every clip is its own sample; source_index says which
         # sample of the input each one is
         out["num_samples"], out["num_repetitions"] = N, 1
+        src = [mt.get("index") for mt in metas]
         out["source_index"] = np.array([int(i) if isinstance(i, int) else -1 for i in src], dtype=np.int64)
     return out
 

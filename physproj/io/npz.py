@@ -35,10 +35,9 @@ Several motions: ``dump([m0, m1], "out/NAME.npz")`` -> ``out/NAME_000.npz``, ``o
 
 from __future__ import annotations
 
-import re
-
 import io
 import json
+import re
 import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path, PurePath
