@@ -189,3 +189,20 @@ def test_an_internal_error_on_one_input_does_not_lose_the_others(tmp_path, input
     err = capsys.readouterr().err
     assert rc == 1 and "results.npy: internal error: ZeroDivisionError: a bug" in err
     assert (out / "sample_joints.npy").is_file() and (out / "manifest.jsonl").is_file()
+
+
+@pytest.mark.parametrize("key, up, ok", [("mdm", "z", False), ("mdm", "y", True), ("npz", "y", False), ("npz", "z", True), ("bvh", "y", True)])
+def test_up_axis_that_contradicts_a_fixed_format_is_refused(tmp_path, inputs, capsys, key, up, ok):
+    """``--up`` was accepted and silently ignored for formats whose up axis is fixed (MDM and
+    HumanML3D are Y-up, physproj's .npz Z-up): now a contradiction is one error line naming the
+    file, exit 2; the format's own axis (and any axis for BVH) is accepted."""
+    name = S[key][0]
+    rc = main(["metrics", str(inputs / name), "--up", up])
+    err = capsys.readouterr().err.strip().splitlines()
+    if ok:
+        assert rc == 0, err
+        return
+    assert rc == 2 and len(err) == 1, err
+    assert name in err[0] and f"up axis {up!r} does not apply" in err[0] and "bvh" in err[0], err[0]
+    with pytest.raises(InputError, match="does not apply"):
+        load(inputs / name, options=ReadOptions(up=up))

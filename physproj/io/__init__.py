@@ -83,6 +83,7 @@ def load(path: str | Path, format: str | None = None, options: ReadOptions | Non
     try:
         name = format or detect_format(p)
         mod = format_module(name)
+        _check_up(p, name, mod, options.up)
         with np.errstate(all="ignore"):
             motions = mod.read(p, options)
         if not motions:
@@ -92,6 +93,17 @@ def load(path: str | Path, format: str | None = None, options: ReadOptions | Non
     except InputError as e:
         raise _one_line_error(e) from None
     return motions
+
+
+def _check_up(path: Path, name: str, mod: ModuleType, up: str) -> None:
+    """InputError where ``up`` contradicts a format whose up axis is fixed (an MDM file is Y-up
+    whatever the user says: silently ignoring ``--up z`` would read it sideways in their mind)."""
+    fixed = getattr(mod, "FIXED_UP", None)
+    want = str(up or "auto").lower()
+    if fixed is None or want in ("auto", fixed):
+        return
+    free = [n for n in FORMATS if getattr(format_module(n), "FIXED_UP", None) is None]
+    raise InputError(path, f"up axis {want!r} does not apply: {name} files are always {fixed.upper()}-up; the up axis can be chosen for {', '.join(free)} (or leave it auto)")
 
 
 #: How far from 1 a stored rotation quaternion's norm may be (float32 storage is ~1e-7 off).

@@ -88,6 +88,8 @@ __all__ = [
 
 NAME = "hml263"
 EXTENSIONS = (".npy",)
+#: Files of this format are always Y-up (HumanML3D's convention): ``ReadOptions.up`` may be auto or "y", nothing else.
+FIXED_UP = "y"
 NUM_FEATURES = 263
 #: A foot joint is in contact when its squared displacement per frame is below this (m^2),
 #: i.e. it moves less than ~4.5 cm per frame (0.9 m/s at 20 fps): HumanML3D's ``feet_thre``.

@@ -36,6 +36,8 @@ __all__ = ["NAME", "EXTENSIONS", "sniff", "read", "dump", "parse_results", "buil
 
 NAME = "mdm"
 EXTENSIONS = (".npy",)
+#: Files of this format are always Y-up (HumanML3D's convention): ``ReadOptions.up`` may be auto or "y", nothing else.
+FIXED_UP = "y"
 
 
 def sniff(path: Path, head: bytes) -> bool:

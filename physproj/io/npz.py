@@ -67,6 +67,8 @@ __all__ = [
 
 NAME = "npz"
 EXTENSIONS = (".npz",)
+#: Files of this format are always Z-up (physproj's own convention): ``ReadOptions.up`` may be auto or "z", nothing else.
+FIXED_UP = "z"
 VERSION = 1
 
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
