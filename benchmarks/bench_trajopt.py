@@ -49,6 +49,18 @@ CLIPS = [
 ]
 
 
+def deepmimic_rest() -> list[tuple[str, str, float, float | None]]:
+    """Every other DeepMimic clip of the shared data, whole (``--deepmimic-rest``): issue #4's target
+    names all of them, the list above holds the jumps and flips."""
+    listed = {rel for _, rel, _, _ in CLIPS}
+    out = []
+    for p in sorted((DATA / "deepmimic").glob("*humanoid3d_*.txt")):
+        rel = f"deepmimic/{p.name}"
+        if rel not in listed:
+            out.append(("dm " + p.stem.replace("humanoid3d_", "").replace("sie_", "sie "), rel, 0.0, None))
+    return out
+
+
 def _cpu_name() -> str:
     from _machine import cpu_name
 
@@ -66,6 +78,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clips", nargs="*", default=None, help="labels to run (default: all)")
     ap.add_argument("--no-track", action="store_true", help="skip trajopt+track and qp")
+    ap.add_argument("--deepmimic-rest", action="store_true", help="the shared DeepMimic clips not in the default list instead")
     ap.add_argument("--out", default=None)
     ap.add_argument("--note", default="", help="timing-noise note for the table (other processes on the machine)")
     ap.add_argument("--spacetime", nargs="*", default=[], metavar="NAME=VALUE",
@@ -95,7 +108,7 @@ def main() -> int:
 
     P._trajopt = cached
     rows = []
-    for label, rel, t0, t1 in CLIPS:
+    for label, rel, t0, t1 in deepmimic_rest() if a.deepmimic_rest else CLIPS:
         if a.clips and label not in a.clips:
             continue
         m = load(DATA / rel)[0]
@@ -121,6 +134,8 @@ def main() -> int:
             "T": r.after.get("unexplained_torque", float("nan")),
             "F_in": r.before.get("unexplained_force", float("nan")),
             "dev": r.deviation_mm,
+            "objective": traj.objective,
+            "refined": _refined(traj),
         }
         if not a.no_track:
             rt = P.project(m, method="trajopt+track", spacetime=st)
@@ -132,6 +147,16 @@ def main() -> int:
         if a.out:
             write(Path(a.out), rows, a.note)
     return 0
+
+
+def _refined(traj) -> str:
+    """``"released / touched"`` schedule entries of the kept refinement rounds over the windows
+    (``SpacetimeOptions.refine_rounds``), ``"-"`` when no round ran."""
+    rounds = [x for w in traj.info.get("windows", []) for x in w.get("refine", [])]
+    if not rounds:
+        return "-"
+    kept = [x for x in rounds if x["kept"]]
+    return f"{sum(x['released'] for x in kept)} / {sum(x['touched'] for x in kept)} ({len(kept)} of {len(rounds)} rounds kept)"
 
 
 def mujoco_nv(r) -> int:
@@ -158,10 +183,12 @@ def write(path: Path, rows: list[dict], note: str = "") -> None:
         "F, F p95, T: the contact-feasibility check (`physproj.metrics.feasibility`, independent of the solver) of the output qpos at its own rate, "
         "unexplained force mean / 95th percentile / unexplained torque mean, in body weights (target <= 0.01 / 0.05 / 0.01); "
         "F in: the same of the input. Deviation: MPJPE to the input (mm). "
+        "objective: Ipopt's final objective (summed over windows); refined: schedule entries (frames x contact columns) "
+        "released / touched down by the kept rounds of `SpacetimeOptions.refine_rounds` (`solvers/schedule.py`; - when off or nothing changed). "
         "t+t: `trajopt+track` (auto's trackers on the optimised trajectory, the first to track it to the end; the QP alone before session 11) success (frames tracked / frames); qp: the QP tracker alone on the grounded input.",
         "",
-        "| clip | s | nv | windows | Ipopt iters | Ipopt s/clip-s | CPU s/clip-s | status | F | F p95 | T | F in | deviation mm | t+t | qp alone |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| clip | s | nv | windows | Ipopt iters | Ipopt s/clip-s | CPU s/clip-s | status | F | F p95 | T | F in | deviation mm | objective | refined | t+t | qp alone |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         tt = qp = "-"
@@ -170,7 +197,7 @@ def write(path: Path, rows: list[dict], note: str = "") -> None:
             qp = f"{'yes' if r['qp'] else 'NO'} ({r['qp_frames']}/{r['frames']})"
         lines.append(
             f"| {r['clip']} | {r['dur']:.2f} | {r['nv']} | {r['wins']} | {r['iters']} | {r['ipopt_per_s']:.1f} | {r['cpu_per_s']:.1f} | {r['status']} | "
-            f"{r['F']:.4f} | {r['F95']:.4f} | {r['T']:.4f} | {r['F_in']:.3f} | {r['dev']:.0f} | {tt} | {qp} |"
+            f"{r['F']:.4f} | {r['F95']:.4f} | {r['T']:.4f} | {r['F_in']:.3f} | {r['dev']:.0f} | {r['objective']:.4f} | {r['refined']} | {tt} | {qp} |"
         )
     if rows:
         ok = [r for r in rows if "tt" in r]

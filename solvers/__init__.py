@@ -6,6 +6,8 @@
 * :mod:`.spacetime`: one window of frames optimised with Ipopt: floating-base dynamics with an
   unactuated root, contact forces in the friction cone at the scheduled foot contacts, no slip, no
   penetration, joint and torque limits; closest to the reference.
+* :mod:`.schedule`: the contact schedule refined by the solve (stance ends released, touch-downs
+  added, re-solved warm-started; ``SpacetimeOptions.refine_rounds``).
 * :mod:`.windows`: long clips by overlapping windows with continuity constraints and warm starts.
 """
 
@@ -25,6 +27,7 @@ from .spacetime import (
     resample_schedule,
     spacetime,
 )
+from .schedule import ScheduleRefinement, refine_schedule, solve_refined
 from .windows import optimise_clip, window_starts
 
 __all__ = [
@@ -34,6 +37,7 @@ __all__ = [
     "ExternalForce",
     "Kinematics",
     "RigidBodyModel",
+    "ScheduleRefinement",
     "SpacetimeOptions",
     "SpacetimeProblem",
     "TrajOptResult",
@@ -43,9 +47,11 @@ __all__ = [
     "default_contact_bodies",
     "dynamics_residual",
     "optimise_clip",
+    "refine_schedule",
     "resample_schedule",
     "rigid_body_model",
     "rne",
+    "solve_refined",
     "spacetime",
     "window_starts",
 ]

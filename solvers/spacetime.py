@@ -125,6 +125,7 @@ from .dynamics import (
     quat_mul,
     rigid_body_model,
 )
+from .schedule import solve_refined
 
 __all__ = [
     "SpacetimeOptions",
@@ -175,6 +176,11 @@ class SpacetimeOptions:
             build of a humanoid compiles for ~2 minutes at 34 DoF, ``-O0`` ~30 s for 2x less).
             Default: ``$PHYSPROJ_TRAJOPT_COMPILE`` (unset: ``None``), so the CLI and
             :func:`physproj.project` can opt in without an API change.
+        refine_rounds: rounds of contact-schedule refinement by the solve (:mod:`.schedule`:
+            stance ends the optimum does not push on are released, swing frames it holds on
+            the floor touch down, and the window is re-solved warm-started; 0: the reference's
+            schedule as given). ``refine_release``: body weights below which a stance end is
+            released; ``refine_touch``: metres within which a swing frame's lowest point touches.
     """
 
     fps: float = 30.0
@@ -198,6 +204,9 @@ class SpacetimeOptions:
     w_vel: float = 1e-3
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
     compile_flags: str | None = field(default_factory=lambda: os.environ.get("PHYSPROJ_TRAJOPT_COMPILE") or None)
+    refine_rounds: int = 0
+    refine_release: float = 0.02
+    refine_touch: float = 0.003
 
 
 @dataclass(frozen=True, eq=False)
@@ -1220,7 +1229,7 @@ def spacetime(
     sched = resample_schedule(c, ref_fps, options.fps, len(qr))
     pts = contact_points(model, bodies, qr, sched)
     prob = SpacetimeProblem(model, pts, len(qr), options)
-    return prob.solve(qr, sched, init_state=init_state)
+    return solve_refined(prob, qr, sched, options.refine_rounds, init_state=init_state)
 
 
 class DynamicsResidual(NamedTuple):

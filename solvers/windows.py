@@ -38,6 +38,7 @@ from .spacetime import (
     default_contact_bodies,
     resample_schedule,
 )
+from .schedule import solve_refined
 
 __all__ = ["window_starts", "optimise_clip"]
 
@@ -117,9 +118,9 @@ def optimise_clip(
         kw = {}
         if warm is not None:
             kw = dict(warm_qpos=warm[0], warm_qvel=warm[1], warm_tau=warm[2], warm_forces=warm[3])
-        r = prob.solve(qr[s : s + L], sched[s : s + L], init_state=state, clip_end=i + 1 == len(spans), **kw)
+        r = solve_refined(prob, qr[s : s + L], sched[s : s + L], options.refine_rounds, init_state=state, clip_end=i + 1 == len(spans), **kw)
         results.append(r)
-        info_w.append({"start": s, "frames": L, "status": r.status, "iterations": r.iterations, "solve_s": r.solve_s})
+        info_w.append({"start": s, "frames": L, "status": r.status, "iterations": r.iterations, "solve_s": r.solve_s, "refine": r.info["refine"]})
         if i + 1 < len(spans):
             s_next = spans[i + 1][0]
             j = s_next - s  # row of the junction in this window
@@ -140,7 +141,7 @@ def optimise_clip(
         tau=tau,
         contact_forces=frc,
         contact_positions=pos,
-        contacts=sched,
+        contacts=np.concatenate([r.contacts[:k] for r, k in zip(results, keep)] + [results[-1].contacts]),
         contact_active=np.concatenate(
             [r.contact_active[:k] for r, k in zip(results, keep)] + [results[-1].contact_active]
         ),

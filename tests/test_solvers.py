@@ -471,3 +471,79 @@ def test_bad_inputs(model):
         spacetime(model, q, fps, c, contact_bodies=["l_foot", "l_shin"])  # no box geom
     with pytest.raises(InputError):
         spacetime(model, q[:2], fps, c[:2], options=SpacetimeOptions(fps=30.0))  # 2 frames at 30 Hz
+
+
+# ------------------------------------------------------------------------------------ schedule refinement
+def _fake_result(pos: np.ndarray, frc: np.ndarray, group: np.ndarray):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(contact_positions=pos, contact_forces=frc, points=SimpleNamespace(point_group=group))
+
+
+def test_refine_schedule_rules():
+    """Release: weak stance ends the reference holds up, inward from each end, not at the window's
+    edges; touch-down: swing frames on the floor beside a run or in stretches of >= 2; frozen
+    entries stay."""
+    from physproj.solvers import refine_schedule
+
+    N, W = 10, 100.0
+    group = np.array([0, 0, 1])  # column 0 has two points, column 1 one
+    pos = np.full((N, 3, 3), 0.2)
+    frc = np.zeros((N - 1, 3, 3))
+    sched = np.zeros((N, 2), bool)
+    ref_low = np.full((N, 2), 0.05)
+    # column 0: stance 2..7; 2 and 3 weak (0 and 1 % of the weight, split over both points),
+    # 4..6 loaded, 7 weak but the reference has it on the floor
+    sched[2:8, 0] = True
+    frc[3, :2, 2] = 0.5
+    frc[4:7, :2, 2] = 30.0
+    ref_low[7, 0] = 0.0
+    # column 1: stance 0..2 (weak, but its start is the window's first frame and its end is
+    # loaded); on the floor at 3-4 (beside the run), 6 (alone), 8-9 (two frames)
+    sched[0:3, 1] = True
+    frc[0:2, 2, 2] = 0.0
+    frc[2, 2, 2] = 50.0
+    pos[3:5, 2, 2] = 0.001
+    pos[6, 2, 2] = 0.001
+    pos[8:10, 2, 2] = 0.002
+    r = refine_schedule(_fake_result(pos, frc, group), sched, W, ref_low)
+    assert np.flatnonzero(r.released[:, 0]).tolist() == [2, 3]
+    assert not r.released[:, 1].any()
+    assert not r.touched[:, 0].any()
+    assert np.flatnonzero(r.touched[:, 1]).tolist() == [3, 4, 8, 9]
+    assert np.array_equal(r.schedule, (sched & ~r.released) | r.touched) and r.changed == 6
+    # frame 3 carries 1 % (below the default 2 %); at 0.5 % only frame 2 (0 %) is released: working
+    # inward from the run's end stops at the first frame above the threshold
+    assert np.flatnonzero(refine_schedule(_fake_result(pos, frc, group), sched, W, ref_low, release_force=0.005).released[:, 0]).tolist() == [2]
+    # frozen entries stay: frame 3 of column 1 frozen leaves frame 4 alone (not beside a run, one frame)
+    frozen = np.zeros_like(sched)
+    frozen[3, 1] = True
+    assert np.flatnonzero(refine_schedule(_fake_result(pos, frc, group), sched, W, ref_low, frozen=frozen).touched[:, 1]).tolist() == [8, 9]
+    with pytest.raises(UsageError):
+        refine_schedule(_fake_result(pos, frc, group), sched[:-1], W, ref_low)
+    with pytest.raises(UsageError):
+        refine_schedule(_fake_result(pos, frc, group), sched, W, ref_low[:, :1])
+
+
+def test_refinement_round_on_a_wrong_swing(model):
+    """Standing reference with the right foot wrongly scheduled as swing for 5 solver frames: the
+    optimum holds it on the floor, the round touches those frames down and re-solves; the result
+    kept is the better of the two (objective), physical either way, and reports the round."""
+    q, c, fps = standing_reference(model)
+    c = c.copy()
+    c[10:20, 1] = False  # 60 Hz frames -> solver frames 5..9
+    plain = spacetime(model, q, fps, c)
+    r = spacetime(model, q, fps, c, options=SpacetimeOptions(refine_rounds=1))
+    assert plain.success and r.success
+    log = r.info["refine"]
+    assert len(log) == 1 and log[0]["touched"] == 5 and log[0]["released"] == 0
+    assert log[0]["objective_before"] == pytest.approx(plain.objective, rel=1e-9)
+    assert r.objective <= plain.objective * (1 + 1e-9)
+    assert r.iterations > plain.iterations  # two solves counted
+    if log[0]["kept"]:
+        assert r.contacts[:, 1].all()
+    else:
+        assert np.array_equal(r.contacts, plain.contacts) and r.objective == pytest.approx(plain.objective, rel=1e-9)
+    check_physical(model, r)
+    with pytest.raises(UsageError):
+        spacetime(model, q, fps, c, options=SpacetimeOptions(refine_rounds=-1))
