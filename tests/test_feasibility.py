@@ -78,6 +78,7 @@ def test_standing_settling_is_explained_by_the_floor(settle):
     res = contact_feasibility(model, Q, 1.0 / DT)
     assert res.unexplained_force < 0.02
     assert res.unexplained_force_p95 < 0.02
+    assert res.unexplained_force_com < 0.02 and res.unexplained_force_com_p95 < 0.02
     assert res.unexplained_torque < 0.02
     # not trivially: the floor carried the weight plus an impact of several body weights
     fz = res.required[:, 2] / (res.total_mass * res.gravity)
@@ -94,6 +95,7 @@ def test_lifted_is_unexplained(settle):
     res = contact_feasibility(model, lifted, 1.0 / DT)
     assert res.num_candidates.max() == 0
     assert 0.9 < res.unexplained_force < 1.1
+    assert 0.9 < res.unexplained_force_com < 1.1  # the CoM balance: m g with nothing to push
     np.testing.assert_array_equal(res.explained, 0.0)
 
 
@@ -266,3 +268,41 @@ def test_simulator_output_is_checked_with_its_own_velocities():
     mo = Motion(skeleton=sk, positions=Q[:, None, :3].copy(), fps=1.0 / DT)
     out = compute_metrics(mo, humanoid=model, qpos=Q)
     assert out["unexplained_force"] == pytest.approx(backward.unexplained_force, abs=1e-12)
+
+
+def test_com_balance_is_exact_for_a_spinning_flight_where_the_velocity_scheme_is_not():
+    """A rigid body thrown and spinning at 12 rad/s, its CoM on an exact parabola, sampled at 30 fps:
+    the CoM balance (:func:`~physproj.metrics.com_force_balance`) needs no force to 1e-9 body
+    weights; the generalised-coordinate check's central differences report a force that is not
+    there (the error a 30 Hz trajectory optimisation can satisfy instead of physics)."""
+    from physproj.metrics import com_force_balance
+
+    model = biped(floor=False, z0=10.0)
+    d = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, d)
+    mujoco.mj_comPos(model, d)
+    offset = d.subtree_com[1] - d.xpos[1]  # CoM in the root frame (root at identity)
+    fps, T = 30.0, 16
+    t = np.arange(T) / fps
+    axis = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
+    com = np.stack([[1.0 * ti, 0.5 * ti, 10.0 + 3.0 * ti - 0.5 * 9.81 * ti**2] for ti in t])
+    Q = np.tile(model.qpos0, (T, 1))
+    for k, ti in enumerate(t):
+        quat = np.zeros(4)
+        mujoco.mju_axisAngle2Quat(quat, axis, 12.0 * ti)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, quat)
+        Q[k, 3:7] = quat
+        Q[k, :3] = com[k] - R.reshape(3, 3) @ offset
+    res = contact_feasibility(model, Q, fps)
+    np.testing.assert_allclose(res.com, com, atol=1e-9)
+    assert res.force_com_per_frame.max() < 1e-9
+    print(f"spinning flight at 30 fps: generalised-coordinate check {res.unexplained_force:.4f}, CoM balance {res.unexplained_force_com:.1e}")
+    assert res.unexplained_force > 1e-3  # the scheme's error, absent from the CoM balance
+    # by hand: a hovering CoM needs one body weight, the cone takes an upward push, not a pull
+    still = np.tile([0.0, 0.0, 1.0], (5, 1))
+    np.testing.assert_allclose(com_force_balance(still, fps, res.total_mass, model.opt.gravity, np.zeros(5, bool), 1.0), 1.0)
+    np.testing.assert_allclose(com_force_balance(still, fps, res.total_mass, model.opt.gravity, np.ones(5, bool), 1.0), 0.0, atol=1e-12)
+    falling_fast = com.copy()  # accelerating down at 2 g: the floor would have to pull
+    falling_fast[:, 2] = 5.0 - 9.81 * t**2
+    np.testing.assert_allclose(com_force_balance(falling_fast, fps, res.total_mass, model.opt.gravity, np.ones(T, bool), 1.0), 1.0, atol=1e-9)

@@ -109,6 +109,8 @@ def test_chunked_metrics_equal_one_shot(retargeted):
     assert got["unexplained_force"] == feas.unexplained_force
     assert got["unexplained_force_p95"] == feas.unexplained_force_p95
     assert got["unexplained_torque"] == feas.unexplained_torque
+    assert got["unexplained_force_com"] == feas.unexplained_force_com
+    assert got["unexplained_force_com_p95"] == feas.unexplained_force_com_p95
     # one chunk: bit-identical to the one-shot formulas
     acc1 = StreamingTrajectoryMetrics(model, motion.fps, hum.total_mass)
     acc1.add(q)

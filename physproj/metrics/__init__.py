@@ -9,7 +9,9 @@ Three families:
   ``joint_limit`` (fraction of frames), and ``deviation_mm`` (MPJPE to a reference).
 * :mod:`~physproj.metrics.feasibility` — whether non-negative friction-limited floor forces can
   explain the motion's floating-base wrench: ``unexplained_force``, ``unexplained_force_p95``
-  (per body weight), ``unexplained_torque`` (per body weight x 1 m).
+  (per body weight), ``unexplained_torque`` (per body weight x 1 m); and the same force question
+  asked of the centre of mass's own acceleration, free of any velocity scheme:
+  ``unexplained_force_com``, ``unexplained_force_com_p95``.
 
 :func:`compute_metrics` computes every family its inputs allow.
 """
@@ -22,7 +24,7 @@ import mujoco
 import numpy as np
 
 from ..motion import Motion
-from .feasibility import VELOCITY_SCHEMES, FeasibilityResult, contact_feasibility, finite_differences, required_wrench, root_wrench, simulation_velocity
+from .feasibility import VELOCITY_SCHEMES, FeasibilityResult, com_force_balance, contact_feasibility, finite_differences, required_wrench, root_wrench, simulation_velocity
 from .geometry import GeometryFrames, geometry_frames, geometry_metrics, joint_limit_violations, mpjpe
 from .joint import (
     CONTACT_TOLERANCE,
@@ -47,6 +49,7 @@ __all__ = [
     "GeometryFrames",
     "joint_limit_violations",
     "mpjpe",
+    "com_force_balance",
     "contact_feasibility",
     "FeasibilityResult",
     "finite_differences",
@@ -60,7 +63,7 @@ __all__ = [
     "to_json",
 ]
 
-_FEASIBILITY_KEYS = ("unexplained_force", "unexplained_force_p95", "unexplained_torque")
+_FEASIBILITY_KEYS = ("unexplained_force", "unexplained_force_p95", "unexplained_torque", "unexplained_force_com", "unexplained_force_com_p95")
 
 
 def compute_metrics(
@@ -102,6 +105,8 @@ def compute_metrics(
                 unexplained_force=res.unexplained_force,
                 unexplained_force_p95=res.unexplained_force_p95,
                 unexplained_torque=res.unexplained_torque,
+                unexplained_force_com=res.unexplained_force_com,
+                unexplained_force_com_p95=res.unexplained_force_com_p95,
             )
         else:
             out.update(dict.fromkeys(_FEASIBILITY_KEYS, float("nan")))

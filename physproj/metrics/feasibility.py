@@ -72,7 +72,7 @@ from scipy.optimize import nnls
 from ..errors import InputError, UsageError
 from .geometry import check_qpos, collision_geoms, geom_support_frames, kinematics
 
-__all__ = ["VELOCITY_SCHEMES", "FeasibilityResult", "simulation_velocity", "finite_differences", "root_wrench", "required_wrench", "contact_feasibility"]
+__all__ = ["VELOCITY_SCHEMES", "FeasibilityResult", "simulation_velocity", "finite_differences", "root_wrench", "required_wrench", "com_force_balance", "contact_feasibility"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,7 +83,12 @@ class FeasibilityResult:
         unexplained_force: mean over frames of |residual force| / (m g).
         unexplained_force_p95: 95th percentile over frames of the same.
         unexplained_torque: mean over frames of |residual torque about the CoM| / (m g * 1 m).
+        unexplained_force_com, unexplained_force_com_p95: mean and 95th percentile over frames of
+            ``force_com_per_frame`` (the scheme-free force balance of the CoM, :func:`com_force_balance`).
         force_per_frame: ``(T,)`` |residual force| / (m g).
+        force_com_per_frame: ``(T,)`` distance of ``m (c'' - g)`` (central second difference of
+            the CoM positions) from the friction pyramid's cone, / (m g); ``|m (c'' - g)|`` where
+            no point is within the margin.
         torque_per_frame: ``(T,)`` |residual torque| / (m g * 1 m).
         required: ``(T, 6)`` required wrench ``[force (N, world); torque about the CoM (N m, world)]``.
         explained: ``(T, 6)`` the best contact wrench (same layout).
@@ -96,8 +101,11 @@ class FeasibilityResult:
     unexplained_force: float
     unexplained_force_p95: float
     unexplained_torque: float
+    unexplained_force_com: float
+    unexplained_force_com_p95: float
     force_per_frame: np.ndarray
     torque_per_frame: np.ndarray
+    force_com_per_frame: np.ndarray
     required: np.ndarray
     explained: np.ndarray
     num_candidates: np.ndarray
@@ -209,6 +217,37 @@ def required_wrench(model: mujoco.MjModel, qpos: np.ndarray, fps: float, velocit
     return W, com
 
 
+def com_force_balance(com: np.ndarray, fps: float, mass: float, gravity: np.ndarray, touching: np.ndarray, mu: float) -> np.ndarray:
+    """``(T,)`` the force balance of the centre of mass, in body weights, free of any velocity scheme.
+
+    The total external force on a body is ``m c''`` whatever its joints do, so the floor must
+    supply ``F = m (c'' - g)``; ``c''`` here is the central second difference of the CoM positions
+    ``com (T, 3)`` (one-sided copies at the ends), exact for a parabola (a flight) and otherwise the
+    triangle-weighted mean of ``c''`` over two frames. Contact forces at any points form the
+    friction pyramid's cone (a sum of cone forces is one), so frame ``t``'s residual is the distance
+    of ``F`` from that cone where ``touching[t]`` (some point within the margin), else ``|F|``.
+
+    Why it exists beside the generalised-coordinate check: the root rows of ``mj_inverse`` on
+    finite-difference velocities are exact only as the frame rate grows, and a trajectory optimised
+    against that very scheme can satisfy it while its CoM does not move as any force allows
+    (session 17: the DeepMimic jump's optimum at 30 Hz, 1e-10 by the scheme and 0.19 body weights on
+    average by this balance; the face-down get-up's 0.57).
+    """
+    c = np.asarray(com, float)
+    T = c.shape[0]
+    acc = np.zeros_like(c)
+    if T >= 3:
+        acc[1:-1] = (c[2:] - 2.0 * c[1:-1] + c[:-2]) * float(fps) ** 2
+        acc[0], acc[-1] = acc[1], acc[-2]
+    scale = float(mass) * float(np.linalg.norm(gravity))
+    need = float(mass) * (acc - np.asarray(gravity, float)[None, :]) / scale  # (T, 3) body weights
+    basis = _pyramid(float(mu)).T  # (3, 4)
+    out = np.linalg.norm(need, axis=1)
+    for t in np.flatnonzero(np.asarray(touching, bool)):
+        _, out[t] = nnls(basis, need[t])
+    return out
+
+
 def _candidates(model: mujoco.MjModel, qpos: np.ndarray, geoms: np.ndarray) -> np.ndarray:
     """``(T, K, 3)`` world contact candidates of ``geoms`` per frame (:func:`geom_support_frames`,
     in geom order; unused slots at ``z = +inf``)."""
@@ -287,14 +326,18 @@ def contact_feasibility(
         explained[t] = (A @ lam) * scale
 
     res = W - explained
+    fcom = com_force_balance(com, fps, mass, np.asarray(model.opt.gravity, float), ncand > 0, float(mu))
     fpf = np.linalg.norm(res[:, :3], axis=1) / scale
     tpf = np.linalg.norm(res[:, 3:], axis=1) / scale  # per (m g * 1 m)
     return FeasibilityResult(
         unexplained_force=float(fpf.mean()),
         unexplained_force_p95=float(np.percentile(fpf, 95)),
         unexplained_torque=float(tpf.mean()),
+        unexplained_force_com=float(fcom.mean()),
+        unexplained_force_com_p95=float(np.percentile(fcom, 95)),
         force_per_frame=fpf,
         torque_per_frame=tpf,
+        force_com_per_frame=fcom,
         required=W,
         explained=explained,
         num_candidates=ncand,

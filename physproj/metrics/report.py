@@ -24,6 +24,8 @@ METRIC_UNITS: dict[str, str] = {
     "unexplained_force": "m g",
     "unexplained_force_p95": "m g",
     "unexplained_torque": "m g 1 m",
+    "unexplained_force_com": "m g",
+    "unexplained_force_com_p95": "m g",
     "deviation_mm": "mm",
 }
 METRIC_KEYS: tuple[str, ...] = tuple(METRIC_UNITS)

@@ -77,6 +77,7 @@ class StreamingTrajectoryMetrics:
         self._done = 0
         self._force: list[np.ndarray] = []
         self._torque: list[np.ndarray] = []
+        self._fcom: list[np.ndarray] = []
 
     # ------------------------------------------------------------------ feeding
     def add(self, qpos: np.ndarray) -> None:
@@ -123,6 +124,7 @@ class StreamingTrajectoryMetrics:
         lo, hi = self._done - self._b0, end - self._b0
         self._force.append(res.force_per_frame[lo:hi].copy())
         self._torque.append(res.torque_per_frame[lo:hi].copy())
+        self._fcom.append(res.force_com_per_frame[lo:hi].copy())
         self._done = end
         keep = min(len(self._buf), _FEAS_CONTEXT + (self.frames - end))
         self._buf = self._buf[len(self._buf) - keep :].copy()
@@ -152,14 +154,17 @@ class StreamingTrajectoryMetrics:
         if not self.feasibility:
             return out
         if T < 3:
-            out.update(unexplained_force=float("nan"), unexplained_force_p95=float("nan"), unexplained_torque=float("nan"))
+            out.update(dict.fromkeys(("unexplained_force", "unexplained_force_p95", "unexplained_torque", "unexplained_force_com", "unexplained_force_com_p95"), float("nan")))
             return out
         self._evaluate(final=True)
         fpf = self.force_per_frame()
         tpf = np.concatenate(self._torque)
+        fcom = np.concatenate(self._fcom)
         out.update(
             unexplained_force=float(fpf.mean()),
             unexplained_force_p95=float(np.percentile(fpf, 95)),
             unexplained_torque=float(tpf.mean()),
+            unexplained_force_com=float(fcom.mean()),
+            unexplained_force_com_p95=float(np.percentile(fcom, 95)),
         )
         return out
