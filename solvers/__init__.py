@@ -24,6 +24,7 @@ from .spacetime import (
     contact_points,
     default_contact_bodies,
     dynamics_residual,
+    guard_points,
     resample_schedule,
     spacetime,
 )
@@ -46,6 +47,7 @@ __all__ = [
     "contact_points",
     "default_contact_bodies",
     "dynamics_residual",
+    "guard_points",
     "optimise_clip",
     "refine_schedule",
     "resample_schedule",

@@ -137,6 +137,7 @@ __all__ = [
     "ContactPlan",
     "contact_plan",
     "point_positions",
+    "guard_points",
     "default_contact_bodies",
     "resample_schedule",
     "chart_coordinates",
@@ -181,6 +182,16 @@ class SpacetimeOptions:
             the floor touch down, and the window is re-solved warm-started; 0: the reference's
             schedule as given). ``refine_release``: body weights below which a stance end is
             released; ``refine_touch``: metres within which a swing frame's lowest point touches.
+        guard_geoms: keep every other collision geom above the floor too (:func:`guard_points`:
+            sphere bottoms, capsule end-sphere bottoms, box corners; rows ``z >= 0``, no force).
+            Without it only the contact columns' box corners are guarded, and an optimum may put
+            a hand, knee or torso under the floor (session 17: the DeepMimic face-down get-up's
+            optimum 488 mm deep).
+        com_balance: replace the 3 root force rows of the dynamics by the centre of mass's own
+            balance ``m (w_{k+1} - w_k) / dt = sum f_k + m g`` with ``w_{k+1} = (c_{k+1} - c_k) / dt``
+            (3 more state variables per frame): the force balance of
+            :func:`physproj.metrics.feasibility.com_force_balance`, which the generalised rows'
+            central differences satisfy only as the rate grows.
     """
 
     fps: float = 30.0
@@ -207,6 +218,8 @@ class SpacetimeOptions:
     refine_rounds: int = 0
     refine_release: float = 0.02
     refine_touch: float = 0.003
+    guard_geoms: bool = False
+    com_balance: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -470,6 +483,43 @@ def contact_points(
     )
 
 
+def guard_points(model: mujoco.MjModel, points: ContactPoints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(body (G,), local (G, 3), radius (G,))``: the points whose lowest surface points
+    ``world(local) - radius e_z`` must stay above the floor (``SpacetimeOptions.guard_geoms``):
+    every collision geom (:func:`physproj.metrics.geometry.collision_geoms`): a sphere's centre (its
+    radius), a capsule's two end centres (its radius), a box's 8 corners (0; for the boxes that
+    carry ``points``, the 4 that are not contact points). Other geom types (ellipsoid, cylinder,
+    mesh) are not guarded."""
+    from physproj.metrics.geometry import collision_geoms
+
+    G = mujoco.mjtGeom
+    skip = {int(g) for g in points.box_geom}
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    body, local, radius = [], [], []
+    for g in collision_geoms(model):
+        g = int(g)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, model.geom_quat[g])
+        R = R.reshape(3, 3)
+        c, size, t = model.geom_pos[g], model.geom_size[g], model.geom_type[g]
+        if t == G.mjGEOM_SPHERE:
+            pts, r = [c], float(size[0])
+        elif t == G.mjGEOM_CAPSULE:
+            pts, r = [c + R[:, 2] * size[1], c - R[:, 2] * size[1]], float(size[0])
+        elif t == G.mjGEOM_BOX:
+            pts, r = list(c + (signs * size) @ R.T), 0.0
+            if g in skip:  # a contact box: its 4 contact points are guarded already, not its other corners
+                own = points.local[points.point_box == int(np.flatnonzero(points.box_geom == g)[0])]
+                pts = [x for x in pts if np.min(np.linalg.norm(own - x, axis=1)) > 1e-9]
+        else:
+            continue
+        for x in pts:
+            body.append(int(model.geom_bodyid[g]))
+            local.append(np.asarray(x, float))
+            radius.append(r)
+    return np.asarray(body, np.int64), np.asarray(local, float).reshape(-1, 3), np.asarray(radius, float)
+
+
 def point_positions(model: mujoco.MjModel, points: ContactPoints, qpos: np.ndarray) -> np.ndarray:
     """``(N, P, 3)`` world positions of the contact points for configurations ``qpos (N, nq)``."""
     data = mujoco.MjData(model)
@@ -645,8 +695,21 @@ class SpacetimeProblem:
 
         # ---- per-frame SX functions; x = (d, v) (2 nv), u = (tau / tau_scale, lam) (nu + 4P) with
         # lam the point forces' weights on the pyramid edges (f = weight E lam, see pyramid_edges)
-        nx, nuu = 2 * nv, nu + 4 * P
+        self.ncx = ncx = 3 if options.com_balance else 0  # the CoM half-step velocity w
+        nx, nuu = 2 * nv + ncx, nu + 4 * P
         self.nx, self.nuu = nx, nuu
+        self.guard_body, self.guard_local, self.guard_radius = (
+            guard_points(model, points) if options.guard_geoms else (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
+        )
+        self.n_guard = n_guard = len(self.guard_body)
+        mass_b = np.asarray(model.body_mass, float)
+        com_bodies = [b for b in range(1, model.nbody) if mass_b[b] > 0]
+
+        def com_of(kin_):  # (3,) world centre of mass
+            return sum(mass_b[b] * self.rbm.point(kin_, b, model.body_ipos[b]) for b in com_bodies) / float(mass_b[com_bodies].sum())
+
+        def guard_z(kin_):  # (G,) heights of the guarded lowest points
+            return ca.vertcat(*[self.rbm.point(kin_, int(b), loc)[2] - r for b, loc, r in zip(self.guard_body, self.guard_local, self.guard_radius)]) if n_guard else ca.SX(0, 1)
         self.edges = pyramid_edges(options.friction)
         E = ca.DM(self.edges)
 
@@ -660,21 +723,23 @@ class SpacetimeProblem:
         pts_v = ca.vertcat(*pts) if P else ca.SX(0, 1)
         lim = ca.vertcat(*[q[qa] ** 2 for qa, _ in self.ball_limits]) if self.ball_limits else ca.SX(0, 1)
         self.F_pts = ca.Function("pts", [d, qb], [pts_v, lim])
+        self.F_guard = ca.Function("guard", [d, qb], [guard_z(kin)])
+        self.F_com = ca.Function("com", [d, qb], [com_of(kin)])
 
         wpose = np.full(nv, options.w_pose)
         wpose[0:3] = options.w_root_pos
         wpose[3:6] = options.w_root_rot
 
         def state_cost(x, pts_x, tgt, vref):
-            dd, vv = x[:nv], x[nv:]
+            dd, vv = x[:nv], x[nv : 2 * nv]
             pose = ca.dot(ca.DM(wpose), dd * dd)
             return pose + options.w_feet * ca.sumsqr(pts_x - tgt) + options.w_vel * ca.sumsqr(vv - vref)
 
         # stage k: z = (x_k, u_k, x_{k+1}), parameters (qb_k, qb_{k+1}, tgt_k, vref_k)
         x, u, xn = ca.SX.sym("x", nx), ca.SX.sym("u", nuu), ca.SX.sym("xn", nx)
         qbn, tgt, vref = ca.SX.sym("qbn", nq), ca.SX.sym("tgt", 3 * P), ca.SX.sym("vref", nv)
-        d, v = x[:nv], x[nv:]
-        dn, vn = xn[:nv], xn[nv:]
+        d, v = x[:nv], x[nv : 2 * nv]
+        dn, vn = xn[:nv], xn[nv : 2 * nv]
         q = self._compose(qb, d)
         kin = self.rbm.kinematics(q, normalize=False)
         pts = [self.rbm.point(kin, int(b), loc) for b, loc in zip(points.point_body, points.local)]
@@ -689,6 +754,17 @@ class SpacetimeProblem:
         res = (res - ca.mtimes(ca.DM(self.moment.T), ca.DM(self.tau_scale) * th)) / self.weight
         qn = self._compose(qbn, dn)
         integ = self._integration_residual(q, qn, vn, dt)
+        com_rows = ca.SX(0, 1)
+        if ncx:
+            # the CoM's own balance replaces the root force rows: m (w_{k+1} - w_k) / dt = sum f + m g,
+            # and w_{k+1} = (c_{k+1} - c_k) / dt (the CoM half-step velocity, in m/s)
+            w_k, w_n = x[2 * nv :], xn[2 * nv :]
+            c_k, c_n = com_of(kin), self.F_com(dn, qbn)
+            m_tot = float(mass_b[com_bodies].sum())
+            f_sum = ca.sum2(ca.reshape(fh, 3, P)) if P else ca.DM.zeros(3, 1)
+            lin = (m_tot * (w_n - w_k) / dt - m_tot * ca.DM(model.opt.gravity)) / self.weight - f_sum
+            res = ca.vertcat(lin, res[3:])
+            com_rows = w_n - (c_n - c_k) / dt
         pts_n, _ = self.F_pts(dn, qbn)
         # no slip of column c (ContactPlan): A keeps x, y and A -> B keeps its yaw. Which points are
         # A and B changes from frame to frame, so they are parameters: one-hot weights ``a`` and
@@ -711,7 +787,7 @@ class SpacetimeProblem:
         sl = ca.vertcat(*slip_par) if slip_par else ca.SX(0, 1)
         pts_k = ca.vertcat(*pts) if P else ca.SX(0, 1)
         lim_k = ca.vertcat(*[q[qa] ** 2 for qa, _ in self.ball_limits]) if self.ball_limits else ca.SX(0, 1)
-        g_s = ca.vertcat(res, integ, pts_k[2::3] if P else ca.SX(0, 1), *slip, lim_k)
+        g_s = ca.vertcat(res, integ, com_rows, pts_k[2::3] if P else ca.SX(0, 1), guard_z(kin), *slip, lim_k)
         J_ctrl = options.w_tau * ca.sumsqr(th) + options.w_force * ca.sumsqr(fh)
         # kept apart so the compiled stage Hessian does not depend on N (weights are inputs)
         self._stage_costs = (state_cost(x, pts_k, tgt, vref), J_ctrl)
@@ -722,7 +798,7 @@ class SpacetimeProblem:
         # terminal: x_{N-1}, parameters (qb, tgt, vref)
         pt = ca.vertcat(qb, tgt, vref)
         pts_t, lim_t = self.F_pts(x[:nv], qb)
-        g_t = ca.vertcat(pts_t[2::3] if P else ca.SX(0, 1), lim_t)
+        g_t = ca.vertcat(pts_t[2::3] if P else ca.SX(0, 1), self.F_guard(x[:nv], qb), lim_t)
         J_t = state_cost(x, pts_t, tgt, vref) / N
         self.F_term = ca.Function("term", [x, pt], [g_t, J_t])
         self.ng_stage, self.ng_term = int(g_s.shape[0]), int(g_t.shape[0])
@@ -743,9 +819,10 @@ class SpacetimeProblem:
             return self.rbm.rne(q_at, vel, acc, ext_e, kin=kin_e)[:6] / self.weight
 
         qa_ = self._compose(qba, xa[:nv])
-        g_es = end_rows(qa_, xb[nv:], (xc[nv:] - xb[nv:]) / dt)
+        vs = slice(nv, 2 * nv)
+        g_es = end_rows(qa_, xb[vs], (xc[vs] - xb[vs]) / dt)
         qb_ = self._compose(qbb, xb[:nv])
-        g_ee = end_rows(qb_, xb[nv:], (xb[nv:] - xa[nv:]) / dt)
+        g_ee = end_rows(qb_, xb[vs], (xb[vs] - xa[vs]) / dt)
         J_e = options.w_force * ca.sumsqr(fe) / (N - 1)
         self._end = (xa, xb, xc, le, qba, qbb, qbc, g_es, g_ee, J_e)
         self.ng_end = int(g_es.shape[0])
@@ -1046,7 +1123,16 @@ class SpacetimeProblem:
         l_guess = edge_weights(f_guess, opt.friction)  # (N - 1, P, 4)
         tau_guess = np.zeros((N - 1, nu))
         A = self.moment.T * self.tau_scale[None, :]
-        X0 = np.concatenate([d_guess, v_guess], axis=1)
+        parts = [d_guess, v_guess]
+        if self.ncx:  # CoM half-step velocities of the guess
+            c_guess = np.stack([np.asarray(self.F_com(d_guess[k], qb[k])).ravel() for k in range(N)])
+            w_guess = np.zeros((N, 3))
+            w_guess[1:] = np.diff(c_guess, axis=0) / dt
+            w_guess[0] = w_guess[1]
+            if init_state is not None and len(init_state) > 2 and init_state[2] is not None:
+                w_guess[0] = init_state[2]
+            parts.append(w_guess)
+        X0 = np.concatenate(parts, axis=1)
         v_ref = np.zeros((N, nv))
         for k in range(1, N):
             mujoco.mj_differentiatePos(model, v_ref[k], dt, ref_q[k - 1], ref_q[k])
@@ -1063,7 +1149,7 @@ class SpacetimeProblem:
 
         # ---- variable bounds
         step = opt.max_angular_step / dt
-        xlo, xhi = np.full((N, 2 * nv), -np.inf), np.full((N, 2 * nv), np.inf)
+        xlo, xhi = np.full((N, self.nx), -np.inf), np.full((N, self.nx), np.inf)
         for _, da in self.quat_slots:
             xlo[:, nv + da : nv + da + 3], xhi[:, nv + da : nv + da + 3] = -step, step
             xlo[:, da : da + 3], xhi[:, da : da + 3] = -4.0, 4.0  # Gibbs |d| < 4: within ~127 degrees of qb
@@ -1075,7 +1161,9 @@ class SpacetimeProblem:
                     xhi[:, da] = model.jnt_range[j, 1] - qb[:, qa]
         if init_state is not None:
             xlo[0, :nv] = xhi[0, :nv] = 0.0
-            xlo[0, nv:] = xhi[0, nv:] = init_state[1]
+            xlo[0, nv : 2 * nv] = xhi[0, nv : 2 * nv] = init_state[1]
+            if self.ncx and len(init_state) > 2 and init_state[2] is not None:
+                xlo[0, 2 * nv :] = xhi[0, 2 * nv :] = init_state[2]  # the CoM velocity into frame 0
         # edge weights: >= 0 on points that carry force (the friction pyramid as bounds), else fixed 0
         ulo, uhi = np.zeros((N - 1, nu + 4 * P)), np.zeros((N - 1, nu + 4 * P))
         ulo[:, :nu] = self.tau_lo / self.tau_scale if opt.torque_limits else -np.inf
@@ -1109,11 +1197,15 @@ class SpacetimeProblem:
         llo = np.tile(cos2, (N - 1, 1))
         if init_state is not None:  # frame 0 is fixed: its own rows would have no free variable
             zlo[0], zhi[0], llo[0] = -np.inf, np.inf, -np.inf
-        zeros = np.zeros((N - 1, 2 * nv))
-        lbs = np.concatenate([zeros, zlo[:-1], slo, llo], axis=1)
-        ubs = np.concatenate([zeros, zhi[:-1], shi, np.ones((N - 1, nb))], axis=1)
-        lbg = np.concatenate([lbs.ravel(), zlo[-1], cos2, *eglo])
-        ubg = np.concatenate([ubs.ravel(), zhi[-1], np.ones(nb), *eghi])
+        zeros = np.zeros((N - 1, 2 * nv + self.ncx))
+        G_ = self.n_guard
+        glo, ghi = np.zeros((N - 1, G_)), np.full((N - 1, G_), np.inf)
+        if init_state is not None:
+            glo[0] = -np.inf
+        lbs = np.concatenate([zeros, zlo[:-1], glo, slo, llo], axis=1)
+        ubs = np.concatenate([zeros, zhi[:-1], ghi, shi, np.ones((N - 1, nb))], axis=1)
+        lbg = np.concatenate([lbs.ravel(), zlo[-1], np.zeros(G_), cos2, *eglo])
+        ubg = np.concatenate([ubs.ravel(), zhi[-1], np.full(G_, np.inf), np.ones(nb), *eghi])
         assert lbs.shape[1] == self.ng_stage and len(lbg) == self.ng, (lbs.shape, self.ng_stage, len(lbg), self.ng)
         par = np.concatenate([qb.ravel(), tgt.reshape(N, 3 * P).ravel(), v_ref.ravel(), slip_par.ravel()])
 
@@ -1128,7 +1220,7 @@ class SpacetimeProblem:
         nU = N * self.nx + (N - 1) * self.nuu
         U = wopt[N * self.nx : nU].reshape(N - 1, self.nuu)
         end_forces = wopt[nU:].reshape(2, P, 4) @ self.edges.T * self.weight
-        d_opt, v_opt = X[:, :nv], X[:, nv:]
+        d_opt, v_opt = X[:, :nv], X[:, nv : 2 * nv]
         t_opt = U[:, :nu] * self.tau_scale
         f_opt = U[:, nu:].reshape(N - 1, P, 4) @ self.edges.T * self.weight
         q_opt = np.stack([np.asarray(self.F_q(d_opt[k], qb[k])).ravel() for k in range(N)])
@@ -1154,6 +1246,8 @@ class SpacetimeProblem:
                 # forces carrying the one-sided root wrench at the clip's first / last frame
                 "end_forces": end_forces,
                 "ends": ends_on,
+                # the CoM half-step velocity into each frame (SpacetimeOptions.com_balance), m/s
+                "com_velocity": X[:, 2 * nv :].copy() if self.ncx else None,
             },
         )
 

@@ -124,7 +124,8 @@ def optimise_clip(
         if i + 1 < len(spans):
             s_next = spans[i + 1][0]
             j = s_next - s  # row of the junction in this window
-            state = (r.qpos[j].copy(), r.qvel[j].copy())
+            w = r.info.get("com_velocity")
+            state = (r.qpos[j].copy(), r.qvel[j].copy()) + ((w[j].copy(),) if w is not None else ())
             warm = (r.qpos[j:], r.qvel[j:], r.tau[j:], r.contact_forces[j:])
 
     keep = [spans[i + 1][0] - spans[i][0] for i in range(len(spans) - 1)]

@@ -33,9 +33,10 @@ G = 9.81
 
 
 # ------------------------------------------------------------------------------------ model
-def small_model() -> mujoco.MjModel:
+def small_model(tail: float | None = None) -> mujoco.MjModel:
     """Free pelvis; ball waist; arms (ball shoulder, hinge elbow); legs: ball hip, hinge knee,
-    two hinges in the foot body (ankle pitch, ankle roll with ref), box feet."""
+    two hinges in the foot body (ankle pitch, ankle roll with ref), box feet. ``tail``: a 5 cm
+    sphere that far below the pelvis (a body part that can reach the floor)."""
     Gm, J = mujoco.mjtGeom, mujoco.mjtJoint
     s = mujoco.MjSpec()
     s.compiler.degree = False
@@ -44,6 +45,8 @@ def small_model() -> mujoco.MjModel:
     pelvis = s.worldbody.add_body(name="pelvis", pos=[0, 0, 0.95])
     pelvis.add_freejoint(name="root")
     pelvis.add_geom(type=Gm.mjGEOM_CAPSULE, fromto=[0, -0.09, 0, 0, 0.09, 0], size=[0.07, 0, 0])
+    if tail is not None:
+        pelvis.add_geom(type=Gm.mjGEOM_SPHERE, pos=[0, 0, -tail], size=[0.05, 0, 0], density=10.0)
     torso = pelvis.add_body(name="torso", pos=[0, 0, 0.1], quat=[0.995, 0.0, 0.0998, 0.0])
     torso.add_joint(name="waist", type=J.mjJNT_BALL, pos=[0, 0, -0.02], range=[0, 1.0], armature=0.01, damping=0.5)
     torso.add_geom(type=Gm.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0.02, 0, 0.35], size=[0.08, 0, 0])
@@ -547,3 +550,77 @@ def test_refinement_round_on_a_wrong_swing(model):
     check_physical(model, r)
     with pytest.raises(UsageError):
         spacetime(model, q, fps, c, options=SpacetimeOptions(refine_rounds=-1))
+
+
+# ------------------------------------------------------------------------------------ guards, CoM balance
+def test_guard_points_geometry():
+    """Sphere: its centre and radius; capsule: both end centres and radius; box: its 8 corners, a
+    contact box only the 4 that are not contact points (exact, in the body frame)."""
+    from physproj.solvers import contact_points, guard_points
+
+    m = small_model(tail=0.5)
+    pts = contact_points(m, default_contact_bodies(m))
+    body, local, radius = guard_points(m, pts)
+    pelvis = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "pelvis")
+    on_pelvis = body == pelvis
+    # pelvis capsule (fromto y -0.09..0.09, r 0.07) and the tail sphere (z -0.5, r 0.05)
+    got = sorted(map(tuple, np.round(np.c_[local[on_pelvis], radius[on_pelvis]], 9)))
+    assert got == sorted([(0.0, -0.09, 0.0, 0.07), (0.0, 0.09, 0.0, 0.07), (0.0, 0.0, -0.5, 0.05)])
+    foot = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "l_foot")
+    corners = local[body == foot]
+    assert len(corners) == 4 and np.all(radius[body == foot] == 0.0)
+    np.testing.assert_allclose(corners[:, 2], 0.0, atol=1e-12)  # the top face (box at z -0.025, half 0.025)
+    assert len(body) == 10 * 2 + 2 + 2 * 4  # 10 capsules (2 ends each), head and tail spheres, the feet's tops
+
+
+def test_guard_geoms_keep_a_body_part_above_the_floor():
+    """A sphere under the pelvis reaches 1 cm into the floor in the standing reference: the default
+    optimum keeps it there (only the feet are guarded), ``guard_geoms`` lifts it onto the floor
+    (the knees straighten) and the result is still physical."""
+    from physproj.metrics.geometry import collision_geoms, kinematics, lowest_points
+
+    m = small_model(tail=0.89)
+    q, c, fps = standing_reference(m)
+
+    def deepest(qpos):
+        return float(lowest_points(m, kinematics(m, qpos), list(collision_geoms(m)))[1][..., 2].min())
+
+    assert deepest(q) == pytest.approx(-0.01, abs=1e-9)
+    plain = spacetime(m, q, fps, c)
+    guarded = spacetime(m, q, fps, c, options=SpacetimeOptions(guard_geoms=True))
+    assert plain.success and guarded.success
+    assert deepest(plain.qpos) < -0.009
+    assert deepest(guarded.qpos) > -1e-7
+    assert guarded.qpos[:, 2].mean() > plain.qpos[:, 2].mean() + 0.005  # the pelvis rose
+    check_physical(m, guarded)
+
+
+def test_com_balance_makes_the_hop_obey_the_centre_of_mass_force_balance():
+    """Default rows: the generalised check is satisfied to round-off but the CoM's own balance is
+    not (the central scheme's error in the flight); ``com_balance``: the CoM balance to round-off
+    (a ballistic CoM in the flight: c'' = g exactly), the generalised check then shows the scheme's
+    error instead, under 1 % on average; contacts, cone and floor as before; also across windows."""
+    from physproj.metrics import contact_feasibility
+
+    q, c, fps = hop_reference(model := small_model())
+    plain = spacetime(model, q, fps, c)
+    com = spacetime(model, q, fps, c, options=SpacetimeOptions(com_balance=True))
+    assert plain.success and com.success
+    fp = contact_feasibility(model, plain.qpos, plain.qpos_fps, mu=1.0)
+    fc = contact_feasibility(model, com.qpos, com.qpos_fps, mu=1.0)
+    print(f"hop: default F {fp.unexplained_force:.2e} Fcom {fp.unexplained_force_com:.2e}; com_balance F {fc.unexplained_force:.2e} Fcom {fc.unexplained_force_com:.2e}")
+    assert fp.unexplained_force < 1e-8 and fp.force_com_per_frame.max() > 0.05
+    assert fc.force_com_per_frame.max() < 1e-8 and fc.unexplained_force < 0.01
+    w = com.info["com_velocity"]
+    assert w.shape == (len(com.qpos), 3) and plain.info["com_velocity"] is None
+    # w is the CoM's half-step velocity, and in the flight c'' = g
+    np.testing.assert_allclose(w[1:], np.diff(fc.com, axis=0) * com.qpos_fps, atol=1e-7)
+    flight = ~com.contacts[:-1].any(axis=1)
+    acc = np.diff(w, axis=0) * com.qpos_fps  # (N - 1, 3): frame k's c'' = (w_{k+1} - w_k) / dt
+    np.testing.assert_allclose(acc[flight], np.tile(model.opt.gravity, (int(flight.sum()), 1)), atol=1e-6)
+    f = com.contact_forces
+    assert np.all(f[..., 2] >= -1e-6) and np.all(np.abs(f[..., 0]) + np.abs(f[..., 1]) <= f[..., 2] + 1e-6)
+    assert com.contact_positions[..., 2].min() > -1e-6
+    # windows: the CoM velocity carries across the junction
+    r = optimise_clip(model, q, fps, c, window_s=0.4, overlap_s=0.1, options=SpacetimeOptions(com_balance=True))
+    assert r.success and contact_feasibility(model, r.qpos, r.qpos_fps, mu=1.0).force_com_per_frame.max() < 1e-6
