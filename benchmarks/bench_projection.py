@@ -112,6 +112,7 @@ def main() -> int:
             f"{mean('skate_ratio', 'before'):.3f} -> {mean('skate_ratio', 'after'):.3f} | {mean('geo_penetrate', 'before'):.2f} -> {mean('geo_penetrate', 'after'):.2f} | "
             f"{mean('unexplained_force', 'before'):.3f} -> {mean('unexplained_force', 'after'):.4f} | {mean('unexplained_force_p95', 'after'):.4f} | "
             f"{cen_mean:.4f} / {cen_p95:.4f} | "
+            f"{mean('unexplained_force_com', 'before'):.3f} -> {mean('unexplained_force_com', 'after'):.4f} | "
             f"{wall / dur:.2f} | {track_wall / max(bare, 1e-9):.1f}x ({tracked_sim} steps) |"
         )
         print(rows[-1], flush=True)
@@ -124,9 +125,10 @@ def main() -> int:
         "humanoid, IK, tracking attempts; metrics excluded); tracking time over a bare `mj_step` simulation of the same "
         "humanoid for the same number of steps, measured in the same run; after, central: the after unexplained force "
         "(mean / p95) with central-difference velocities at the simulator's step, the check's scheme before session 11 "
-        "(physproj.metrics.feasibility, 'Simulator output at its own step').\n\n"
-        "| set | clips | success | deviation mm | penetrate | skate | skate_ratio | geo_penetrate | unexplained force | p95 after | after, central | wall s / clip-s | vs bare sim |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "(physproj.metrics.feasibility, 'Simulator output at its own step'); F com: the centre of mass's own force balance "
+        "(`unexplained_force_com`, free of any velocity scheme, session 17) before -> after.\n\n"
+        "| set | clips | success | deviation mm | penetrate | skate | skate_ratio | geo_penetrate | unexplained force | p95 after | after, central | F com | wall s / clip-s | vs bare sim |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     text = head + "\n".join(rows) + "\n\n## Per clip\n\n| set | clip | s | method | success | frames | dev mm | unexplained force | wall s/clip-s |\n|---|---|---|---|---|---|---|---|---|\n" + "\n".join(detail) + "\n"
     if a.out:
