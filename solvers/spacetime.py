@@ -21,7 +21,10 @@ Decision variables (per frame ``k``)
 * ``lam_k (P, 4)``: the world-frame forces at the contact points, ``k < N - 1``, as weights on
   the 4 edges of the friction pyramid (:func:`pyramid_edges`): ``f = m g E lam``, ``lam >= 0``.
   The points are the 4 bottom corners of every box geom of each contact column (a contact body
-  and its non-listed descendants, e.g. foot + toe), see :class:`ContactPoints`.
+  and its non-listed descendants, e.g. foot + toe), see :class:`ContactPoints`; a column without
+  boxes (hands, knees, back: ``SpacetimeOptions.body_contacts``) touches at its spheres' and
+  capsules' lowest points, ``world(centre) - r e_z``: the centre of a planted one does not slide
+  (no rolling).
 
 Constraints
 -----------
@@ -192,6 +195,10 @@ class SpacetimeOptions:
             (3 more state variables per frame): the force balance of
             :func:`physproj.metrics.feasibility.com_force_balance`, which the generalised rows'
             central differences satisfy only as the rate grows.
+        body_contacts: :func:`physproj.projection.project`'s trajopt methods add the bodies the
+            reference puts on the floor (hands, knees, back: the trackers'
+            ``reference_contact_bodies``) as contact columns, each touching at its spheres' and
+            capsules' lowest points (a planted point: its centre does not slide; no rolling).
     """
 
     fps: float = 30.0
@@ -220,11 +227,14 @@ class SpacetimeOptions:
     refine_touch: float = 0.003
     guard_geoms: bool = False
     com_balance: bool = False
+    body_contacts: bool = False
 
 
 @dataclass(frozen=True, eq=False)
 class ContactPoints:
-    """Where the contact bodies can touch the floor: the 4 bottom corners of each of their boxes.
+    """Where the contact bodies can touch the floor: the 4 bottom corners of each of their boxes;
+    for a column without boxes (a hand, knee, the back) the lowest points of its spheres (1 each)
+    and capsules (2: the end spheres), which stay below the geom's centre however it turns.
 
     Column ``c`` of a schedule is body ``bodies[c]`` together with its descendants that are not
     contact bodies themselves (a toe body counts for its foot, as in :mod:`physproj.trackers`).
@@ -236,8 +246,11 @@ class ContactPoints:
         point_group: ``(P,)`` schedule column of each point.
         point_box: ``(P,)`` box (index into ``box_geom``) of each point.
         local: ``(P, 3)`` body-frame positions.
-        box_geom: ``(B,)`` geom id of each box; box ``i``'s points are ``4 i .. 4 i + 3``, in order
-            around the face (0 and 2 are a diagonal).
+        point_radius: ``(P,)`` 0 for a box corner; for a rounded contact (a sphere's centre, a
+            capsule's end centre) its radius: the point that touches the floor is
+            ``world(local) - radius e_z``, the geom's lowest point, wherever it rotates.
+        box_geom: ``(B,)`` geom id of each support ("box"); a box's 4 points are consecutive, in
+            order around the face (0 and 2 are a diagonal); a sphere has 1 point, a capsule 2.
         box_group: ``(B,)`` schedule column of each box; the first box of a column is its
             largest (the sole that carries the body when it is flat).
     """
@@ -248,6 +261,7 @@ class ContactPoints:
     point_group: np.ndarray
     point_box: np.ndarray
     local: np.ndarray
+    point_radius: np.ndarray
     box_geom: np.ndarray
     box_group: np.ndarray
 
@@ -375,6 +389,18 @@ def _actuation(model: mujoco.MjModel, torque_scale: float) -> tuple[np.ndarray, 
     return moment, lo, hi, scale
 
 
+def _rounded_geoms(model: mujoco.MjModel, body: int) -> list[int]:
+    G = mujoco.mjtGeom
+    kinds = (int(G.mjGEOM_SPHERE), int(G.mjGEOM_CAPSULE))
+    return [g for g in range(model.ngeom) if model.geom_bodyid[g] == body and int(model.geom_type[g]) in kinds]
+
+
+def _geom_volume(model: mujoco.MjModel, g: int) -> float:
+    r, h = float(model.geom_size[g][0]), float(model.geom_size[g][1])
+    sphere = 4.0 / 3.0 * np.pi * r**3
+    return sphere + (2.0 * np.pi * r * r * h if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE else 0.0)
+
+
 def _box_geoms(model: mujoco.MjModel, body: int) -> list[int]:
     box = mujoco.mjtGeom.mjGEOM_BOX
     return [g for g in range(model.ngeom) if model.geom_bodyid[g] == body and model.geom_type[g] == box]
@@ -425,7 +451,8 @@ def _corner_heights(
 def contact_points(
     model: mujoco.MjModel, bodies: Sequence[str], ref_qpos: np.ndarray | None = None, contacts: np.ndarray | None = None
 ) -> ContactPoints:
-    """The bottom corners of the box geoms of each contact column (see :class:`ContactPoints`).
+    """The bottom corners of the box geoms of each contact column, or its spheres' and capsules'
+    lowest points where it has no box (see :class:`ContactPoints`).
 
     "Bottom" is the face lowest on average over the reference frames where the column is in
     stance (all frames if never; the geom's -z face without a reference).
@@ -440,11 +467,28 @@ def contact_points(
     group = _groups(model, ids)
     data = mujoco.MjData(model)
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
-    pb, pg, pbox, loc, bgeom, bgroup = [], [], [], [], [], []
+    pb, pg, pbox, loc, rad, bgeom, bgroup = [], [], [], [], [], [], []
     for c, b in enumerate(ids):
         boxes = [g for bb in range(1, model.nbody) if group[bb] == c for g in _box_geoms(model, bb)]
-        if not boxes:
-            raise UsageError(f"contact body {bodies[c]!r} has no box geom; spacetime contacts need box feet")
+        if not boxes:  # a hand, knee or back: its spheres and capsules touch at their lowest points
+            rounded = [g for bb in range(1, model.nbody) if group[bb] == c for g in _rounded_geoms(model, bb)]
+            if not rounded:
+                raise UsageError(f"contact body {bodies[c]!r} has no box, sphere or capsule geom; spacetime contacts need one")
+            rounded.sort(key=lambda g: -_geom_volume(model, g))
+            for g in rounded:
+                R = np.zeros(9)
+                mujoco.mju_quat2Mat(R, model.geom_quat[g])
+                cen, size = model.geom_pos[g], model.geom_size[g]
+                ends = [cen] if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE else [cen + R.reshape(3, 3)[:, 2] * size[1], cen - R.reshape(3, 3)[:, 2] * size[1]]
+                for x in ends:
+                    pb.append(int(model.geom_bodyid[g]))
+                    pg.append(c)
+                    pbox.append(len(bgeom))
+                    loc.append(np.asarray(x, float))
+                    rad.append(float(size[0]))
+                bgeom.append(g)
+                bgroup.append(c)
+            continue
         boxes.sort(key=lambda g: -float(np.prod(model.geom_size[g])))  # largest first: the main sole
         frames = None
         if ref_qpos is not None:
@@ -469,6 +513,7 @@ def contact_points(
                 pg.append(c)
                 pbox.append(len(bgeom))
                 loc.append(corner)
+                rad.append(0.0)
             bgeom.append(g)
             bgroup.append(c)
     return ContactPoints(
@@ -477,7 +522,8 @@ def contact_points(
         point_body=np.asarray(pb, np.int64),
         point_group=np.asarray(pg, np.int64),
         point_box=np.asarray(pbox, np.int64),
-        local=np.asarray(loc, float),
+        local=np.asarray(loc, float).reshape(-1, 3),
+        point_radius=np.asarray(rad, float),
         box_geom=np.asarray(bgeom, np.int64),
         box_group=np.asarray(bgroup, np.int64),
     )
@@ -502,6 +548,8 @@ def guard_points(model: mujoco.MjModel, points: ContactPoints) -> tuple[np.ndarr
         mujoco.mju_quat2Mat(R, model.geom_quat[g])
         R = R.reshape(3, 3)
         c, size, t = model.geom_pos[g], model.geom_size[g], model.geom_type[g]
+        if g in skip and t != G.mjGEOM_BOX:
+            continue  # a rounded contact: its points are contact points, guarded by the plan
         if t == G.mjGEOM_SPHERE:
             pts, r = [c], float(size[0])
         elif t == G.mjGEOM_CAPSULE:
@@ -530,6 +578,7 @@ def point_positions(model: mujoco.MjModel, points: ContactPoints, qpos: np.ndarr
         for p in range(len(points.local)):
             b = points.point_body[p]
             X[k, p] = data.xpos[b] + data.xmat[b].reshape(3, 3) @ points.local[p]
+    X[..., 2] -= points.point_radius[None, :]
     return X
 
 
@@ -563,14 +612,14 @@ def contact_plan(
             if not schedule[k, c]:
                 continue
             boxes = np.nonzero(points.box_group == c)[0]
-            lows = np.array([h[k, 4 * i : 4 * i + 4].min() for i in boxes])
+            lows = np.array([h[k, points.point_box == i].min() for i in boxes])
             sup = boxes[0] if lows[0] <= lows.min() + prefer else boxes[int(np.argmin(lows))]
-            idx = np.arange(4 * sup, 4 * sup + 4)
+            idx = np.flatnonzero(points.point_box == sup)
             on = h[k, idx] <= h[k, idx].min() + tol
             active[k, idx] = on
             zeq[k, idx] = on
-            if on.all():
-                zeq[k, idx[3]] = False  # implied by corners 0, 1, 2
+            if len(idx) == 4 and on.all():
+                zeq[k, idx[3]] = False  # implied by corners 0, 1, 2 of a rigid box
             support[k, c] = sup
     # z >= 0 guards: not on an active point, not next to an active point or to a larger box's point
     guard = ~active
@@ -719,7 +768,7 @@ class SpacetimeProblem:
         q = self._compose(qb, d)
         self.F_q = ca.Function("q", [d, qb], [q])
         kin = self.rbm.kinematics(q, normalize=False)
-        pts = [self.rbm.point(kin, int(b), loc) for b, loc in zip(points.point_body, points.local)]
+        pts = [self.rbm.point(kin, int(b), loc) - ca.DM([0.0, 0.0, r]) for b, loc, r in zip(points.point_body, points.local, points.point_radius)]
         pts_v = ca.vertcat(*pts) if P else ca.SX(0, 1)
         lim = ca.vertcat(*[q[qa] ** 2 for qa, _ in self.ball_limits]) if self.ball_limits else ca.SX(0, 1)
         self.F_pts = ca.Function("pts", [d, qb], [pts_v, lim])
@@ -742,7 +791,7 @@ class SpacetimeProblem:
         dn, vn = xn[:nv], xn[nv : 2 * nv]
         q = self._compose(qb, d)
         kin = self.rbm.kinematics(q, normalize=False)
-        pts = [self.rbm.point(kin, int(b), loc) for b, loc in zip(points.point_body, points.local)]
+        pts = [self.rbm.point(kin, int(b), loc) - ca.DM([0.0, 0.0, r]) for b, loc, r in zip(points.point_body, points.local, points.point_radius)]
         th, lh = u[:nu], u[nu:]
         fh = forces(lh)
         ext = [ExternalForce(int(points.point_body[p]), pts[p], self.weight * fh[3 * p : 3 * p + 3]) for p in range(P)]
@@ -814,7 +863,7 @@ class SpacetimeProblem:
 
         def end_rows(q_at, vel, acc):
             kin_e = self.rbm.kinematics(q_at, normalize=False)
-            pts_e = [self.rbm.point(kin_e, int(b), loc) for b, loc in zip(points.point_body, points.local)]
+            pts_e = [self.rbm.point(kin_e, int(b), loc) - ca.DM([0.0, 0.0, r]) for b, loc, r in zip(points.point_body, points.local, points.point_radius)]
             ext_e = [ExternalForce(int(points.point_body[p]), pts_e[p], self.weight * fe[3 * p : 3 * p + 3]) for p in range(P)]
             return self.rbm.rne(q_at, vel, acc, ext_e, kin=kin_e)[:6] / self.weight
 
@@ -1374,7 +1423,7 @@ def dynamics_residual(model: mujoco.MjModel, result: TrajOptResult) -> DynamicsR
         wrench[k] = gen[:6]
         for p in range(len(pts.local)):
             b = int(pts.point_body[p])
-            x = d.xpos[b] + d.xmat[b].reshape(3, 3) @ pts.local[p]
+            x = d.xpos[b] + d.xmat[b].reshape(3, 3) @ pts.local[p] - np.array([0.0, 0.0, pts.point_radius[p]])
             mujoco.mj_jac(m, d, jacp, None, x, b)
             gen -= jacp.T @ result.contact_forces[k, p]
         root[k] = gen[:6]

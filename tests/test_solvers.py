@@ -470,8 +470,11 @@ def test_bad_inputs(model):
         spacetime(model, bad, fps, c)
     with pytest.raises(UsageError):
         spacetime(model, q, fps, c, contact_bodies=["l_foot", "nope"])
-    with pytest.raises(UsageError):
-        spacetime(model, q, fps, c, contact_bodies=["l_foot", "l_shin"])  # no box geom
+    # a column without boxes touches at its capsules' and spheres' lowest points (session 17)
+    from physproj.solvers import contact_points
+
+    shin = contact_points(model, ["l_foot", "l_shin"])
+    assert np.count_nonzero(shin.point_group == 1) == 2 and np.all(shin.point_radius[shin.point_group == 1] == pytest.approx(0.05))
     with pytest.raises(InputError):
         spacetime(model, q[:2], fps, c[:2], options=SpacetimeOptions(fps=30.0))  # 2 frames at 30 Hz
 
@@ -624,3 +627,39 @@ def test_com_balance_makes_the_hop_obey_the_centre_of_mass_force_balance():
     # windows: the CoM velocity carries across the junction
     r = optimise_clip(model, q, fps, c, window_s=0.4, overlap_s=0.1, options=SpacetimeOptions(com_balance=True))
     assert r.success and contact_feasibility(model, r.qpos, r.qpos_fps, mu=1.0).force_com_per_frame.max() < 1e-6
+
+
+def test_rounded_contact_column_touches_at_the_lowest_point():
+    """A column without boxes (the pelvis, whose tail sphere reaches the floor) touches at its
+    spheres' and capsules' lowest points: ``point_positions`` is the geom's lowest point as C MuJoCo
+    places it, the optimum rests the sphere on the floor (not 1 cm into it), it carries force there,
+    and the dynamics with forces at those points check out against ``mj_inverse``."""
+    from physproj.solvers import contact_points
+    from physproj.solvers.spacetime import point_positions
+
+    m = small_model(tail=0.89)
+    q, c, fps = standing_reference(m)
+    bodies = ("l_foot", "r_foot", "pelvis")
+    pts = contact_points(m, bodies, q, np.ones((len(q), 3), bool))
+    tail = int(np.flatnonzero((m.geom_type == mujoco.mjtGeom.mjGEOM_SPHERE) & (m.geom_bodyid == m.body("pelvis").id))[0])
+    on_tail = np.flatnonzero(pts.box_geom == tail)
+    assert len(on_tail) == 1
+    p_tail = np.flatnonzero(pts.point_box == on_tail[0])
+    assert len(p_tail) == 1 and pts.point_radius[p_tail[0]] == pytest.approx(0.05)
+    assert np.all(pts.point_radius[pts.point_group < 2] == 0.0)  # the feet: box corners
+    d = mujoco.MjData(m)
+    d.qpos[:] = q[3]
+    mujoco.mj_kinematics(m, d)
+    X = point_positions(m, pts, q[3:4])[0]
+    np.testing.assert_allclose(X[p_tail[0]], d.geom_xpos[tail] - [0.0, 0.0, 0.05], atol=1e-12)
+    # capsules: two points each (the column holds the torso, arms and legs but the feet)
+    caps = [i for i, g in enumerate(pts.box_geom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
+    assert caps and all(np.sum(pts.point_box == i) == 2 for i in caps)
+    r = spacetime(m, q, fps, np.ones((len(q), 3), bool), contact_bodies=bodies, options=SpacetimeOptions(guard_geoms=True))
+    assert r.success, r.status
+    z = r.contact_positions[:, p_tail[0], 2]
+    assert np.abs(z).max() < 1e-6  # on the floor, not 1 cm in
+    fz_tail = r.contact_forces[:, p_tail[0], 2]
+    assert fz_tail.max() > 1.0  # N: it carries some of the weight
+    res = dynamics_residual(m, r)
+    assert np.abs(res.root).max() / res.weight < 1e-6 and np.abs(res.joints).max() < 1e-4
