@@ -23,8 +23,9 @@ Decision variables (per frame ``k``)
   The points are the 4 bottom corners of every box geom of each contact column (a contact body
   and its non-listed descendants, e.g. foot + toe), see :class:`ContactPoints`; a column without
   boxes (hands, knees, back: ``SpacetimeOptions.body_contacts``) touches at its spheres' and
-  capsules' lowest points, ``world(centre) - r e_z``: the centre of a planted one does not slide
-  (no rolling).
+  capsules' lowest points, ``world(centre) - r e_z``, and rolls without sliding: in stance the
+  material point under it at frame ``k`` keeps its ``x, y`` to ``k + 1`` (a box corner is its own
+  material point, so for boxes this is the no-slip above).
 
 Constraints
 -----------
@@ -198,7 +199,8 @@ class SpacetimeOptions:
         body_contacts: :func:`physproj.projection.project`'s trajopt methods add the bodies the
             reference puts on the floor (hands, knees, back: the trackers'
             ``reference_contact_bodies``) as contact columns, each touching at its spheres' and
-            capsules' lowest points (a planted point: its centre does not slide; no rolling).
+            capsules' lowest points, which roll without sliding (the material point under the
+            contact keeps still over a step).
     """
 
     fps: float = 30.0
@@ -773,6 +775,10 @@ class SpacetimeProblem:
         lim = ca.vertcat(*[q[qa] ** 2 for qa, _ in self.ball_limits]) if self.ball_limits else ca.SX(0, 1)
         self.F_pts = ca.Function("pts", [d, qb], [pts_v, lim])
         self.F_guard = ca.Function("guard", [d, qb], [guard_z(kin)])
+        # body frames of the rounded contact points' bodies (their rolling rows need the frame at k + 1)
+        self.roll_bodies = sorted({int(b) for b, r in zip(points.point_body, points.point_radius) if r > 0})
+        frames = [ca.vertcat(kin.xpos[b], ca.vec(kin.xmat[b])) for b in self.roll_bodies]
+        self.F_frames = ca.Function("frames", [d, qb], [ca.vertcat(*frames) if frames else ca.SX(0, 1)])
         self.F_com = ca.Function("com", [d, qb], [com_of(kin)])
 
         wpose = np.full(nv, options.w_pose)
@@ -820,6 +826,20 @@ class SpacetimeProblem:
         # ``b`` (+1 at B, -1 at A) over the column's points, and ``1 / |B - A|^2``.
         Pk = ca.horzcat(*pts) if P else ca.SX(3, 0)
         Pn = ca.reshape(pts_n, 3, P)
+        # the displacement a contact point's material point makes over the step: a box corner is a
+        # material point (Pn - Pk); a rounded point is wherever the sphere touches, so the material
+        # point under it at k, m = R_k^T (p_k - x_k) in the body frame, must keep still:
+        # x_{k+1} + R_{k+1} m - p_k = 0 in x, y lets the sphere roll and forbids it to slide
+        cols = [Pn[:, p] - Pk[:, p] for p in range(P)]
+        if self.roll_bodies:
+            fr = self.F_frames(dn, qbn)
+            at = {b: i for i, b in enumerate(self.roll_bodies)}
+            for p in np.flatnonzero(points.point_radius > 0):
+                b, i = int(points.point_body[p]), 12 * at[int(points.point_body[p])]
+                x_n, R_n = fr[i : i + 3], ca.reshape(fr[i + 3 : i + 12], 3, 3)
+                m_b = ca.mtimes(kin.xmat[b].T, Pk[:, p] - kin.xpos[b])
+                cols[p] = x_n + ca.mtimes(R_n, m_b) - Pk[:, p]
+        Dk = ca.horzcat(*cols) if P else ca.SX(3, 0)
         self.slip_layout = []
         slip, slip_par, o = [], [], 0
         for c in range(len(points.bodies)):
@@ -829,7 +849,7 @@ class SpacetimeProblem:
             slip_par += [a_c, b_c, inv_c]
             self.slip_layout.append((idx, o))
             o += 2 * n_c + 1
-            dA = ca.mtimes(Pn[0:2, idx] - Pk[0:2, idx], a_c)
+            dA = ca.mtimes(Dk[0:2, idx], a_c)
             e, e_n = ca.mtimes(Pk[0:2, idx], b_c), ca.mtimes(Pn[0:2, idx], b_c)
             slip += [dA[0], dA[1], (e[0] * e_n[1] - e[1] * e_n[0]) * inv_c]
         self.n_slip_par = o

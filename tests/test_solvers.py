@@ -663,3 +663,32 @@ def test_rounded_contact_column_touches_at_the_lowest_point():
     assert fz_tail.max() > 1.0  # N: it carries some of the weight
     res = dynamics_residual(m, r)
     assert np.abs(res.root).max() / res.weight < 1e-6 and np.abs(res.joints).max() < 1e-4
+
+
+def test_rounded_contact_rolls_without_sliding():
+    """A sphere contact in stance may roll but not slide: over every stance step the material point
+    that touched the floor at frame k keeps its x, y at k + 1 (C MuJoCo's body frames of the
+    optimum), while the contact point itself is free to move under a rolling sphere."""
+    from physproj.solvers import contact_points
+
+    m = small_model(tail=0.89)
+    q, c, fps = standing_reference(m)
+    bodies = ("l_foot", "r_foot", "pelvis")
+    sched = np.ones((len(q), 3), bool)
+    r = spacetime(m, q, fps, sched, contact_bodies=bodies, options=SpacetimeOptions(guard_geoms=True))
+    assert r.success
+    pts = r.points
+    d = mujoco.MjData(m)
+    worst = 0.0
+    for k in range(len(r.qpos) - 1):
+        for p in np.flatnonzero(r.contact_active[k] & r.contact_active[k + 1] & (pts.point_radius > 0)):
+            b = int(pts.point_body[p])
+            d.qpos[:] = r.qpos[k]
+            mujoco.mj_kinematics(m, d)
+            mat = d.xmat[b].reshape(3, 3).T @ (r.contact_positions[k, p] - d.xpos[b])  # the material point, body frame
+            d.qpos[:] = r.qpos[k + 1]
+            mujoco.mj_kinematics(m, d)
+            moved = d.xpos[b] + d.xmat[b].reshape(3, 3) @ mat - r.contact_positions[k, p]
+            worst = max(worst, float(np.abs(moved[:2]).max()))
+    assert 0.0 <= worst < 1e-6, worst
+    assert contact_points(m, bodies).point_radius.max() > 0  # the pelvis column's spheres and capsules
