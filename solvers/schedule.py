@@ -102,15 +102,13 @@ def refine_schedule(
     if ref_low.shape != (N, C):
         raise UsageError(f"refine_schedule: ref_low has shape {ref_low.shape}; expected ({N}, {C})")
     frozen = np.zeros((N, C), bool) if frozen is None else np.asarray(frozen, bool)
+    from .spacetime import column_lows
+
     group = np.asarray(result.points.point_group)
     fz = np.zeros((N, C))
-    low = np.full((N, C), np.inf)
     for c in range(C):
-        idx = np.flatnonzero(group == c)
-        if len(idx) == 0:
-            continue
-        fz[: N - 1, c] = frc[:, idx, 2].sum(axis=1) / weight
-        low[:, c] = pos[:, idx, 2].min(axis=1)
+        fz[: N - 1, c] = frc[:, group == c, 2].sum(axis=1) / weight
+    low = column_lows(result.points, pos, C)
     fz[N - 1] = fz[N - 2] if N > 1 else 0.0  # the last frame has no stage force: its neighbour's
     released = np.zeros_like(sched)
     touched = np.zeros_like(sched)
@@ -151,11 +149,9 @@ def solve_refined(problem: Any, ref_q: np.ndarray, schedule: np.ndarray, rounds:
     frozen = np.zeros_like(sched)
     for _ in range(int(rounds)):
         if ref_low is None:
-            from .spacetime import point_positions
+            from .spacetime import column_lows, point_positions
 
-            z = point_positions(problem.model, problem.points, np.asarray(ref_q, float))[..., 2]
-            group = problem.points.point_group
-            ref_low = np.stack([z[:, group == c].min(axis=1) for c in range(sched.shape[1])], axis=1)
+            ref_low = column_lows(problem.points, point_positions(problem.model, problem.points, np.asarray(ref_q, float)), sched.shape[1])
         ref = refine_schedule(best, sched, problem.weight, ref_low, release_force=opt.refine_release, touch_tol=opt.refine_touch, frozen=frozen)
         if not ref.changed:
             break

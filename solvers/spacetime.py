@@ -391,21 +391,37 @@ def _actuation(model: mujoco.MjModel, torque_scale: float) -> tuple[np.ndarray, 
     return moment, lo, hi, scale
 
 
-def _rounded_geoms(model: mujoco.MjModel, body: int) -> list[int]:
+_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+
+
+def _geoms_of(model: mujoco.MjModel, body: int, *kinds: int) -> list[int]:
+    """Geom ids of ``body`` whose type is one of ``kinds`` (``mjtGeom`` values)."""
+    want = {int(k) for k in kinds}
+    return [g for g in range(model.ngeom) if model.geom_bodyid[g] == body and int(model.geom_type[g]) in want]
+
+
+def _geom_points(model: mujoco.MjModel, g: int) -> tuple[np.ndarray, float]:
+    """``(points (K, 3), radius)`` in the body frame whose ``world - radius e_z`` are geom ``g``'s
+    candidate lowest points: a box's 8 corners (radius 0), a sphere's centre, a capsule's two end
+    centres (its radius); ``K = 0`` for other types."""
     G = mujoco.mjtGeom
-    kinds = (int(G.mjGEOM_SPHERE), int(G.mjGEOM_CAPSULE))
-    return [g for g in range(model.ngeom) if model.geom_bodyid[g] == body and int(model.geom_type[g]) in kinds]
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, model.geom_quat[g])
+    R = R.reshape(3, 3)
+    c, size, t = model.geom_pos[g], model.geom_size[g], int(model.geom_type[g])
+    if t == int(G.mjGEOM_BOX):
+        return c + (_SIGNS * size) @ R.T, 0.0
+    if t == int(G.mjGEOM_SPHERE):
+        return c[None, :].copy(), float(size[0])
+    if t == int(G.mjGEOM_CAPSULE):
+        return np.stack([c + R[:, 2] * size[1], c - R[:, 2] * size[1]]), float(size[0])
+    return np.zeros((0, 3)), 0.0
 
 
 def _geom_volume(model: mujoco.MjModel, g: int) -> float:
     r, h = float(model.geom_size[g][0]), float(model.geom_size[g][1])
     sphere = 4.0 / 3.0 * np.pi * r**3
     return sphere + (2.0 * np.pi * r * r * h if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE else 0.0)
-
-
-def _box_geoms(model: mujoco.MjModel, body: int) -> list[int]:
-    box = mujoco.mjtGeom.mjGEOM_BOX
-    return [g for g in range(model.ngeom) if model.geom_bodyid[g] == body and model.geom_type[g] == box]
 
 
 def _groups(model: mujoco.MjModel, ids: Sequence[int]) -> np.ndarray:
@@ -468,26 +484,23 @@ def contact_points(
         ids.append(b)
     group = _groups(model, ids)
     data = mujoco.MjData(model)
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    G = mujoco.mjtGeom
     pb, pg, pbox, loc, rad, bgeom, bgroup = [], [], [], [], [], [], []
     for c, b in enumerate(ids):
-        boxes = [g for bb in range(1, model.nbody) if group[bb] == c for g in _box_geoms(model, bb)]
+        boxes = [g for bb in range(1, model.nbody) if group[bb] == c for g in _geoms_of(model, bb, G.mjGEOM_BOX)]
         if not boxes:  # a hand, knee or back: its spheres and capsules touch at their lowest points
-            rounded = [g for bb in range(1, model.nbody) if group[bb] == c for g in _rounded_geoms(model, bb)]
+            rounded = [g for bb in range(1, model.nbody) if group[bb] == c for g in _geoms_of(model, bb, G.mjGEOM_SPHERE, G.mjGEOM_CAPSULE)]
             if not rounded:
                 raise UsageError(f"contact body {bodies[c]!r} has no box, sphere or capsule geom; spacetime contacts need one")
             rounded.sort(key=lambda g: -_geom_volume(model, g))
             for g in rounded:
-                R = np.zeros(9)
-                mujoco.mju_quat2Mat(R, model.geom_quat[g])
-                cen, size = model.geom_pos[g], model.geom_size[g]
-                ends = [cen] if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE else [cen + R.reshape(3, 3)[:, 2] * size[1], cen - R.reshape(3, 3)[:, 2] * size[1]]
+                ends, r = _geom_points(model, g)
                 for x in ends:
                     pb.append(int(model.geom_bodyid[g]))
                     pg.append(c)
                     pbox.append(len(bgeom))
-                    loc.append(np.asarray(x, float))
-                    rad.append(float(size[0]))
+                    loc.append(x)
+                    rad.append(r)
                 bgeom.append(g)
                 bgroup.append(c)
             continue
@@ -499,9 +512,7 @@ def contact_points(
                 frames = np.nonzero(contacts[:, c])[0]
         for g in boxes:
             body = int(model.geom_bodyid[g])
-            R = np.zeros(9)
-            mujoco.mju_quat2Mat(R, model.geom_quat[g])
-            corners = model.geom_pos[g] + (signs * model.geom_size[g]) @ R.reshape(3, 3).T  # body frame (8, 3)
+            corners = _geom_points(model, g)[0]  # body frame (8, 3)
             if frames is None:
                 z = corners[:, 2]
             else:
@@ -540,34 +551,33 @@ def guard_points(model: mujoco.MjModel, points: ContactPoints) -> tuple[np.ndarr
     mesh) are not guarded."""
     from physproj.metrics.geometry import collision_geoms
 
-    G = mujoco.mjtGeom
-    skip = {int(g) for g in points.box_geom}
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    contact = {int(g): i for i, g in enumerate(points.box_geom)}
     body, local, radius = [], [], []
     for g in collision_geoms(model):
         g = int(g)
-        R = np.zeros(9)
-        mujoco.mju_quat2Mat(R, model.geom_quat[g])
-        R = R.reshape(3, 3)
-        c, size, t = model.geom_pos[g], model.geom_size[g], model.geom_type[g]
-        if g in skip and t != G.mjGEOM_BOX:
-            continue  # a rounded contact: its points are contact points, guarded by the plan
-        if t == G.mjGEOM_SPHERE:
-            pts, r = [c], float(size[0])
-        elif t == G.mjGEOM_CAPSULE:
-            pts, r = [c + R[:, 2] * size[1], c - R[:, 2] * size[1]], float(size[0])
-        elif t == G.mjGEOM_BOX:
-            pts, r = list(c + (signs * size) @ R.T), 0.0
-            if g in skip:  # a contact box: its 4 contact points are guarded already, not its other corners
-                own = points.local[points.point_box == int(np.flatnonzero(points.box_geom == g)[0])]
-                pts = [x for x in pts if np.min(np.linalg.norm(own - x, axis=1)) > 1e-9]
-        else:
-            continue
+        pts, r = _geom_points(model, g)
+        if g in contact:
+            if r > 0:
+                continue  # a rounded contact: its points are contact points, guarded by the plan
+            # a contact box: its 4 contact points are guarded already, not its other corners
+            own = points.local[points.point_box == contact[g]]
+            pts = [x for x in pts if np.min(np.linalg.norm(own - x, axis=1)) > 1e-9]
         for x in pts:
             body.append(int(model.geom_bodyid[g]))
             local.append(np.asarray(x, float))
             radius.append(r)
     return np.asarray(body, np.int64), np.asarray(local, float).reshape(-1, 3), np.asarray(radius, float)
+
+
+def column_lows(points: ContactPoints, positions: np.ndarray, columns: int) -> np.ndarray:
+    """``(N, C)`` the lowest contact-point height of each schedule column in ``positions (N, P, 3)``
+    (``+inf`` for a column without points)."""
+    low = np.full((positions.shape[0], columns), np.inf)
+    for c in range(columns):
+        idx = np.flatnonzero(points.point_group == c)
+        if len(idx):
+            low[:, c] = positions[:, idx, 2].min(axis=1)
+    return low
 
 
 def point_positions(model: mujoco.MjModel, points: ContactPoints, qpos: np.ndarray) -> np.ndarray:
@@ -759,8 +769,14 @@ class SpacetimeProblem:
         def com_of(kin_):  # (3,) world centre of mass
             return sum(mass_b[b] * self.rbm.point(kin_, b, model.body_ipos[b]) for b in com_bodies) / float(mass_b[com_bodies].sum())
 
+        def lowest(kin_, bodies_, locals_, radii):  # world points ``world(local) - r e_z``
+            return [self.rbm.point(kin_, int(b), loc) - ca.DM([0.0, 0.0, r]) for b, loc, r in zip(bodies_, locals_, radii)]
+
+        def contact_world(kin_):  # (P,) the contact points, (3, 1) each
+            return lowest(kin_, points.point_body, points.local, points.point_radius)
+
         def guard_z(kin_):  # (G,) heights of the guarded lowest points
-            return ca.vertcat(*[self.rbm.point(kin_, int(b), loc)[2] - r for b, loc, r in zip(self.guard_body, self.guard_local, self.guard_radius)]) if n_guard else ca.SX(0, 1)
+            return ca.vertcat(*[p[2] for p in lowest(kin_, self.guard_body, self.guard_local, self.guard_radius)]) if n_guard else ca.SX(0, 1)
         self.edges = pyramid_edges(options.friction)
         E = ca.DM(self.edges)
 
@@ -770,7 +786,7 @@ class SpacetimeProblem:
         q = self._compose(qb, d)
         self.F_q = ca.Function("q", [d, qb], [q])
         kin = self.rbm.kinematics(q, normalize=False)
-        pts = [self.rbm.point(kin, int(b), loc) - ca.DM([0.0, 0.0, r]) for b, loc, r in zip(points.point_body, points.local, points.point_radius)]
+        pts = contact_world(kin)
         pts_v = ca.vertcat(*pts) if P else ca.SX(0, 1)
         lim = ca.vertcat(*[q[qa] ** 2 for qa, _ in self.ball_limits]) if self.ball_limits else ca.SX(0, 1)
         self.F_pts = ca.Function("pts", [d, qb], [pts_v, lim])
@@ -797,7 +813,7 @@ class SpacetimeProblem:
         dn, vn = xn[:nv], xn[nv : 2 * nv]
         q = self._compose(qb, d)
         kin = self.rbm.kinematics(q, normalize=False)
-        pts = [self.rbm.point(kin, int(b), loc) - ca.DM([0.0, 0.0, r]) for b, loc, r in zip(points.point_body, points.local, points.point_radius)]
+        pts = contact_world(kin)
         th, lh = u[:nu], u[nu:]
         fh = forces(lh)
         ext = [ExternalForce(int(points.point_body[p]), pts[p], self.weight * fh[3 * p : 3 * p + 3]) for p in range(P)]
@@ -835,7 +851,8 @@ class SpacetimeProblem:
             fr = self.F_frames(dn, qbn)
             at = {b: i for i, b in enumerate(self.roll_bodies)}
             for p in np.flatnonzero(points.point_radius > 0):
-                b, i = int(points.point_body[p]), 12 * at[int(points.point_body[p])]
+                b = int(points.point_body[p])
+                i = 12 * at[b]
                 x_n, R_n = fr[i : i + 3], ca.reshape(fr[i + 3 : i + 12], 3, 3)
                 m_b = ca.mtimes(kin.xmat[b].T, Pk[:, p] - kin.xpos[b])
                 cols[p] = x_n + ca.mtimes(R_n, m_b) - Pk[:, p]
@@ -883,7 +900,7 @@ class SpacetimeProblem:
 
         def end_rows(q_at, vel, acc):
             kin_e = self.rbm.kinematics(q_at, normalize=False)
-            pts_e = [self.rbm.point(kin_e, int(b), loc) - ca.DM([0.0, 0.0, r]) for b, loc, r in zip(points.point_body, points.local, points.point_radius)]
+            pts_e = contact_world(kin_e)
             ext_e = [ExternalForce(int(points.point_body[p]), pts_e[p], self.weight * fe[3 * p : 3 * p + 3]) for p in range(P)]
             return self.rbm.rne(q_at, vel, acc, ext_e, kin=kin_e)[:6] / self.weight
 
