@@ -196,6 +196,11 @@ class SpacetimeOptions:
             (3 more state variables per frame): the force balance of
             :func:`physproj.metrics.feasibility.com_force_balance`, which the generalised rows'
             central differences satisfy only as the rate grows.
+        angular_balance: with ``com_balance``, replace the 3 root torque rows too, by the change of
+            the angular momentum about the CoM, ``(l_{k+1} - l_k) / dt = sum (p - c_k) x f_k`` with
+            ``l_{k+1}`` the angular momentum over the step from ``k`` to ``k + 1``
+            (:func:`physproj.metrics.feasibility.angular_momentum`, 3 more state variables): the
+            floating base then obeys the scheme-free centroidal check of the metrics exactly.
         body_contacts: :func:`physproj.projection.project`'s trajopt methods add the bodies the
             reference puts on the floor (hands, knees, back: the trackers'
             ``reference_contact_bodies``) as contact columns, each touching at its spheres' and
@@ -229,7 +234,12 @@ class SpacetimeOptions:
     refine_touch: float = 0.003
     guard_geoms: bool = False
     com_balance: bool = False
+    angular_balance: bool = False
     body_contacts: bool = False
+
+    def __post_init__(self) -> None:
+        if self.angular_balance and not self.com_balance:
+            raise UsageError("angular_balance=True needs com_balance=True (the angular momentum is about the CoM)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -756,7 +766,8 @@ class SpacetimeProblem:
 
         # ---- per-frame SX functions; x = (d, v) (2 nv), u = (tau / tau_scale, lam) (nu + 4P) with
         # lam the point forces' weights on the pyramid edges (f = weight E lam, see pyramid_edges)
-        self.ncx = ncx = 3 if options.com_balance else 0  # the CoM half-step velocity w
+        # the CoM half-step velocity w (com_balance) and angular momentum l / (m g) (angular_balance)
+        self.ncx = ncx = (3 if options.com_balance else 0) + (3 if options.angular_balance else 0)
         nx, nuu = 2 * nv + ncx, nu + 4 * P
         self.nx, self.nuu = nx, nuu
         self.guard_body, self.guard_local, self.guard_radius = (
@@ -768,6 +779,31 @@ class SpacetimeProblem:
 
         def com_of(kin_):  # (3,) world centre of mass
             return sum(mass_b[b] * self.rbm.point(kin_, b, model.body_ipos[b]) for b in com_bodies) / float(mass_b[com_bodies].sum())
+
+        iquat = [np.zeros(9) for _ in com_bodies]
+        for qi, b in zip(iquat, com_bodies):
+            mujoco.mju_quat2Mat(qi, model.body_iquat[b])
+        inertia = [ca.DM(q_.reshape(3, 3) @ np.diag(model.body_inertia[b]) @ q_.reshape(3, 3).T) for q_, b in zip(iquat, com_bodies)]
+
+        def body_frames(kin_):  # (12 B,): each mass body's CoM (3) and body-frame rotation (9, column-major)
+            return ca.vertcat(*[ca.vertcat(self.rbm.point(kin_, b, model.body_ipos[b]), ca.vec(kin_.xmat[b])) for b in com_bodies])
+
+        def angular_momentum(bf_k, bf_n):  # (3,) about the CoM over the step (metrics.feasibility.angular_momentum), / (m g)
+            ms = mass_b[com_bodies]
+            Xk = [bf_k[12 * i : 12 * i + 3] for i in range(len(com_bodies))]
+            Xn = [bf_n[12 * i : 12 * i + 3] for i in range(len(com_bodies))]
+            ck = sum(float(m_) * x_ for m_, x_ in zip(ms, Xk)) / float(ms.sum())
+            cn = sum(float(m_) * x_ for m_, x_ in zip(ms, Xn)) / float(ms.sum())
+            L = ca.DM.zeros(3, 1)
+            for i, m_ in enumerate(ms):
+                Rk = ca.reshape(bf_k[12 * i + 3 : 12 * i + 12], 3, 3)
+                Rn = ca.reshape(bf_n[12 * i + 3 : 12 * i + 12], 3, 3)
+                # vee(E S - S E^T) with E = Rn Rk^T, S = tr(D) / 2 - Rk D Rk^T (D: body-frame inertia)
+                E = ca.mtimes(Rn, Rk.T)
+                B = ca.mtimes([Rn, inertia[i], Rk.T])
+                M = 0.5 * float(np.trace(np.asarray(inertia[i]))) * (E - E.T) - (B - B.T)
+                L = L + float(m_) * ca.cross(Xk[i] - ck, Xn[i] - cn) + ca.vertcat(M[2, 1], M[0, 2], M[1, 0])
+            return L / (dt * self.weight)
 
         def lowest(kin_, bodies_, locals_, radii):  # world points ``world(local) - r e_z``
             return [self.rbm.point(kin_, int(b), loc) - ca.DM([0.0, 0.0, r]) for b, loc, r in zip(bodies_, locals_, radii)]
@@ -796,6 +832,9 @@ class SpacetimeProblem:
         frames = [ca.vertcat(kin.xpos[b], ca.vec(kin.xmat[b])) for b in self.roll_bodies]
         self.F_frames = ca.Function("frames", [d, qb], [ca.vertcat(*frames) if frames else ca.SX(0, 1)])
         self.F_com = ca.Function("com", [d, qb], [com_of(kin)])
+        self.F_bodies = ca.Function("bodies", [d, qb], [body_frames(kin)])
+        self.F_angmom = ca.Function("angmom", [bf_a := ca.SX.sym("bfa", 12 * len(com_bodies)), bf_b := ca.SX.sym("bfb", 12 * len(com_bodies))],
+                                    [angular_momentum(bf_a, bf_b)])
 
         wpose = np.full(nv, options.w_pose)
         wpose[0:3] = options.w_root_pos
@@ -826,16 +865,32 @@ class SpacetimeProblem:
         qn = self._compose(qbn, dn)
         integ = self._integration_residual(q, qn, vn, dt)
         com_rows = ca.SX(0, 1)
+        m_tot = float(mass_b[com_bodies].sum())
+
+        def centroidal_rows(w_a, w_b, l_a, l_b, c_at, pts_at, f_at):
+            # m (w_b - w_a) / dt - m g = sum f; (l_b - l_a) / dt = sum (p - c) x f (body weights, x 1 m)
+            F = ca.reshape(f_at, 3, P) if P else ca.DM.zeros(3, 1)
+            lin = (m_tot * (w_b - w_a) / dt - m_tot * ca.DM(model.opt.gravity)) / self.weight - ca.sum2(F)
+            if l_a is None:
+                return lin
+            tq = sum(ca.cross(pts_at[p] - c_at, F[:, p]) for p in range(P)) if P else ca.DM.zeros(3, 1)
+            return ca.vertcat(lin, (l_b - l_a) / dt - tq)
+
         if ncx:
-            # the CoM's own balance replaces the root force rows: m (w_{k+1} - w_k) / dt = sum f + m g,
-            # and w_{k+1} = (c_{k+1} - c_k) / dt (the CoM half-step velocity, in m/s)
-            w_k, w_n = x[2 * nv :], xn[2 * nv :]
-            c_k, c_n = com_of(kin), self.F_com(dn, qbn)
-            m_tot = float(mass_b[com_bodies].sum())
-            f_sum = ca.sum2(ca.reshape(fh, 3, P)) if P else ca.DM.zeros(3, 1)
-            lin = (m_tot * (w_n - w_k) / dt - m_tot * ca.DM(model.opt.gravity)) / self.weight - f_sum
-            res = ca.vertcat(lin, res[3:])
+            # the centroidal balance replaces the root force (and torque) rows: m (w_{k+1} - w_k) / dt
+            # = sum f + m g with w_{k+1} = (c_{k+1} - c_k) / dt (the CoM half-step velocity, m/s);
+            # (l_{k+1} - l_k) / dt = sum (p - c_k) x f with l_{k+1} the step's angular momentum
+            w_k, w_n = x[2 * nv : 2 * nv + 3], xn[2 * nv : 2 * nv + 3]
+            ang = options.angular_balance
+            l_k, l_n = (x[2 * nv + 3 :], xn[2 * nv + 3 :]) if ang else (None, None)
+            c_k = com_of(kin)
+            bf_n = self.F_bodies(dn, qbn)
+            c_n = sum(float(mass_b[b]) * bf_n[12 * i : 12 * i + 3] for i, b in enumerate(com_bodies)) / m_tot
+            cen = centroidal_rows(w_k, w_n, l_k, l_n, c_k, pts, fh)
+            res = ca.vertcat(cen, res[(6 if ang else 3) :])
             com_rows = w_n - (c_n - c_k) / dt
+            if ang:
+                com_rows = ca.vertcat(com_rows, l_n - angular_momentum(body_frames(kin), bf_n))
         pts_n, _ = self.F_pts(dn, qbn)
         # no slip of column c (ContactPlan): A keeps x, y and A -> B keeps its yaw. Which points are
         # A and B changes from frame to frame, so they are parameters: one-hot weights ``a`` and
@@ -909,6 +964,17 @@ class SpacetimeProblem:
         g_es = end_rows(qa_, xb[vs], (xc[vs] - xb[vs]) / dt)
         qb_ = self._compose(qbb, xb[:nv])
         g_ee = end_rows(qb_, xb[vs], (xb[vs] - xa[vs]) / dt)
+        if ncx:  # the centroidal check copies the neighbouring frame's momentum change to the ends
+            nr = 6 if options.angular_balance else 3
+            ws, ls = slice(2 * nv, 2 * nv + 3), slice(2 * nv + 3, 2 * nv + 6)
+            la = (lambda x_: x_[ls]) if options.angular_balance else (lambda x_: None)
+            for which, (q_end, x1, x2) in enumerate(((qa_, xb, xc), (qb_, xa, xb))):
+                kin_e = self.rbm.kinematics(q_end, normalize=False)
+                rows = centroidal_rows(x1[ws], x2[ws], la(x1), la(x2), com_of(kin_e), contact_world(kin_e), fe)
+                if which == 0:
+                    g_es = ca.vertcat(rows, g_es[nr:])
+                else:
+                    g_ee = ca.vertcat(rows, g_ee[nr:])
         J_e = options.w_force * ca.sumsqr(fe) / (N - 1)
         self._end = (xa, xb, xc, le, qba, qbb, qbc, g_es, g_ee, J_e)
         self.ng_end = int(g_es.shape[0])
@@ -1210,10 +1276,13 @@ class SpacetimeProblem:
         tau_guess = np.zeros((N - 1, nu))
         A = self.moment.T * self.tau_scale[None, :]
         parts = [d_guess, v_guess]
-        if self.ncx:  # CoM half-step velocities of the guess
+        if self.ncx:  # CoM half-step velocities (and angular momenta) of the guess
+            bf = [self.F_bodies(d_guess[k], qb[k]) for k in range(N)]
             c_guess = np.stack([np.asarray(self.F_com(d_guess[k], qb[k])).ravel() for k in range(N)])
-            w_guess = np.zeros((N, 3))
-            w_guess[1:] = np.diff(c_guess, axis=0) / dt
+            w_guess = np.zeros((N, self.ncx))
+            w_guess[1:, :3] = np.diff(c_guess, axis=0) / dt
+            if opt.angular_balance:
+                w_guess[1:, 3:] = np.stack([np.asarray(self.F_angmom(bf[k], bf[k + 1])).ravel() for k in range(N - 1)])
             w_guess[0] = w_guess[1]
             if init_state is not None and len(init_state) > 2 and init_state[2] is not None:
                 w_guess[0] = init_state[2]

@@ -306,3 +306,69 @@ def test_com_balance_is_exact_for_a_spinning_flight_where_the_velocity_scheme_is
     falling_fast = com.copy()  # accelerating down at 2 g: the floor would have to pull
     falling_fast[:, 2] = 5.0 - 9.81 * t**2
     np.testing.assert_allclose(com_force_balance(falling_fast, fps, res.total_mass, model.opt.gravity, np.ones(T, bool), 1.0), 1.0, atol=1e-9)
+
+
+def _spin(model: mujoco.MjModel, axis: np.ndarray, rate: float, fps: float, T: int, com0=(0.0, 0.0, 10.0)) -> np.ndarray:
+    """``(T, nq)``: the model rigid at ``qpos0``, its CoM on a ballistic parabola from ``com0``,
+    turning at ``rate`` rad/s about the world ``axis`` through the CoM."""
+    d = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, d)
+    mujoco.mj_comPos(model, d)
+    offset = d.subtree_com[1] - d.xpos[1]
+    t = np.arange(T) / fps
+    com = np.stack([[com0[0] + 1.0 * ti, com0[1] + 0.5 * ti, com0[2] + 3.0 * ti - 0.5 * 9.81 * ti**2] for ti in t])
+    Q = np.tile(model.qpos0, (T, 1))
+    for k, ti in enumerate(t):
+        quat, R = np.zeros(4), np.zeros(9)
+        mujoco.mju_axisAngle2Quat(quat, axis / np.linalg.norm(axis), rate * ti)
+        mujoco.mju_quat2Mat(R, quat)
+        Q[k, 3:7] = quat
+        Q[k, :3] = com[k] - R.reshape(3, 3) @ offset
+    return Q
+
+
+def _composite_inertia(model: mujoco.MjModel) -> np.ndarray:
+    """``(3, 3)`` inertia about the CoM of the model rigid at ``qpos0`` (root at identity)."""
+    d = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, d)
+    mujoco.mj_comPos(model, d)
+    c = d.subtree_com[1]
+    out = np.zeros((3, 3))
+    for b in range(1, model.nbody):
+        R = d.ximat[b].reshape(3, 3)
+        r = d.xipos[b] - c
+        out += R @ np.diag(model.body_inertia[b]) @ R.T + model.body_mass[b] * (r @ r * np.eye(3) - np.outer(r, r))
+    return out
+
+
+def test_centroidal_torque_is_zero_for_a_free_spin_about_a_principal_axis_and_euler_otherwise():
+    """Angular momentum from positions alone (:func:`~physproj.metrics.angular_momentum`): the
+    multibody biped thrown and turning at 12 rad/s (0.4 rad a frame at 30 fps) about a principal
+    axis of its inertia keeps it constant to round-off, so no torque is unexplained; turning at a
+    constant rate about another axis needs the torque of Euler's equations, ``w x (I w)``, which
+    the check finds to 1 % at 3 rad/s; and ``|L|`` matches ``|I w|``."""
+    from physproj.metrics import angular_momentum, centroidal_wrench
+
+    model = biped(floor=False, z0=10.0)
+    I = _composite_inertia(model)
+    evals, evecs = np.linalg.eigh(I)
+    fps, T = 30.0, 16
+    principal = _spin(model, evecs[:, 0], 12.0, fps, T)
+    L, _ = angular_momentum(model, principal, fps)
+    np.testing.assert_allclose(L, np.tile(L[0], (T - 1, 1)), atol=1e-9 * np.abs(L).max())
+    res = contact_feasibility(model, principal, fps)
+    assert res.torque_com_per_frame.max() < 1e-9 and res.force_com_per_frame.max() < 1e-9
+    # |L| = I_min w (sin(0.4) / 0.4 of it: the chord velocities of a 0.4 rad step)
+    assert np.linalg.norm(L[0]) == pytest.approx(evals[0] * 12.0 * np.sin(0.4) / 0.4, rel=1e-9)
+    # about a non-principal axis at 3 rad/s: tau = w x (I w), the same in every frame
+    axis = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
+    tilted = _spin(model, axis, 3.0, fps, T)
+    W, _ = centroidal_wrench(model, tilted, fps)
+    w = 3.0 * axis
+    euler = np.linalg.norm(np.cross(w, I @ w))
+    assert euler > 0.05  # N m: a real torque, not round-off
+    np.testing.assert_allclose(np.linalg.norm(W[:, 3:], axis=1), euler, rtol=0.01)
+    np.testing.assert_allclose(W[:, :3], 0.0, atol=1e-9)  # the CoM is ballistic: no force
+    res = contact_feasibility(model, tilted, fps)
+    mg = res.total_mass * res.gravity
+    np.testing.assert_allclose(res.torque_com_per_frame, euler / mg, rtol=0.01)  # nothing to push on: all unexplained

@@ -603,7 +603,7 @@ def test_com_balance_makes_the_hop_obey_the_centre_of_mass_force_balance():
     not (the central scheme's error in the flight); ``com_balance``: the CoM balance to round-off
     (a ballistic CoM in the flight: c'' = g exactly), the generalised check then shows the scheme's
     error instead, under 1 % on average; contacts, cone and floor as before; also across windows."""
-    from physproj.metrics import contact_feasibility
+    from physproj.metrics import com_force_balance, contact_feasibility
 
     q, c, fps = hop_reference(model := small_model())
     plain = spacetime(model, q, fps, c)
@@ -626,7 +626,38 @@ def test_com_balance_makes_the_hop_obey_the_centre_of_mass_force_balance():
     assert com.contact_positions[..., 2].min() > -1e-6
     # windows: the CoM velocity carries across the junction
     r = optimise_clip(model, q, fps, c, window_s=0.4, overlap_s=0.1, options=SpacetimeOptions(com_balance=True))
-    assert r.success and contact_feasibility(model, r.qpos, r.qpos_fps, mu=1.0).force_com_per_frame.max() < 1e-6
+    fr = contact_feasibility(model, r.qpos, r.qpos_fps, mu=1.0)
+    touching = fr.num_candidates > 0  # the force balance alone (the centroidal fit also weighs the torque rows)
+    assert r.success and com_force_balance(fr.com, r.qpos_fps, fr.total_mass, model.opt.gravity, touching, 1.0).max() < 1e-6
+
+
+def test_angular_balance_makes_the_hop_obey_the_centroidal_check():
+    """``com_balance`` + ``angular_balance``: all six root rows are the centroidal momentum balance,
+    so the scheme-free check (:func:`~physproj.metrics.centroidal_wrench`: the CoM's acceleration
+    and the change of the angular momentum about it) finds nothing unexplained, force or torque,
+    to round-off, also across windows; with ``com_balance`` alone the torque is not (the
+    generalised torque rows' scheme error). Asking for it without ``com_balance`` is refused."""
+    from physproj.metrics import contact_feasibility
+
+    q, c, fps = hop_reference(model := small_model())
+    both = SpacetimeOptions(com_balance=True, angular_balance=True)
+    force_only = spacetime(model, q, fps, c, options=SpacetimeOptions(com_balance=True))
+    r = spacetime(model, q, fps, c, options=both)
+    assert r.success and force_only.success
+    f1 = contact_feasibility(model, force_only.qpos, force_only.qpos_fps, mu=1.0)
+    f2 = contact_feasibility(model, r.qpos, r.qpos_fps, mu=1.0)
+    print(f"hop: com_balance Tcom {f1.unexplained_torque_com:.2e}; + angular_balance Fcom {f2.unexplained_force_com:.2e} Tcom {f2.unexplained_torque_com:.2e} F {f2.unexplained_force:.2e}")
+    assert f1.torque_com_per_frame.max() > 1e-3
+    assert f2.force_com_per_frame.max() < 1e-8 and f2.torque_com_per_frame.max() < 1e-8
+    assert f2.unexplained_force < 0.01 and f2.unexplained_torque < 0.01
+    assert r.info["com_velocity"].shape == (len(r.qpos), 6)
+    f = r.contact_forces
+    assert np.all(f[..., 2] >= -1e-6) and np.all(np.abs(f[..., 0]) + np.abs(f[..., 1]) <= f[..., 2] + 1e-6)
+    w = optimise_clip(model, q, fps, c, window_s=0.4, overlap_s=0.1, options=both)
+    fw = contact_feasibility(model, w.qpos, w.qpos_fps, mu=1.0)
+    assert w.success and fw.force_com_per_frame.max() < 1e-6 and fw.torque_com_per_frame.max() < 1e-6
+    with pytest.raises(UsageError, match="com_balance"):
+        SpacetimeOptions(angular_balance=True)
 
 
 def test_rounded_contact_column_touches_at_the_lowest_point():

@@ -10,8 +10,9 @@ Three families:
 * :mod:`~physproj.metrics.feasibility` — whether non-negative friction-limited floor forces can
   explain the motion's floating-base wrench: ``unexplained_force``, ``unexplained_force_p95``
   (per body weight), ``unexplained_torque`` (per body weight x 1 m); and the same force question
-  asked of the centre of mass's own acceleration, free of any velocity scheme:
-  ``unexplained_force_com``, ``unexplained_force_com_p95``.
+  asked of the centroidal momentum, free of any velocity scheme (the CoM's acceleration and the
+  change of the angular momentum about it, from positions alone):
+  ``unexplained_force_com``, ``unexplained_force_com_p95``, ``unexplained_torque_com``.
 
 :func:`compute_metrics` computes every family its inputs allow.
 """
@@ -24,7 +25,7 @@ import mujoco
 import numpy as np
 
 from ..motion import Motion
-from .feasibility import VELOCITY_SCHEMES, FeasibilityResult, com_force_balance, contact_feasibility, finite_differences, required_wrench, root_wrench, simulation_velocity
+from .feasibility import VELOCITY_SCHEMES, FeasibilityResult, angular_momentum, centroidal_wrench, com_force_balance, contact_feasibility, finite_differences, required_wrench, root_wrench, simulation_velocity
 from .geometry import GeometryFrames, geometry_frames, geometry_metrics, joint_limit_violations, mpjpe
 from .joint import (
     CONTACT_TOLERANCE,
@@ -49,6 +50,8 @@ __all__ = [
     "GeometryFrames",
     "joint_limit_violations",
     "mpjpe",
+    "angular_momentum",
+    "centroidal_wrench",
     "com_force_balance",
     "contact_feasibility",
     "FeasibilityResult",
@@ -63,7 +66,7 @@ __all__ = [
     "to_json",
 ]
 
-_FEASIBILITY_KEYS = ("unexplained_force", "unexplained_force_p95", "unexplained_torque", "unexplained_force_com", "unexplained_force_com_p95")
+_FEASIBILITY_KEYS = ("unexplained_force", "unexplained_force_p95", "unexplained_torque", "unexplained_force_com", "unexplained_force_com_p95", "unexplained_torque_com")
 
 
 def compute_metrics(
@@ -107,6 +110,7 @@ def compute_metrics(
                 unexplained_torque=res.unexplained_torque,
                 unexplained_force_com=res.unexplained_force_com,
                 unexplained_force_com_p95=res.unexplained_force_com_p95,
+                unexplained_torque_com=res.unexplained_torque_com,
             )
         else:
             out.update(dict.fromkeys(_FEASIBILITY_KEYS, float("nan")))

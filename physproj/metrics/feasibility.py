@@ -72,7 +72,7 @@ from scipy.optimize import nnls
 from ..errors import InputError, UsageError
 from .geometry import check_qpos, collision_geoms, geom_support_frames, kinematics
 
-__all__ = ["VELOCITY_SCHEMES", "FeasibilityResult", "simulation_velocity", "finite_differences", "root_wrench", "required_wrench", "com_force_balance", "contact_feasibility"]
+__all__ = ["VELOCITY_SCHEMES", "FeasibilityResult", "simulation_velocity", "finite_differences", "root_wrench", "required_wrench", "angular_momentum", "centroidal_wrench", "com_force_balance", "contact_feasibility"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,14 +83,16 @@ class FeasibilityResult:
         unexplained_force: mean over frames of |residual force| / (m g).
         unexplained_force_p95: 95th percentile over frames of the same.
         unexplained_torque: mean over frames of |residual torque about the CoM| / (m g * 1 m).
-        unexplained_force_com, unexplained_force_com_p95: mean and 95th percentile over frames of
-            ``force_com_per_frame`` (the scheme-free force balance of the CoM, :func:`com_force_balance`).
+        unexplained_force_com, unexplained_force_com_p95, unexplained_torque_com: the same fit on
+            the scheme-free centroidal wrench (:func:`centroidal_wrench`: ``m (c'' - g)`` and the
+            change of the angular momentum about the CoM, from positions alone): mean and 95th
+            percentile of ``force_com_per_frame``, mean of ``torque_com_per_frame``.
         force_per_frame: ``(T,)`` |residual force| / (m g).
-        force_com_per_frame: ``(T,)`` distance of ``m (c'' - g)`` (central second difference of
-            the CoM positions) from the friction pyramid's cone, / (m g); ``|m (c'' - g)|`` where
-            no point is within the margin.
+        force_com_per_frame, torque_com_per_frame: ``(T,)`` the centroidal fit's residual force
+            / (m g) and torque / (m g * 1 m).
         torque_per_frame: ``(T,)`` |residual torque| / (m g * 1 m).
         required: ``(T, 6)`` required wrench ``[force (N, world); torque about the CoM (N m, world)]``.
+        required_com: ``(T, 6)`` the centroidal wrench (same layout).
         explained: ``(T, 6)`` the best contact wrench (same layout).
         num_candidates: ``(T,)`` contact points within the margin.
         com: ``(T, 3)`` centre of mass, m.
@@ -103,10 +105,13 @@ class FeasibilityResult:
     unexplained_torque: float
     unexplained_force_com: float
     unexplained_force_com_p95: float
+    unexplained_torque_com: float
     force_per_frame: np.ndarray
     torque_per_frame: np.ndarray
     force_com_per_frame: np.ndarray
+    torque_com_per_frame: np.ndarray
     required: np.ndarray
+    required_com: np.ndarray
     explained: np.ndarray
     num_candidates: np.ndarray
     com: np.ndarray
@@ -248,6 +253,69 @@ def com_force_balance(com: np.ndarray, fps: float, mass: float, gravity: np.ndar
     return out
 
 
+def angular_momentum(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(T - 1, 3)`` angular momentum about the centre of mass over each step ``t -> t + 1`` (world,
+    kg m^2/s) and the ``(T, 3)`` CoM, from the positions alone (no velocity scheme).
+
+    The step's momentum is ``fps * sum_i m_i r_i(t) x r_i(t + 1)`` over the mass elements, ``r``
+    relative to the CoM at that frame (the chord ``(r(t) + r(t + 1)) / 2 x (r(t + 1) - r(t)) fps``).
+    For the bodies of the root's subtree (mass ``m_b``, CoM ``x_b``, inertial frame ``R_b``,
+    principal inertia ``D_b``) this is ``m_b a_b x b_b`` with ``a_b = x_b(t) - c(t)``,
+    ``b_b = x_b(t + 1) - c(t + 1)``, plus each body's own ``vee(E S - S E^T)`` with
+    ``E = R_b(t + 1) R_b(t)^T`` and ``S = tr(D_b) / 2 - R_b(t) D_b R_b(t)^T`` its second moment.
+    A rigid motion turning by ``E`` per step turns the momentum by ``E``: it is constant exactly
+    when the turn is about a principal axis (a free spin), whatever the frame rate; its
+    magnitude is then ``I sin(theta) fps`` for the step's angle ``theta``.
+    """
+    q = check_qpos(model, qpos, fps)
+    jnt = _root_joint(model)
+    root = int(model.jnt_bodyid[jnt])
+    bodies = np.array([b for b in range(model.nbody) if int(model.body_rootid[b]) == root and model.body_mass[b] > 0])
+    mass = np.asarray(model.body_mass[bodies], float)
+    D = np.asarray(model.body_inertia[bodies], float)
+    d = mujoco.MjData(model)
+    T = q.shape[0]
+    X = np.empty((T, len(bodies), 3))
+    R = np.empty((T, len(bodies), 3, 3))
+    for t in range(T):
+        d.qpos[:] = q[t]
+        mujoco.mj_kinematics(model, d)
+        X[t] = d.xipos[bodies]
+        R[t] = d.ximat[bodies].reshape(-1, 3, 3)
+    c = np.einsum("b,tbi->ti", mass, X) / mass.sum()
+    r = X - c[:, None]
+    orbital = np.einsum("b,tbi->ti", mass, np.cross(r[:-1], r[1:]))
+    E = np.einsum("tbij,tbkj->tbik", R[1:], R[:-1])  # R(t + 1) R(t)^T
+    S = 0.5 * D.sum(axis=1)[None, :, None, None] * np.eye(3) - np.einsum("tbij,bj,tbkj->tbik", R[:-1], D, R[:-1])
+    M = E @ S - S @ np.swapaxes(E, -1, -2)
+    spin = np.stack([M[..., 2, 1], M[..., 0, 2], M[..., 1, 0]], axis=-1).sum(axis=1)
+    return (orbital + spin) * float(fps), c
+
+
+def centroidal_wrench(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, 6)`` the wrench the environment must supply, from the centroidal momentum alone, and the
+    ``(T, 3)`` CoM: ``[m (c'' - g); L']`` with ``c''`` the central second difference of the CoM and
+    ``L'`` the difference of :func:`angular_momentum` over the two half steps around ``t``
+    (torque about the CoM, world); the ends copy their neighbours' (``T >= 3``).
+
+    The total external force is ``m c''`` and the external torque about the CoM is ``dL/dt``
+    whatever the joints do: the floating-base wrench of :func:`required_wrench` without its
+    velocity scheme, exact for a flight's parabola and for uniform turns at any frame rate.
+    """
+    q = check_qpos(model, qpos, fps)
+    L, c = angular_momentum(model, q, fps)
+    jnt = _root_joint(model)
+    m = float(model.body_subtreemass[int(model.jnt_bodyid[jnt])])
+    T = q.shape[0]
+    W = np.zeros((T, 6))
+    f = float(fps)
+    W[1:-1, :3] = m * (c[2:] - 2.0 * c[1:-1] + c[:-2]) * f * f
+    W[1:-1, 3:] = (L[1:] - L[:-1]) * f
+    W[0], W[-1] = W[1], W[-2]
+    W[:, :3] -= m * np.asarray(model.opt.gravity, float)[None, :]
+    return W, c
+
+
 def _candidates(model: mujoco.MjModel, qpos: np.ndarray, geoms: np.ndarray) -> np.ndarray:
     """``(T, K, 3)`` world contact candidates of ``geoms`` per frame (:func:`geom_support_frames`,
     in geom order; unused slots at ``z = +inf``)."""
@@ -262,6 +330,33 @@ def _candidates(model: mujoco.MjModel, qpos: np.ndarray, geoms: np.ndarray) -> n
 def _pyramid(mu: float) -> np.ndarray:
     b = np.array([[mu, 0.0, 1.0], [-mu, 0.0, 1.0], [0.0, mu, 1.0], [0.0, -mu, 1.0]])
     return b / np.sqrt(1.0 + mu * mu)
+
+
+def _explain(W: np.ndarray, com: np.ndarray, cand: np.ndarray, near: np.ndarray, mu: float, scale: float) -> np.ndarray:
+    """``(T, 6)`` the closest wrench to ``W (T, 6)`` (force; torque about ``com (T, 3)``) that
+    friction-pyramid forces at the ground projections of the candidates ``cand[t, near[t]]`` make
+    (``nnls`` in body weights, module docstring)."""
+    basis = _pyramid(mu)  # (4, 3)
+    T = W.shape[0]
+    explained = np.zeros((T, 6))
+    for t in range(T):
+        p = cand[t, near[t]]
+        if not len(p):
+            continue
+        lever = p - com[t]  # (P, 3); the floor pushes at the floor: z = 0
+        lever[:, 2] = -com[t, 2]
+        A = np.empty((len(p), 4, 6))
+        A[:, :, :3] = basis
+        # torques lever x basis_k, written out (np.cross per frame was a third of this function)
+        lx, ly, lz = lever[:, 0, None], lever[:, 1, None], lever[:, 2, None]
+        bx, by, bz = basis[:, 0], basis[:, 1], basis[:, 2]
+        A[:, :, 3] = ly * bz - lz * by
+        A[:, :, 4] = lz * bx - lx * bz
+        A[:, :, 5] = lx * by - ly * bx
+        A = A.reshape(-1, 6).T  # (6, 4P)
+        lam, _ = nnls(A, W[t] / scale, maxiter=50 * A.shape[1])
+        explained[t] = (A @ lam) * scale
+    return explained
 
 
 def contact_feasibility(
@@ -300,45 +395,30 @@ def contact_feasibility(
     scale = mass * g
 
     geoms = collision_geoms(model)
-    basis = _pyramid(float(mu))  # (4, 3)
-    T = q.shape[0]
-    explained = np.zeros((T, 6))
-    ncand = np.zeros(T, dtype=np.int64)
     cand = _candidates(model, q, geoms)  # (T, K, 3)
     near = cand[..., 2] <= contact_margin
-    for t in range(T):
-        p = cand[t, near[t]]
-        ncand[t] = len(p)
-        if not len(p):
-            continue
-        lever = p - com[t]  # (P, 3); the floor pushes at the floor: z = 0
-        lever[:, 2] = -com[t, 2]
-        A = np.empty((len(p), 4, 6))
-        A[:, :, :3] = basis
-        # torques lever x basis_k, written out (np.cross per frame was a third of this function)
-        lx, ly, lz = lever[:, 0, None], lever[:, 1, None], lever[:, 2, None]
-        bx, by, bz = basis[:, 0], basis[:, 1], basis[:, 2]
-        A[:, :, 3] = ly * bz - lz * by
-        A[:, :, 4] = lz * bx - lx * bz
-        A[:, :, 5] = lx * by - ly * bx
-        A = A.reshape(-1, 6).T  # (6, 4P)
-        lam, _ = nnls(A, W[t] / scale, maxiter=50 * A.shape[1])
-        explained[t] = (A @ lam) * scale
-
+    ncand = near.sum(axis=1).astype(np.int64)
+    explained = _explain(W, com, cand, near, float(mu), scale)
     res = W - explained
-    fcom = com_force_balance(com, fps, mass, np.asarray(model.opt.gravity, float), ncand > 0, float(mu))
+    Wc, _ = centroidal_wrench(model, q, fps)
+    res_c = Wc - _explain(Wc, com, cand, near, float(mu), scale)
     fpf = np.linalg.norm(res[:, :3], axis=1) / scale
     tpf = np.linalg.norm(res[:, 3:], axis=1) / scale  # per (m g * 1 m)
+    fcom = np.linalg.norm(res_c[:, :3], axis=1) / scale
+    tcom = np.linalg.norm(res_c[:, 3:], axis=1) / scale
     return FeasibilityResult(
         unexplained_force=float(fpf.mean()),
         unexplained_force_p95=float(np.percentile(fpf, 95)),
         unexplained_torque=float(tpf.mean()),
         unexplained_force_com=float(fcom.mean()),
         unexplained_force_com_p95=float(np.percentile(fcom, 95)),
+        unexplained_torque_com=float(tcom.mean()),
         force_per_frame=fpf,
         torque_per_frame=tpf,
         force_com_per_frame=fcom,
+        torque_com_per_frame=tcom,
         required=W,
+        required_com=Wc,
         explained=explained,
         num_candidates=ncand,
         com=com,

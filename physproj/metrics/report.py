@@ -26,6 +26,7 @@ METRIC_UNITS: dict[str, str] = {
     "unexplained_torque": "m g 1 m",
     "unexplained_force_com": "m g",
     "unexplained_force_com_p95": "m g",
+    "unexplained_torque_com": "m g 1 m",
     "deviation_mm": "mm",
 }
 METRIC_KEYS: tuple[str, ...] = tuple(METRIC_UNITS)

@@ -78,6 +78,7 @@ class StreamingTrajectoryMetrics:
         self._force: list[np.ndarray] = []
         self._torque: list[np.ndarray] = []
         self._fcom: list[np.ndarray] = []
+        self._tcom: list[np.ndarray] = []
 
     # ------------------------------------------------------------------ feeding
     def add(self, qpos: np.ndarray) -> None:
@@ -125,6 +126,7 @@ class StreamingTrajectoryMetrics:
         self._force.append(res.force_per_frame[lo:hi].copy())
         self._torque.append(res.torque_per_frame[lo:hi].copy())
         self._fcom.append(res.force_com_per_frame[lo:hi].copy())
+        self._tcom.append(res.torque_com_per_frame[lo:hi].copy())
         self._done = end
         keep = min(len(self._buf), _FEAS_CONTEXT + (self.frames - end))
         self._buf = self._buf[len(self._buf) - keep :].copy()
@@ -154,7 +156,7 @@ class StreamingTrajectoryMetrics:
         if not self.feasibility:
             return out
         if T < 3:
-            out.update(dict.fromkeys(("unexplained_force", "unexplained_force_p95", "unexplained_torque", "unexplained_force_com", "unexplained_force_com_p95"), float("nan")))
+            out.update(dict.fromkeys(("unexplained_force", "unexplained_force_p95", "unexplained_torque", "unexplained_force_com", "unexplained_force_com_p95", "unexplained_torque_com"), float("nan")))
             return out
         self._evaluate(final=True)
         fpf = self.force_per_frame()
@@ -166,5 +168,6 @@ class StreamingTrajectoryMetrics:
             unexplained_torque=float(tpf.mean()),
             unexplained_force_com=float(fcom.mean()),
             unexplained_force_com_p95=float(np.percentile(fcom, 95)),
+            unexplained_torque_com=float(np.concatenate(self._tcom).mean()),
         )
         return out
