@@ -137,6 +137,7 @@ def main() -> int:
             "Fcom": r.after.get("unexplained_force_com", float("nan")),
             "Fcom95": r.after.get("unexplained_force_com_p95", float("nan")),
             "Fcom_in": r.before.get("unexplained_force_com", float("nan")),
+            "Tcom": r.after.get("unexplained_torque_com", float("nan")),
             "depth": _deepest(r),
             "objective": traj.objective,
             "refined": _refined(traj),
@@ -195,7 +196,7 @@ def write(path: Path, rows: list[dict], note: str = "") -> None:
         f"`physproj.project(method=\"trajopt\")` at {TRAJOPT_FPS:g} Hz (windows of `solvers.windows.optimise_clip`'s default length; "
         f"stage derivatives {'gcc-compiled ' + os.environ['PHYSPROJ_TRAJOPT_COMPILE'] if os.environ.get('PHYSPROJ_TRAJOPT_COMPILE') else 'in the CasADi SX virtual machine'}). "
         "Ipopt s/clip-s: seconds inside Ipopt per clip-second (wall); CPU s/clip-s: CPU of the whole trajopt step (resample, schedule, build, all windows). "
-        "F com, F com p95: the same force question asked of the centre of mass's own acceleration (`unexplained_force_com`, free of any velocity scheme; F com in: the input's); "
+        "F com, F com p95, T com: the same fit on the centroidal wrench (`unexplained_force_com` / `_p95` / `unexplained_torque_com`: the CoM's acceleration and the change of the angular momentum about it, from positions alone, free of any velocity scheme; F com in: the input's); "
         "depth: the deepest point of any collision geom below the floor in the output (mm). "
         "F, F p95, T: the contact-feasibility check (`physproj.metrics.feasibility`, independent of the solver) of the output qpos at its own rate, "
         "unexplained force mean / 95th percentile / unexplained torque mean, in body weights (target <= 0.01 / 0.05 / 0.01); "
@@ -204,24 +205,25 @@ def write(path: Path, rows: list[dict], note: str = "") -> None:
         "released / touched down by the kept rounds of `SpacetimeOptions.refine_rounds` (`solvers/schedule.py`; - when off or nothing changed). "
         "t+t: `trajopt+track` (auto's trackers on the optimised trajectory, the first to track it to the end; the QP alone before session 11) success (frames tracked / frames); qp: the QP tracker alone on the grounded input.",
         "",
-        "| clip | s | nv | windows | Ipopt iters | Ipopt s/clip-s | CPU s/clip-s | status | F | F p95 | T | F in | F com | F com p95 | F com in | depth mm | deviation mm | objective | refined | t+t | qp alone |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| clip | s | nv | windows | Ipopt iters | Ipopt s/clip-s | CPU s/clip-s | status | F | F p95 | T | F in | F com | F com p95 | F com in | T com | depth mm | deviation mm | objective | refined | t+t | t+t dev mm | qp alone |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        tt = qp = "-"
+        tt = qp = ttd = "-"
         if "tt" in r:
+            ttd = f"{r['tt_dev']:.0f}"
             tt = f"{'yes' if r['tt'] else 'NO'} ({r['tt_frames']}/{r['frames']})"
             qp = f"{'yes' if r['qp'] else 'NO'} ({r['qp_frames']}/{r['frames']})"
         lines.append(
             f"| {r['clip']} | {r['dur']:.2f} | {r['nv']} | {r['wins']} | {r['iters']} | {r['ipopt_per_s']:.1f} | {r['cpu_per_s']:.1f} | {r['status']} | "
-            f"{r['F']:.4f} | {r['F95']:.4f} | {r['T']:.4f} | {r['F_in']:.3f} | {r['Fcom']:.3f} | {r['Fcom95']:.3f} | {r['Fcom_in']:.3f} | {r['depth']:.0f} | {r['dev']:.0f} | {r['objective']:.4f} | {r['refined']} | {tt} | {qp} |"
+            f"{r['F']:.4f} | {r['F95']:.4f} | {r['T']:.4f} | {r['F_in']:.3f} | {r['Fcom']:.3f} | {r['Fcom95']:.3f} | {r['Fcom_in']:.3f} | {r['Tcom']:.3f} | {r['depth']:.0f} | {r['dev']:.0f} | {r['objective']:.4f} | {r['refined']} | {tt} | {ttd} | {qp} |"
         )
     if rows:
         ok = [r for r in rows if "tt" in r]
         lines += [
             "",
             f"Mean over clips: F {np.mean([r['F'] for r in rows]):.4f}, F p95 {np.mean([r['F95'] for r in rows]):.4f}, "
-            f"T {np.mean([r['T'] for r in rows]):.4f}, F com {np.mean([r['Fcom'] for r in rows]):.3f}, F com p95 {np.mean([r['Fcom95'] for r in rows]):.3f}, CPU s/clip-s {np.mean([r['cpu_per_s'] for r in rows]):.1f}."
+            f"T {np.mean([r['T'] for r in rows]):.4f}, F com {np.mean([r['Fcom'] for r in rows]):.3f}, T com {np.mean([r['Tcom'] for r in rows]):.3f}, F com p95 {np.mean([r['Fcom95'] for r in rows]):.3f}, CPU s/clip-s {np.mean([r['cpu_per_s'] for r in rows]):.1f}."
             + (f" trajopt+track succeeded on {sum(r['tt'] for r in ok)}/{len(ok)}, the QP tracker alone on {sum(r['qp'] for r in ok)}/{len(ok)}." if ok else ""),
         ]
     path.parent.mkdir(parents=True, exist_ok=True)
