@@ -580,7 +580,7 @@ def _trajopt(model: Any, ref_qpos: np.ndarray, fps: float, options: Any = None) 
         raise UsageError(f"spacetime must be a physproj.solvers.SpacetimeOptions, got {type(options).__name__}")
     q = resample_qpos(model, ref_qpos, fps, TRAJOPT_FPS)
     bodies = default_contact_bodies(model)
-    if options is not None and options.body_contacts:
+    if (options if options is not None else SpacetimeOptions()).body_contacts:
         from .trackers.contacts import reference_contact_bodies
 
         bodies = bodies + tuple(b for b in reference_contact_bodies(model, ref_qpos, fps) if b not in bodies)

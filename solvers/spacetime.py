@@ -29,6 +29,19 @@ Decision variables (per frame ``k``)
 
 Constraints
 -----------
+* floating base (default since session 18, ``com_balance`` + ``angular_balance``): the 6 root rows
+  are the centroidal momentum balance, ``m (w_{k+1} - w_k) / dt = sum f_k + m g`` and
+  ``(l_{k+1} - l_k) / dt = sum (p_k - c_k) x f_k``, with the CoM half-step velocity
+  ``w_{k+1} = (c_{k+1} - c_k) / dt`` and the step's angular momentum about the CoM ``l_{k+1}``
+  (:func:`physproj.metrics.feasibility.angular_momentum`) as 6 more state variables: the
+  scheme-free centroidal check of the metrics holds to the solver's tolerance, exact for a
+  flight's parabola and a free spin at any rate (the whole-body kinematics with centroidal
+  dynamics of Dai, Valenzuela and Tedrake, Humanoids 2014). The generalised rows below then hold
+  for the joints only; their root rows differ from the centroidal ones by the central scheme's
+  error (session 18: 0.0001-0.05 body weights on average on the DeepMimic list, the run and the
+  backflip highest). With both options off, the generalised root rows as below (the
+  pre-session-18 solver: 1e-10 by the generalised check, but the CoM 0.1-0.38 body weights off
+  its force balance on 12 of 23 DeepMimic clips);
 * dynamics, all ``nv`` rows (``k < N - 1``): ``rne(q_k, (v_k + v_{k+1}) / 2, a_k) - J_c^T f_k =
   moment^T tau_k`` with ``a_k = (v_{k+1} - v_k) / dt``; the 6 root rows have zero actuation, so
   the root wrench is carried by the contact forces alone. ``v_k`` is the velocity over
@@ -206,6 +219,11 @@ class SpacetimeOptions:
             ``reference_contact_bodies``) as contact columns, each touching at its spheres' and
             capsules' lowest points, which roll without sliding (the material point under the
             contact keeps still over a step).
+
+        ``guard_geoms``, ``com_balance``, ``angular_balance`` and ``body_contacts`` are on by
+        default since session 18 (benchmarks/results/trajopt.md: with them the optima obey the
+        centroidal check to ~1e-10 with nothing under the floor, and ``trajopt+track`` tracked
+        the same clips as before); all four off is the pre-session-18 solver.
     """
 
     fps: float = 30.0
@@ -232,14 +250,17 @@ class SpacetimeOptions:
     refine_rounds: int = 0
     refine_release: float = 0.02
     refine_touch: float = 0.003
-    guard_geoms: bool = False
-    com_balance: bool = False
-    angular_balance: bool = False
-    body_contacts: bool = False
+    guard_geoms: bool = True
+    com_balance: bool = True
+    angular_balance: bool = True
+    body_contacts: bool = True
 
     def __post_init__(self) -> None:
         if self.angular_balance and not self.com_balance:
-            raise UsageError("angular_balance=True needs com_balance=True (the angular momentum is about the CoM)")
+            raise UsageError(
+                "angular_balance=True needs com_balance=True (the angular momentum is about the CoM); "
+                "for the generalised root rows set com_balance=False, angular_balance=False"
+            )
 
 
 @dataclass(frozen=True, eq=False)

@@ -82,7 +82,7 @@ def optimise_clip(
     the windows (2 s by default: Ipopt's iteration count barely depends on the window length,
     so longer windows re-solve less overlap; the DeepMimic jump, 1.73 s, took 13.1 s of CPU per
     clip-second in 1 s windows and 10.2 s in one). ``info["windows"]`` lists each window's start frame, length, status, Ipopt
-    iterations and solve time.
+    iterations and solve time; ``info["com_velocity"]`` the stitched centroidal states (None with the generalised root rows).
     """
     t_all = time.perf_counter()
     options = options or SpacetimeOptions()
@@ -135,6 +135,8 @@ def optimise_clip(
     tau = np.concatenate([r.tau[:k] for r, k in zip(results, keep)] + [results[-1].tau])
     frc = np.concatenate([r.contact_forces[:k] for r, k in zip(results, keep)] + [results[-1].contact_forces])
     bad = [r.status for r in results if not r.success]
+    cv = [r.info.get("com_velocity") for r in results]
+    cvel = None if any(c is None for c in cv) else np.concatenate([c[:k] for c, k in zip(cv, keep)] + [cv[-1]])
     return TrajOptResult(
         qpos=qpos,
         qvel=qvel,
@@ -153,5 +155,5 @@ def optimise_clip(
         solve_s=float(sum(r.solve_s for r in results)),
         build_s=float(sum(p.build_s for p in problems.values())),
         objective=float(sum(r.objective for r in results)),
-        info={"windows": info_w, "wall_s": time.perf_counter() - t_all},
+        info={"windows": info_w, "wall_s": time.perf_counter() - t_all, "com_velocity": cvel},
     )

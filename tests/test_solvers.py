@@ -279,14 +279,33 @@ def hop_reference(m: mujoco.MjModel, fps: float = 30.0):
     return q, np.repeat(~flight[:, None], 2, axis=1), fps
 
 
+#: the pre-session-18 solver: generalised root rows (the centroidal balances off)
+GENERALISED = SpacetimeOptions(com_balance=False, angular_balance=False)
+
+
 # ------------------------------------------------------------------------------------ checks
 def check_physical(m: mujoco.MjModel, r, *, mu: float = 1.0) -> dict:
     """Every property a spacetime result promises, checked with C MuJoCo; returns the numbers."""
     res = dynamics_residual(m, r)
     W = res.weight
+    cen = r.info.get("com_velocity")
+    ncen = 0 if cen is None else cen.shape[1]  # root rows the solver replaced: 0, 3 (force) or 6
+    gen_root = res.root.copy()
+    if ncen:
+        # the centroidal rows against the metrics' scheme-free wrench (MuJoCo kinematics): at the
+        # interior frames k the floor's forces and torque about the CoM are m (c'' - g) and l'
+        from physproj.metrics import centroidal_wrench
+
+        Wc, com = centroidal_wrench(m, r.qpos, r.qpos_fps)
+        f = r.contact_forces  # (N - 1, P, 3)
+        p_ = r.contact_positions[:-1]
+        sup = np.concatenate([f.sum(axis=1), np.cross(p_ - com[:-1, None], f).sum(axis=1)], axis=1)
+        cen_err = np.abs(Wc[1:-1] - sup[1:])[:, :ncen].max() / W
+        assert cen_err < 1e-6, cen_err
+        gen_root[:, :ncen] = 0.0  # the generalised root rows the solver does not impose
     out = {
-        "root_force_resid": float(np.abs(res.root[:, :3]).max() / W),
-        "root_torque_resid": float(np.abs(res.root[:, 3:]).max() / W),  # N m per N of weight
+        "root_force_resid": float(np.abs(gen_root[:, :3]).max() / W),
+        "root_torque_resid": float(np.abs(gen_root[:, 3:]).max() / W),  # N m per N of weight
         "joint_resid": float(np.abs(res.joints).max()),
     }
     assert out["root_force_resid"] < 0.01 and out["root_torque_resid"] < 0.01, out
@@ -309,7 +328,15 @@ def check_physical(m: mujoco.MjModel, r, *, mu: float = 1.0) -> dict:
     lim = m.actuator_ctrlrange[:, 1]
     assert np.all(np.abs(r.tau) <= lim + 1e-6)
     # the stance wrench is explained by SOME cone-feasible forces (least squares on the pyramid)
-    out["fit_resid"] = _pyramid_fit(m, r, res, mu)
+    if ncen == 6:  # the metrics' own fit of the centroidal wrench, at every frame
+        from physproj.metrics import contact_feasibility
+
+        fc = contact_feasibility(m, r.qpos, r.qpos_fps, mu=mu)
+        out["fit_resid"] = float(max(fc.force_com_per_frame.max(), fc.torque_com_per_frame.max()))
+    elif ncen == 0:
+        out["fit_resid"] = _pyramid_fit(m, r, res, mu)
+    else:
+        out["fit_resid"] = 0.0  # mixed rows: the centroidal force rows are checked above
     assert out["fit_resid"] < 0.01, out
     return out
 
@@ -381,13 +408,16 @@ def test_hop_solves_with_ballistic_flight(model):
     assert r.contact_positions[mid, :, 2].min() > 0.02
     assert r.qpos[:, 2].max() > 0.98
     # the independent contact-feasibility check of the output at its own rate (it differentiates
-    # qpos itself and finds its own contact forces) agrees with the solver at every frame:
-    # central differences are the solver's scheme, the check's pyramid is the solver's, and the
-    # end frames' one-sided differences have their own forces (info["end_forces"])
+    # qpos itself and finds its own contact forces) agrees with the solver at every frame: the
+    # centroidal wrench is the solver's root rows, the check's pyramid is the solver's, and the
+    # end frames (the check copies their neighbours') have their own forces (info["end_forces"]);
+    # the generalised check differs by its central scheme's error only
     from physproj.metrics import contact_feasibility
 
     fe = contact_feasibility(model, r.qpos, r.qpos_fps, mu=1.0)
-    assert fe.force_per_frame.max() < 1e-5 and fe.torque_per_frame.max() < 1e-5, fe.force_per_frame
+    assert fe.force_com_per_frame.max() < 1e-5 and fe.torque_com_per_frame.max() < 1e-5, fe.force_com_per_frame
+    assert fe.unexplained_force < 0.01 and fe.unexplained_torque < 0.01
+    # the generalised solver (both balances off) satisfies the generalised check at every frame
     assert r.info["ends"] == (True, True) and np.all(r.info["end_forces"][..., 2] >= -1e-6)
     nums["check_force"], nums["check_torque"] = fe.unexplained_force, fe.unexplained_torque
     per_s = r.solve_s / 0.75
@@ -413,7 +443,7 @@ def test_force_smoothness_weight_smooths_the_contact_forces(model):
     print(f"net contact force change: {change(rough):.4g} -> {change(smooth):.4g}")
     assert change(smooth) < 0.5 * change(rough), (change(smooth), change(rough))
     fe = contact_feasibility(model, smooth.qpos, smooth.qpos_fps, mu=1.0)
-    assert fe.force_per_frame.max() < 1e-5 and fe.torque_per_frame.max() < 1e-5
+    assert fe.force_com_per_frame.max() < 1e-5 and fe.torque_com_per_frame.max() < 1e-5
 
 
 def test_windows_stitch_continuously(model):
@@ -432,7 +462,8 @@ def test_windows_stitch_continuously(model):
     from physproj.metrics import contact_feasibility
 
     fe = contact_feasibility(model, r.qpos, r.qpos_fps, mu=1.0)
-    assert fe.force_per_frame.max() < 1e-5 and fe.torque_per_frame.max() < 1e-5, fe.force_per_frame
+    assert fe.force_com_per_frame.max() < 1e-5 and fe.torque_com_per_frame.max() < 1e-5, fe.force_com_per_frame
+    assert fe.unexplained_force < 0.01  # the generalised check: its central scheme's error only
     print(f"windows: {r.iterations} iterations in {len(wins)} windows, {r.solve_s:.2f} s, {nums}")
 
 
@@ -589,7 +620,7 @@ def test_guard_geoms_keep_a_body_part_above_the_floor():
         return float(lowest_points(m, kinematics(m, qpos), list(collision_geoms(m)))[1][..., 2].min())
 
     assert deepest(q) == pytest.approx(-0.01, abs=1e-9)
-    plain = spacetime(m, q, fps, c)
+    plain = spacetime(m, q, fps, c, options=SpacetimeOptions(guard_geoms=False))
     guarded = spacetime(m, q, fps, c, options=SpacetimeOptions(guard_geoms=True))
     assert plain.success and guarded.success
     assert deepest(plain.qpos) < -0.009
@@ -606,8 +637,8 @@ def test_com_balance_makes_the_hop_obey_the_centre_of_mass_force_balance():
     from physproj.metrics import com_force_balance, contact_feasibility
 
     q, c, fps = hop_reference(model := small_model())
-    plain = spacetime(model, q, fps, c)
-    com = spacetime(model, q, fps, c, options=SpacetimeOptions(com_balance=True))
+    plain = spacetime(model, q, fps, c, options=GENERALISED)
+    com = spacetime(model, q, fps, c, options=SpacetimeOptions(com_balance=True, angular_balance=False))
     assert plain.success and com.success
     fp = contact_feasibility(model, plain.qpos, plain.qpos_fps, mu=1.0)
     fc = contact_feasibility(model, com.qpos, com.qpos_fps, mu=1.0)
@@ -625,7 +656,7 @@ def test_com_balance_makes_the_hop_obey_the_centre_of_mass_force_balance():
     assert np.all(f[..., 2] >= -1e-6) and np.all(np.abs(f[..., 0]) + np.abs(f[..., 1]) <= f[..., 2] + 1e-6)
     assert com.contact_positions[..., 2].min() > -1e-6
     # windows: the CoM velocity carries across the junction
-    r = optimise_clip(model, q, fps, c, window_s=0.4, overlap_s=0.1, options=SpacetimeOptions(com_balance=True))
+    r = optimise_clip(model, q, fps, c, window_s=0.4, overlap_s=0.1, options=SpacetimeOptions(com_balance=True, angular_balance=False))
     fr = contact_feasibility(model, r.qpos, r.qpos_fps, mu=1.0)
     touching = fr.num_candidates > 0  # the force balance alone (the centroidal fit also weighs the torque rows)
     assert r.success and com_force_balance(fr.com, r.qpos_fps, fr.total_mass, model.opt.gravity, touching, 1.0).max() < 1e-6
@@ -640,8 +671,9 @@ def test_angular_balance_makes_the_hop_obey_the_centroidal_check():
     from physproj.metrics import contact_feasibility
 
     q, c, fps = hop_reference(model := small_model())
-    both = SpacetimeOptions(com_balance=True, angular_balance=True)
-    force_only = spacetime(model, q, fps, c, options=SpacetimeOptions(com_balance=True))
+    both = SpacetimeOptions()  # the default since session 18
+    assert both.com_balance and both.angular_balance
+    force_only = spacetime(model, q, fps, c, options=SpacetimeOptions(com_balance=True, angular_balance=False))
     r = spacetime(model, q, fps, c, options=both)
     assert r.success and force_only.success
     f1 = contact_feasibility(model, force_only.qpos, force_only.qpos_fps, mu=1.0)
@@ -657,7 +689,7 @@ def test_angular_balance_makes_the_hop_obey_the_centroidal_check():
     fw = contact_feasibility(model, w.qpos, w.qpos_fps, mu=1.0)
     assert w.success and fw.force_com_per_frame.max() < 1e-6 and fw.torque_com_per_frame.max() < 1e-6
     with pytest.raises(UsageError, match="com_balance"):
-        SpacetimeOptions(angular_balance=True)
+        SpacetimeOptions(com_balance=False)
 
 
 def test_rounded_contact_column_touches_at_the_lowest_point():
@@ -686,7 +718,7 @@ def test_rounded_contact_column_touches_at_the_lowest_point():
     # capsules: two points each (the column holds the torso, arms and legs but the feet)
     caps = [i for i, g in enumerate(pts.box_geom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
     assert caps and all(np.sum(pts.point_box == i) == 2 for i in caps)
-    r = spacetime(m, q, fps, np.ones((len(q), 3), bool), contact_bodies=bodies, options=SpacetimeOptions(guard_geoms=True))
+    r = spacetime(m, q, fps, np.ones((len(q), 3), bool), contact_bodies=bodies, options=SpacetimeOptions(guard_geoms=True, com_balance=False, angular_balance=False))
     assert r.success, r.status
     z = r.contact_positions[:, p_tail[0], 2]
     assert np.abs(z).max() < 1e-6  # on the floor, not 1 cm in
