@@ -127,7 +127,7 @@ def main() -> int:
             "iters": traj.iterations,
             "ipopt_per_s": traj.solve_s / dur,
             "cpu_per_s": cpu / dur,
-            "status": traj.status,
+            "status": traj.status + ("" if traj.status == "Solve_Succeeded" else f" ({'feasible' if traj.success else 'infeasible'}, {traj.info.get('constr_viol', float('nan')):.0e})"),
             "wins": len(traj.info.get("windows", [])),
             "F": r.after.get("unexplained_force", float("nan")),
             "F95": r.after.get("unexplained_force_p95", float("nan")),

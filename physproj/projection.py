@@ -1011,12 +1011,17 @@ class _Placement:
 
 def _auto_trajopt_options() -> tuple[Any, ...]:
     """The optimisations ``auto``'s escalation tries in turn: the default (smooth contact forces,
-    ``w_dforce`` 10), then without the smoothing. Session 11, the DeepMimic acrobatics and get-ups
-    (8 clips): the face-down get-up's optimum is tracked only without the smoothing, the backflip's
-    with either; 7/8 with both tried, 6/8 with the default alone."""
+    ``w_dforce`` 10), then without the smoothing, then the pre-session-18 solver (generalised root
+    rows, feet-only contacts, no guards), whose optimum converges on clips where the centroidal
+    one stops at Ipopt's iteration limit (session 18: the crawl, both get-ups, dance_a, the roll)
+    and is still a usable reference: ``auto``'s output is the forward simulation that tracks it.
+    Session 11, the DeepMimic acrobatics and get-ups (8 clips): the face-down get-up's optimum is
+    tracked only without the smoothing, the backflip's with either; 7/8 with both tried, 6/8 with
+    the default alone."""
     from .solvers import SpacetimeOptions
 
-    return (SpacetimeOptions(), SpacetimeOptions(w_dforce=0.0))
+    legacy = SpacetimeOptions(com_balance=False, angular_balance=False, guard_geoms=False, body_contacts=False)
+    return (SpacetimeOptions(), SpacetimeOptions(w_dforce=0.0), legacy)
 
 
 def _auto_trajopt(model: Any, motion: Motion) -> bool:

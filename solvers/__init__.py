@@ -13,6 +13,7 @@
 
 from .dynamics import ExternalForce, Kinematics, RigidBodyModel, rigid_body_model, rne
 from .spacetime import (
+    FEASIBLE_STOP_TOL,
     ContactPlan,
     ContactPoints,
     DynamicsResidual,
@@ -42,6 +43,7 @@ __all__ = [
     "SpacetimeOptions",
     "SpacetimeProblem",
     "TrajOptResult",
+    "FEASIBLE_STOP_TOL",
     "chart_coordinates",
     "contact_plan",
     "contact_points",

@@ -147,6 +147,7 @@ from .schedule import solve_refined
 __all__ = [
     "SpacetimeOptions",
     "TrajOptResult",
+    "FEASIBLE_STOP_TOL",
     "SpacetimeProblem",
     "ContactPoints",
     "spacetime",
@@ -332,6 +333,11 @@ class ContactPlan:
     slip_b: np.ndarray
 
 
+#: ``TrajOptResult.success`` for a solve that hit Ipopt's iteration limit: the largest violation
+#: of any constraint (scaled rows: body weights, rad/s or m/s, m) at which its point still counts
+FEASIBLE_STOP_TOL = 1e-6
+
+
 @dataclass(frozen=True, eq=False)
 class TrajOptResult:
     """Outcome of :func:`spacetime` (or of :func:`~physproj.solvers.windows.optimise_clip`).
@@ -349,7 +355,12 @@ class TrajOptResult:
         points: the :class:`ContactPoints`.
         iterations: Ipopt iterations (summed over windows).
         status: Ipopt return status (the worst window's, for stitched results).
-        success: Ipopt converged (every window, for stitched results).
+        success: Ipopt converged, or stopped at its iteration limit at a feasible point (every
+            constraint within :data:`FEASIBLE_STOP_TOL`: the dynamics, contacts and limits hold,
+            only optimality is not certified; session 18: the centroidal optimum of the DeepMimic
+            dance_a sits primal feasible to 1e-10 from iteration 80 on while Ipopt's dual
+            infeasibility stalls at 6e-3 under a 1e4 Hessian regularisation); every window, for
+            stitched results.
         solve_s: seconds in Ipopt (summed), build_s: seconds building the NLP(s).
         objective: final objective (summed over windows).
         info: extra diagnostics (per-window statuses for stitched results).
@@ -1401,6 +1412,8 @@ class SpacetimeProblem:
         f_opt = U[:, nu:].reshape(N - 1, P, 4) @ self.edges.T * self.weight
         q_opt = np.stack([np.asarray(self.F_q(d_opt[k], qb[k])).ravel() for k in range(N)])
         pos = np.stack([np.asarray(self.F_pts(d_opt[k], qb[k])[0]).reshape(P, 3) for k in range(N)])
+        viol = float(np.max(np.abs(np.clip(gopt, lbg, ubg) - gopt), initial=0.0))
+        status = str(st.get("return_status", "unknown"))
         return TrajOptResult(
             qpos=q_opt,
             qvel=v_opt,
@@ -1412,13 +1425,13 @@ class SpacetimeProblem:
             contact_active=plan.active.copy(),
             points=pts,
             iterations=int(st.get("iter_count", -1)),
-            status=str(st.get("return_status", "unknown")),
-            success=bool(st.get("success", False)),
+            status=status,
+            success=bool(st.get("success", False)) or (status == "Maximum_Iterations_Exceeded" and viol <= FEASIBLE_STOP_TOL),
             solve_s=float(solve_s),
             build_s=float(self.build_s),
             objective=float(sol["f"]),
             info={
-                "constr_viol": float(np.max(np.abs(np.clip(gopt, lbg, ubg) - gopt), initial=0.0)),
+                "constr_viol": viol,
                 # forces carrying the one-sided root wrench at the clip's first / last frame
                 "end_forces": end_forces,
                 "ends": ends_on,

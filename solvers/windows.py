@@ -120,7 +120,7 @@ def optimise_clip(
             kw = dict(warm_qpos=warm[0], warm_qvel=warm[1], warm_tau=warm[2], warm_forces=warm[3])
         r = solve_refined(prob, qr[s : s + L], sched[s : s + L], options.refine_rounds, init_state=state, clip_end=i + 1 == len(spans), **kw)
         results.append(r)
-        info_w.append({"start": s, "frames": L, "status": r.status, "iterations": r.iterations, "solve_s": r.solve_s, "refine": r.info["refine"]})
+        info_w.append({"start": s, "frames": L, "status": r.status, "iterations": r.iterations, "solve_s": r.solve_s, "refine": r.info["refine"], "constr_viol": r.info["constr_viol"]})
         if i + 1 < len(spans):
             s_next = spans[i + 1][0]
             j = s_next - s  # row of the junction in this window
@@ -150,10 +150,10 @@ def optimise_clip(
         ),
         points=pts,
         iterations=int(sum(r.iterations for r in results)),
-        status=bad[0] if bad else results[-1].status,
+        status=bad[0] if bad else next((r.status for r in results if r.status != "Solve_Succeeded"), results[-1].status),
         success=not bad,
         solve_s=float(sum(r.solve_s for r in results)),
         build_s=float(sum(p.build_s for p in problems.values())),
         objective=float(sum(r.objective for r in results)),
-        info={"windows": info_w, "wall_s": time.perf_counter() - t_all, "com_velocity": cvel},
+        info={"windows": info_w, "wall_s": time.perf_counter() - t_all, "com_velocity": cvel, "constr_viol": max(w["constr_viol"] for w in info_w)},
     )

@@ -692,6 +692,22 @@ def test_angular_balance_makes_the_hop_obey_the_centroidal_check():
         SpacetimeOptions(com_balance=False)
 
 
+def test_iteration_limit_at_a_feasible_point_counts_as_success():
+    """``TrajOptResult.success``: Ipopt stopped by its iteration limit counts only where every
+    constraint holds to ``FEASIBLE_STOP_TOL`` (the hop asked for an optimality tolerance of 1e-14
+    and stopped at 60 iterations: feasible to ~1e-11, a success; stopped at 3: a body weight off,
+    not one); the measured violation is ``info["constr_viol"]``."""
+    from physproj.solvers import FEASIBLE_STOP_TOL
+
+    q, c, fps = hop_reference(model := small_model())
+    near = spacetime(model, q, fps, c, options=SpacetimeOptions(max_iter=60, tol=1e-14))
+    early = spacetime(model, q, fps, c, options=SpacetimeOptions(max_iter=3))
+    assert near.status == early.status == "Maximum_Iterations_Exceeded"
+    assert near.info["constr_viol"] <= FEASIBLE_STOP_TOL and near.success
+    assert early.info["constr_viol"] > 0.1 and not early.success
+    check_physical(model, near)
+
+
 def test_rounded_contact_column_touches_at_the_lowest_point():
     """A column without boxes (the pelvis, whose tail sphere reaches the floor) touches at its
     spheres' and capsules' lowest points: ``point_positions`` is the geom's lowest point as C MuJoCo
