@@ -681,10 +681,15 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         if method == "trajopt+track":
             best_method = method
         elif method == "auto" and not (best.success and placed(best)) and _auto_trajopt(model, motion):
-            for st in _auto_trajopt_options():
+            opts_ = _auto_trajopt_options()
+            converged = False
+            for i, st in enumerate(opts_):
+                if i == len(opts_) - 1 and converged:
+                    break  # the pre-session-18 solver only where no optimum was found
                 traj = _optimise(model, grounded, motion, st, attempts)
                 if not traj.success:
                     continue
+                converged = True
                 opt_ref = _optimum_reference(model, traj, motion)
                 tr, _ = _track_chain(TRAJOPT_TRACK_CHAIN, model, opt_ref, seed, options, motion, attempts, "trajopt+track:", placed)
                 if placed.rank(tr, _input_frames(tr, motion, opt_ref)) > placed.rank(best, _input_frames(best, motion, ref)):
@@ -1011,9 +1016,9 @@ class _Placement:
 
 def _auto_trajopt_options() -> tuple[Any, ...]:
     """The optimisations ``auto``'s escalation tries in turn: the default (smooth contact forces,
-    ``w_dforce`` 10), then without the smoothing, then the pre-session-18 solver (generalised root
-    rows, feet-only contacts, no guards), whose optimum converges on clips where the centroidal
-    one stops at Ipopt's iteration limit (session 18: the crawl, both get-ups, dance_a, the roll)
+    ``w_dforce`` 10), then without the smoothing, then, only where neither found an optimum, the
+    pre-session-18 solver (generalised root rows, feet-only contacts, no guards), whose optimum
+    converges on clips where the centroidal one stops at Ipopt's iteration limit (session 18: the crawl, both get-ups, dance_a, the roll)
     and is still a usable reference: ``auto``'s output is the forward simulation that tracks it.
     Session 11, the DeepMimic acrobatics and get-ups (8 clips): the face-down get-up's optimum is
     tracked only without the smoothing, the backflip's with either; 7/8 with both tried, 6/8 with
