@@ -222,9 +222,11 @@ class SpacetimeOptions:
             contact keeps still over a step).
 
         ``guard_geoms``, ``com_balance``, ``angular_balance`` and ``body_contacts`` are on by
-        default since session 18 (benchmarks/results/trajopt.md: with them the optima obey the
-        centroidal check to ~1e-10 with nothing under the floor, and ``trajopt+track`` tracked
-        the same clips as before); all four off is the pre-session-18 solver.
+        default since session 18 (benchmarks/results/trajopt.md: with them the converged optima
+        obey the centroidal check to ~1e-10 with nothing under the floor, and ``trajopt+track``
+        tracked the 10 clips of the benchmark list as before; but 6 of the 23 DeepMimic clips,
+        the contact-rich ones, stop at Ipopt's iteration limit, where all converged before: the
+        angular rows stall the dual infeasibility); all four off is the pre-session-18 solver.
     """
 
     fps: float = 30.0
