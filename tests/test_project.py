@@ -265,7 +265,9 @@ def test_hybrid_backs_up_across_drift_reanchoring_on_the_cartwheel(shared_data):
     f = shared_data / "deepmimic" / "humanoid3d_cartwheel.txt"
     if not f.is_file():
         pytest.skip(f"{f} not in the shared data")
-    res = project(load(f)[0], method="trajopt+track", spacetime=SpacetimeOptions(w_dforce=0.0), metrics=False)
+    # the pre-session-18 solver's optimum (the tracker hand-over is what this tests, on that optimum)
+    legacy = SpacetimeOptions(w_dforce=0.0, com_balance=False, angular_balance=False, guard_geoms=False, body_contacts=False)
+    res = project(load(f)[0], method="trajopt+track", spacetime=legacy, metrics=False)
     assert res.success, res.fail_reason
     assert res.residual_force_max == 0.0 and res.residual_torque_max == 0.0
     assert np.abs(_replayed_root(res, 300) - res.qpos[300, :3]).max() < 2e-3
@@ -291,10 +293,14 @@ def test_hybrid_tries_other_mpc_seeds_on_the_roll_optimum(shared_data):
     end (session 14). The result is one forward simulation of its torques."""
     from physproj.io import load
 
+    from physproj.solvers import SpacetimeOptions
+
     f = shared_data / "deepmimic" / "humanoid3d_roll.txt"
     if not f.is_file():
         pytest.skip(f"{f} not in the shared data")
-    res = project(load(f)[0], method="trajopt+track", metrics=False)
+    # the pre-session-18 solver's optimum (55 Ipopt iterations; the default's stops at 300, ~5 minutes here)
+    legacy = SpacetimeOptions(com_balance=False, angular_balance=False, guard_geoms=False, body_contacts=False)
+    res = project(load(f)[0], method="trajopt+track", spacetime=legacy, metrics=False)
     assert res.success, res.fail_reason
     methods = [a.method for a in res.attempts]
     # Whether the first run falls turns on round-off (session 14's VM: it falls at 1.72 s and the
