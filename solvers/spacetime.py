@@ -822,12 +822,14 @@ class SpacetimeProblem:
         def body_frames(kin_):  # (12 B,): each mass body's CoM (3) and body-frame rotation (9, column-major)
             return ca.vertcat(*[ca.vertcat(self.rbm.point(kin_, b, model.body_ipos[b]), ca.vec(kin_.xmat[b])) for b in com_bodies])
 
+        def com_of_frames(bf):  # (3,) the CoM from body_frames' output
+            return sum(float(mass_b[b]) * bf[12 * i : 12 * i + 3] for i, b in enumerate(com_bodies)) / float(mass_b[com_bodies].sum())
+
         def angular_momentum(bf_k, bf_n):  # (3,) about the CoM over the step (metrics.feasibility.angular_momentum), / (m g)
             ms = mass_b[com_bodies]
             Xk = [bf_k[12 * i : 12 * i + 3] for i in range(len(com_bodies))]
             Xn = [bf_n[12 * i : 12 * i + 3] for i in range(len(com_bodies))]
-            ck = sum(float(m_) * x_ for m_, x_ in zip(ms, Xk)) / float(ms.sum())
-            cn = sum(float(m_) * x_ for m_, x_ in zip(ms, Xn)) / float(ms.sum())
+            ck, cn = com_of_frames(bf_k), com_of_frames(bf_n)
             L = ca.DM.zeros(3, 1)
             for i, m_ in enumerate(ms):
                 Rk = ca.reshape(bf_k[12 * i + 3 : 12 * i + 12], 3, 3)
@@ -835,7 +837,7 @@ class SpacetimeProblem:
                 # vee(E S - S E^T) with E = Rn Rk^T, S = tr(D) / 2 - Rk D Rk^T (D: body-frame inertia)
                 E = ca.mtimes(Rn, Rk.T)
                 B = ca.mtimes([Rn, inertia[i], Rk.T])
-                M = 0.5 * float(np.trace(np.asarray(inertia[i]))) * (E - E.T) - (B - B.T)
+                M = 0.5 * float(model.body_inertia[com_bodies[i]].sum()) * (E - E.T) - (B - B.T)
                 L = L + float(m_) * ca.cross(Xk[i] - ck, Xn[i] - cn) + ca.vertcat(M[2, 1], M[0, 2], M[1, 0])
             return L / (dt * self.weight)
 
@@ -919,7 +921,7 @@ class SpacetimeProblem:
             l_k, l_n = (x[2 * nv + 3 :], xn[2 * nv + 3 :]) if ang else (None, None)
             c_k = com_of(kin)
             bf_n = self.F_bodies(dn, qbn)
-            c_n = sum(float(mass_b[b]) * bf_n[12 * i : 12 * i + 3] for i, b in enumerate(com_bodies)) / m_tot
+            c_n = com_of_frames(bf_n)
             cen = centroidal_rows(w_k, w_n, l_k, l_n, c_k, pts, fh)
             res = ca.vertcat(cen, res[(6 if ang else 3) :])
             com_rows = w_n - (c_n - c_k) / dt
@@ -987,28 +989,28 @@ class SpacetimeProblem:
         fe = forces(le)
         qba, qbb, qbc = ca.SX.sym("qba", nq), ca.SX.sym("qbb", nq), ca.SX.sym("qbc", nq)
 
-        def end_rows(q_at, vel, acc):
+        # the rows the centroidal balance replaces take the centroidal form (the check copies the
+        # neighbouring frame's momentum change to the ends), the others the generalised one
+        nr = ncx
+        ws, ls = slice(2 * nv, 2 * nv + 3), slice(2 * nv + 3, 2 * nv + 6)
+
+        def end_rows(q_at, vel, acc, x1, x2):
             kin_e = self.rbm.kinematics(q_at, normalize=False)
             pts_e = contact_world(kin_e)
-            ext_e = [ExternalForce(int(points.point_body[p]), pts_e[p], self.weight * fe[3 * p : 3 * p + 3]) for p in range(P)]
-            return self.rbm.rne(q_at, vel, acc, ext_e, kin=kin_e)[:6] / self.weight
+            rows = []
+            if nr:
+                l1, l2 = (x1[ls], x2[ls]) if options.angular_balance else (None, None)
+                rows.append(centroidal_rows(x1[ws], x2[ws], l1, l2, com_of(kin_e), pts_e, fe))
+            if nr < 6:
+                ext_e = [ExternalForce(int(points.point_body[p]), pts_e[p], self.weight * fe[3 * p : 3 * p + 3]) for p in range(P)]
+                rows.append(self.rbm.rne(q_at, vel, acc, ext_e, kin=kin_e)[nr:6] / self.weight)
+            return ca.vertcat(*rows)
 
         qa_ = self._compose(qba, xa[:nv])
         vs = slice(nv, 2 * nv)
-        g_es = end_rows(qa_, xb[vs], (xc[vs] - xb[vs]) / dt)
+        g_es = end_rows(qa_, xb[vs], (xc[vs] - xb[vs]) / dt, xb, xc)
         qb_ = self._compose(qbb, xb[:nv])
-        g_ee = end_rows(qb_, xb[vs], (xb[vs] - xa[vs]) / dt)
-        if ncx:  # the centroidal check copies the neighbouring frame's momentum change to the ends
-            nr = 6 if options.angular_balance else 3
-            ws, ls = slice(2 * nv, 2 * nv + 3), slice(2 * nv + 3, 2 * nv + 6)
-            la = (lambda x_: x_[ls]) if options.angular_balance else (lambda x_: None)
-            for which, (q_end, x1, x2) in enumerate(((qa_, xb, xc), (qb_, xa, xb))):
-                kin_e = self.rbm.kinematics(q_end, normalize=False)
-                rows = centroidal_rows(x1[ws], x2[ws], la(x1), la(x2), com_of(kin_e), contact_world(kin_e), fe)
-                if which == 0:
-                    g_es = ca.vertcat(rows, g_es[nr:])
-                else:
-                    g_ee = ca.vertcat(rows, g_ee[nr:])
+        g_ee = end_rows(qb_, xb[vs], (xb[vs] - xa[vs]) / dt, xa, xb)
         J_e = options.w_force * ca.sumsqr(fe) / (N - 1)
         self._end = (xa, xb, xc, le, qba, qbb, qbc, g_es, g_ee, J_e)
         self.ng_end = int(g_es.shape[0])
@@ -1311,11 +1313,11 @@ class SpacetimeProblem:
         A = self.moment.T * self.tau_scale[None, :]
         parts = [d_guess, v_guess]
         if self.ncx:  # CoM half-step velocities (and angular momenta) of the guess
-            bf = [self.F_bodies(d_guess[k], qb[k]) for k in range(N)]
             c_guess = np.stack([np.asarray(self.F_com(d_guess[k], qb[k])).ravel() for k in range(N)])
             w_guess = np.zeros((N, self.ncx))
             w_guess[1:, :3] = np.diff(c_guess, axis=0) / dt
             if opt.angular_balance:
+                bf = [self.F_bodies(d_guess[k], qb[k]) for k in range(N)]
                 w_guess[1:, 3:] = np.stack([np.asarray(self.F_angmom(bf[k], bf[k + 1])).ravel() for k in range(N - 1)])
             w_guess[0] = w_guess[1]
             if init_state is not None and len(init_state) > 2 and init_state[2] is not None:
