@@ -10,9 +10,13 @@ therefore *grounded*:
    jump's flight), smoothed; the root is shifted by minus that floor, so planted parts touch z = 0
    and flight phases stay in the air.
 2. **Foot lock**: frames where a foot's lowest point is within ``contact_height`` of the floor
-   (in two consecutive frames, sliding slower than ``skate_speed``) mark it planted. The root's horizontal velocity is corrected by minus the mean horizontal
-   velocity of the planted feet' lowest points, integrated over time, so planted feet stop
-   sliding (the classic footskate clean-up; rotation-induced sliding stays for the tracker).
+   (in two consecutive frames, sliding slower than ``skate_speed``) mark it planted. By default
+   (``skate_lock="legs"``, :mod:`physproj.footlock`) each stance's foot is held on one footprint
+   by leg inverse kinematics and the root keeps the input's path (the classic footskate clean-up,
+   Kovar et al. 2002). ``skate_lock="root"`` (sessions 1-18) instead corrects the root's
+   horizontal velocity by minus the mean slide of the planted feet, integrated over the clip: the
+   feet stop too, but the whole path drifts by the clip's total skate (12-53 mm on 4 s of real
+   mocap, 0.1-0.35 m on generated dances).
 
 The corrected reference is what the tracker follows; the projection's deviation is still measured
 against the untouched input.
@@ -26,10 +30,15 @@ import mujoco
 import numpy as np
 from scipy.ndimage import gaussian_filter1d, minimum_filter1d
 
+from .errors import UsageError
+from .footlock import lock_feet, stance_offsets
 from .metrics.geometry import collision_geoms, kinematics, lowest_points
 from .trackers.reference import kinematics as com_kinematics
 
-__all__ = ["GroundedReference", "ground_reference", "hover_drop", "smooth_qpos", "leading_glitch_frames", "GLITCH_SPEED"]
+SKATE_LOCKS = ("legs", "root")
+"""The foot locks of :func:`ground_reference` (``skate_lock``)."""
+
+__all__ = ["GroundedReference", "SKATE_LOCKS", "ground_reference", "hover_drop", "smooth_qpos", "leading_glitch_frames", "GLITCH_SPEED"]
 
 
 def smooth_qpos(model: mujoco.MjModel, qpos: np.ndarray, fps: float, cutoff_hz: float) -> np.ndarray:
@@ -73,12 +82,17 @@ class GroundedReference(NamedTuple):
         floor: ``(T,)`` apparent floor height removed, m.
         slide: ``(T, 2)`` horizontal root offset applied by the foot lock, m.
         planted: ``(T, F)`` bool, feet (``foot_groups`` order) taken as planted.
+        foot_offset: ``(T, F, 2)`` horizontal foot offsets of the leg foot lock, m (zeros with
+            ``skate_lock="root"`` or without the foot lock).
+        lock_residual: ``(T, F)`` what the leg inverse kinematics left of those offsets, m.
     """
 
     qpos: np.ndarray
     floor: np.ndarray
     slide: np.ndarray
     planted: np.ndarray
+    foot_offset: np.ndarray | None = None
+    lock_residual: np.ndarray | None = None
 
 
 def ground_reference(
@@ -98,6 +112,8 @@ def ground_reference(
     max_foot_tilt: float = 30.0,
     fix_hover: bool = True,
     hover_height: float = 0.03,
+    skate_lock: str = "legs",
+    blend_s: float = 0.15,
 ) -> GroundedReference:
     """Ground ``qpos (T, nq)`` at ``fps``; ``foot_groups`` lists each foot's geom ids.
 
@@ -106,8 +122,14 @@ def ground_reference(
     and whose floating stance feet are an artifact (generated HumanML3D-convention motion).
     ``max_foot_tilt`` (degrees): see :func:`_support_heights`. ``fix_hover``: put the lowest
     point on the floor through every airborne stretch that is no flight (:func:`hover_drop`,
-    ``hover_height``).
+    ``hover_height``). ``skate_lock``: how planted feet are stopped, one of :data:`SKATE_LOCKS`:
+    ``"legs"`` (default) holds each stance's foot on its footprint by leg inverse kinematics and
+    leaves the root alone (:mod:`physproj.footlock`; offsets eased over ``blend_s`` seconds of
+    swing), ``"root"`` translates the whole body by minus the planted feet's slide integrated over
+    the clip (the path drifts by the clip's total skate).
     """
+    if skate_lock not in SKATE_LOCKS:
+        raise UsageError(f"skate_lock must be one of {', '.join(SKATE_LOCKS)}, got {skate_lock!r}")
     q = np.array(qpos, dtype=float)
     T = q.shape[0]
     # One forward-kinematics pass: the floor shift below only translates the root vertically, so
@@ -157,6 +179,11 @@ def ground_reference(
         planted = np.stack(low, axis=1) < contact_height  # (T, F)
         # Sliding faster than ``skate_speed`` is a swing foot passing low, not a skating stance.
         both = planted[1:] & planted[:-1] & (np.linalg.norm(V, axis=-1) * fps < skate_speed)
+        if skate_lock == "legs":
+            blend = max(1, int(round(blend_s * fps)))
+            offset = np.stack([stance_offsets(V[:, f], both[:, f], blend) for f in range(len(foot_groups))], axis=1)
+            lock = lock_feet(model, q, [_top_body(model, grp) for grp in foot_groups], offset)
+            return GroundedReference(lock.qpos, floor, slide, planted, lock.offset, lock.residual)
         n = both.sum(axis=1)
         corr = np.where(n[:, None] > 0, -(V * both[..., None]).sum(axis=1) / np.maximum(n, 1)[:, None], 0.0)
         slide[1:] = np.cumsum(corr, axis=0)
@@ -165,7 +192,20 @@ def ground_reference(
         if smooth_s > 0 and T > 2:
             slide = gaussian_filter1d(slide, sigma=smooth_s * fps, axis=0, mode="nearest")
         q[:, root_qpos : root_qpos + 2] += slide
-    return GroundedReference(q, floor, slide, planted)
+    return GroundedReference(q, floor, slide, planted, np.zeros((T, len(foot_groups), 2)), np.zeros((T, len(foot_groups))))
+
+
+def _top_body(model: mujoco.MjModel, geoms: tuple[int, ...]) -> int:
+    """The body of ``geoms`` nearest the root (the foot, when the group also holds toe geoms)."""
+
+    def depth(b: int) -> int:
+        n = 0
+        while b > 0:
+            b = int(model.body_parentid[b])
+            n += 1
+        return n
+
+    return min((int(model.geom_bodyid[g]) for g in geoms), key=depth)
 
 
 def hover_drop(feet: np.ndarray, com_z: np.ndarray, fps: float, *, height: float = 0.03, min_s: float = 0.2, min_gravity: float = 0.5) -> np.ndarray:

@@ -524,17 +524,22 @@ def smooth_option(value: Any) -> float:
     return hz
 
 
-def prepare_reference(motion: Motion, *, ground: bool = True, smooth_hz: float = 0.0) -> tuple[Any, Motion, np.ndarray, int, Any]:
+def prepare_reference(motion: Motion, *, ground: bool | str = True, smooth_hz: float = 0.0) -> tuple[Any, Motion, np.ndarray, int, Any]:
     """``(humanoid, motion, ref_qpos (T, nq), held, grounded)``: what tracking starts from.
 
     :func:`retarget_to_humanoid`, then a rest pose spliced before the take (CMU frame 0,
     :func:`~physproj.preprocess.leading_glitch_frames`: ``held`` frames) is held at the take's
     first frame instead of being tracked as a jump, then (``smooth_hz > 0``) a low-pass
     (:func:`~physproj.preprocess.smooth_qpos`), then :func:`~physproj.preprocess.ground_reference`
-    (floor and planted-foot slide when ``ground``). ``ref_qpos`` is the untouched retargeted clip.
+    (floor and planted-foot slide when ``ground``: ``True`` with its default foot lock, leg IK;
+    a name of :data:`~physproj.preprocess.SKATE_LOCKS` for that lock, e.g. ``"root"``, the
+    lock of sessions 1-18). ``ref_qpos`` is the untouched retargeted clip.
     """
-    from .preprocess import ground_reference, leading_glitch_frames, smooth_qpos
+    from .preprocess import SKATE_LOCKS, ground_reference, leading_glitch_frames, smooth_qpos
 
+    if not (ground is True or ground is False or (isinstance(ground, str) and ground in SKATE_LOCKS)):
+        raise UsageError(f"ground must be True, False or a foot lock ({', '.join(SKATE_LOCKS)}), got {ground!r}")
+    lock = ground if isinstance(ground, str) else "legs"
     smooth_hz = smooth_option(smooth_hz)  # before the (slow) retargeting
     hum, motion, ref_qpos = retarget_to_humanoid(motion)
     model = hum.model
@@ -547,8 +552,8 @@ def prepare_reference(motion: Motion, *, ground: bool = True, smooth_hz: float =
         track_qpos = smooth_qpos(model, track_qpos, motion.fps, smooth_hz)
     grounded = ground_reference(
         model, track_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
-        root_qpos=int(model.jnt_qposadr[0]), fix_floor=ground, fix_skate=ground,
-        stance_floor=ground and motion.meta.get("format") in _FLOOR_AT_FOOT_JOINTS,
+        root_qpos=int(model.jnt_qposadr[0]), fix_floor=bool(ground), fix_skate=bool(ground),
+        stance_floor=bool(ground) and motion.meta.get("format") in _FLOOR_AT_FOOT_JOINTS, skate_lock=lock,
     )
     return hum, motion, ref_qpos, held, grounded
 
@@ -588,7 +593,7 @@ def _trajopt(model: Any, ref_qpos: np.ndarray, fps: float, options: Any = None) 
     return optimise_clip(model, q, TRAJOPT_FPS, sched, contact_bodies=bodies, options=options)
 
 
-def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True, ground: bool = True, smooth_hz: float = 0.0, max_resets: int = 0, **options: Any) -> ProjectionResult:
+def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True, ground: bool | str = True, smooth_hz: float = 0.0, max_resets: int = 0, **options: Any) -> ProjectionResult:
     """Project ``motion`` onto what the simulated humanoid can do.
 
     Args:
@@ -607,6 +612,9 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
         metrics: compute the before/after metrics (the feasibility check costs a little time).
         ground: pre-correct the reference's floor offset and planted-foot sliding before tracking
             (:mod:`physproj.preprocess`); the deviation is still measured against ``motion``.
+            ``True``: planted feet held on their footprints by leg IK (:mod:`physproj.footlock`),
+            the root left on the input's path; ``"root"``: the lock of sessions 1-18, which moves
+            the whole body by the planted feet's integrated slide; ``False``: no grounding.
         smooth_hz: low-pass the tracked reference at this cut-off (Hz; 0, the default, = off;
             :func:`~physproj.preprocess.smooth_qpos`) for jittery input. Off by default: on real
             mocap it measured worse (50-clip set: 16/50 tracked at 8 Hz vs 20/50 unsmoothed; sharp
@@ -818,7 +826,7 @@ def reset_frames(steps: Sequence[int], dt: float, motion: Motion) -> tuple[int, 
 
 def project_batch(
     motions: Sequence[Motion], method: str = "auto", *, seed: int = 0, backend: str = "mujoco", metrics: bool = True,
-    ground: bool = True, smooth_hz: float = 0.0, workers: int = 1, **options: Any,
+    ground: bool | str = True, smooth_hz: float = 0.0, workers: int = 1, **options: Any,
 ) -> list[ProjectionResult]:
     """:func:`project` for every clip of ``motions``, in order, with the same arguments.
 
@@ -1034,7 +1042,7 @@ def _auto_trajopt(model: Any, motion: Motion) -> bool:
     return motion.num_frames / motion.fps <= AUTO_TRAJOPT_MAX_S and int(model.nv) <= AUTO_TRAJOPT_MAX_NV
 
 
-def _prepare_clip(motion: Motion, method: str, ground: bool, smooth_hz: float, options: dict) -> _Clip:
+def _prepare_clip(motion: Motion, method: str, ground: bool | str, smooth_hz: float, options: dict) -> _Clip:
     """Steps 1-3 of :func:`project`; ``options`` (the tracker's, updated in place) gets the
     clip's contact bodies unless given: one set for the whole clip (re-plans and hand-overs
     re-derive their schedules from the rest of the reference, on the same columns)."""

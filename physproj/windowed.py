@@ -107,7 +107,7 @@ def _window_option(value: Any) -> float:
 
 
 def windowed_or_none(
-    motion: Motion, method: str, *, seed: int, backend: str, metrics: bool, ground: bool, options: dict[str, Any], smooth_hz: float = 0.0
+    motion: Motion, method: str, *, seed: int, backend: str, metrics: bool, ground: bool | str, options: dict[str, Any], smooth_hz: float = 0.0
 ) -> ProjectionResult | None:
     """The windowed projection when it applies, else None (``project`` goes on one-shot).
 
@@ -484,7 +484,7 @@ def project_windowed(
     *,
     seed: int = 0,
     metrics: bool = True,
-    ground: bool = True,
+    ground: bool | str = True,
     smooth_hz: float = 0.0,
     window_s: float = WINDOW_S,
     keep_steps: bool = False,

@@ -277,7 +277,7 @@ def test_project_each_passes_max_resets_and_covers_every_frame():
     m = generate("walk", duration=1.5, artifacts=Artifacts(skate=0.3, float=0.04), seed=1).motion
     strict = FailureCriteria(min_height_ratio=0.99, min_fall_drop=0.0)  # a 1 % dip of the root is a fall
     short = project_each(method="qp", criteria=strict)([m])[0]
-    full = project_each(method="qp", criteria=strict, max_resets=5)([m])[0]
+    full = project_each(method="qp", criteria=strict, max_resets=10)([m])[0]  # 9 resets
     assert short.num_frames < m.num_frames
     assert full.num_frames == m.num_frames
     np.testing.assert_array_equal(full.positions[: short.num_frames // 2], short.positions[: short.num_frames // 2])

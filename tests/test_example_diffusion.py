@@ -46,7 +46,7 @@ def test_with_resets_the_projection_is_used_but_not_counted_as_tracked(example, 
     from physproj.trackers import QPGains
 
     m, project = clip_and_project
-    pp = example.PhysicsProjector(project, "qp", 0, QPGains.generated(), max_resets=5)
+    pp = example.PhysicsProjector(project, "qp", 0, QPGains.generated(), max_resets=10)  # 9 resets
     out = pp([m])[0]
     assert pp.counts() == (1, 0)  # used: every frame projected
     assert pp.tracked == [False]  # but not one forward simulation to the end

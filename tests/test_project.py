@@ -125,12 +125,18 @@ def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp(run
     lay = model_layout(model)
     d = mujoco.MjData(model)
     d.qpos[:], d.qvel[:] = hy.qpos[0], hy.qvel[0]
-    err = 0.0
+    err, gap = 0.0, 0.0
     for i in range(hy.num_steps - 1):
+        if i in starts[1:]:
+            # a hand-over starts the next tracker from this state (no reset: the replay is there
+            # already); its fresh MjData has no constraint-solver warm start, which changes the
+            # next step in the last bit and, 300 chaotic steps on, by 1e-4: start the replay so too
+            gap = max(gap, float(np.abs(d.qpos - hy.qpos[i]).max()), float(np.abs(d.qvel - hy.qvel[i]).max()))
+            d.qacc_warmstart[:] = 0.0
         d.ctrl[:] = hy.torques[i] * lay.ctrl_per_force
         mujoco.mj_step(model, d)
         err = max(err, float(np.max(np.abs(d.qpos - hy.qpos[i + 1]))))
-    assert err < 1e-6
+    assert gap < 1e-9 and err < 1e-6
 
 
 def test_foot_placement_in_flight_keeps_a_run_on_its_feet(run_reference):
@@ -412,7 +418,9 @@ def test_hybrid_keeps_the_earliest_mpc_start_that_tracks_its_span_on_the_spin(sh
     the MPC from before the first drift gets a little further than the QP and then falls, the
     MPC from 0.3 s before the fall tracks its whole span and the clip to the end. The hand-over
     keeps the earliest start whose MPC tracks its span, not merely the first that beats the QP
-    (which lost this clip in an intermediate version of session 13)."""
+    (which lost this clip in an intermediate version of session 13). The reference is grounded
+    with the root foot lock it was written for (the premise; with the leg lock of session 19 no
+    hand-over tracks the spin to the end)."""
     from physproj.io import load
     from physproj.projection import _prepare_clip, track_with_replanning
 
@@ -421,7 +429,7 @@ def test_hybrid_keeps_the_earliest_mpc_start_that_tracks_its_span_on_the_spin(sh
         pytest.skip(f"{f} not in the shared data")
     m = load(f)[0]
     opts: dict = {}
-    clip = _prepare_clip(m, "auto", True, 0.0, opts)
+    clip = _prepare_clip(m, "auto", "root", 0.0, opts)
     tr, _ = track_with_replanning("qp+mpc", clip.model, clip.ref, 0, dict(opts))
     assert tr.success, tr.fail_reason
     segs = tr.info["segments"]
@@ -433,7 +441,7 @@ def test_hybrid_keeps_the_earliest_mpc_start_that_tracks_its_span_on_the_spin(sh
 @pytest.fixture(scope="module")
 def reset_pair(walk):
     """The procedural walk under a fall test so strict (root 2 % below the reference's) that the
-    QP fails at 0.54 s: ``(plain, with up to 3 resets)``."""
+    QP fails at 0.58 s: ``(plain, with up to 3 resets)``."""
     from physproj.trackers import FailureCriteria
 
     crit = FailureCriteria(min_height_ratio=0.98, min_fall_drop=0.0)
@@ -468,10 +476,13 @@ def test_reset_puts_the_humanoid_back_on_the_reference_and_simulates_each_piece(
     assert abs(r1 * dt * reset.motion.fps - reset.resets[0]) <= 0.5
     # there the state jumps (the reset): the plain run's next state is not the reset run's
     assert np.abs(reset.qpos[r1] - plain.qpos[r1]).max() > 1e-3
-    # each piece is a forward simulation of its torques (the MJCF keeps 6 digits: small drift)
+    # each piece is a forward simulation of its torques (the MJCF keeps 6 digits: small drift),
+    # the second up to the next reset
     n = 100
+    n2 = n if len(reset.resets) < 2 else min(n, int((reset.resets[1] - 0.5) / reset.motion.fps / dt) - r1)
+    assert n2 > 40
     assert np.abs(_replay(model, reset, 0, n)[:3] - reset.qpos[n, :3]).max() < 2e-3
-    assert np.abs(_replay(model, reset, r1, n)[:3] - reset.qpos[r1 + n, :3]).max() < 2e-3
+    assert np.abs(_replay(model, reset, r1, n2)[:3] - reset.qpos[r1 + n2, :3]).max() < 2e-3
 
 
 @pytest.mark.parametrize("bad", [-1, 1.5, True, "2"])

@@ -652,20 +652,22 @@ def test_ddim_hook_projects_batch_with_the_warp_qp(mdm_joint_batch):
     input within 15 % (measured 96.3 vs 89.1 mm and 88.8 vs 91.1 mm), decoded positions within 40 mm
     mean of each other (measured 30.8 and 7.4 mm, max 145 mm: on these jittery samples the two QPs,
     which agree to 5 mm on a procedural walk, take visibly different but equally close paths; with
-    the mocap gains 17.8 and 6.9 mm)."""
+    the mocap gains 17.8 and 6.9 mm). Both ground the references with the root foot lock
+    (``ground="root"``): with the default leg lock the CPU QP falls on the second sample at 0.74 s
+    and the two QPs part ways on the first (106 mm mean), so there is nothing to compare."""
     import physproj
     from physproj.diffusion import JointPositionCodec, MotionTensorProjector
     from physproj.warp.motions import WarpMotionProjector
 
     x = mdm_joint_batch
     codec = JointPositionCodec()
-    mp = WarpMotionProjector(device=DEV)
+    mp = WarpMotionProjector(device=DEV, ground="root")
     assert mp.method == "qp"
     y = MotionTensorProjector(codec, mp)(x, 10)
     assert y.shape == x.shape and y.dtype == x.dtype
     assert mp.calls == 1 and mp.clips == 2 and mp.failures == 0, mp.reasons
     for m, o in zip(codec.decode(x), codec.decode(y)):
-        cpu = physproj.project(m, method="qp", metrics=False, gains=QPGains.generated())  # the projector's preset
+        cpu = physproj.project(m, method="qp", metrics=False, gains=QPGains.generated(), ground="root")  # the projector's preset
         assert cpu.success and cpu.motion.num_frames == o.num_frames
         e = np.linalg.norm(cpu.motion.positions - o.positions, axis=-1)
         assert e.mean() < 40e-3, (e.mean(), e.max())

@@ -55,7 +55,7 @@ class MotionProjection:
     resets: tuple[int, ...] = ()
 
 
-def prepare_motion(motion: Motion, *, ground: bool = True) -> tuple[Any, Motion, Any]:
+def prepare_motion(motion: Motion, *, ground: bool | str = True) -> tuple[Any, Motion, Any]:
     """``(humanoid, motion on the humanoid's skeleton, Reference)``: steps 1-3 of ``project``, through
     its own :func:`~physproj.projection.prepare_reference` (held leading glitch frames, grounding with
     the HumanML3D stance floor; an earlier copy of those steps here had neither, and the Warp path
@@ -64,7 +64,7 @@ def prepare_motion(motion: Motion, *, ground: bool = True) -> tuple[Any, Motion,
     return clip.hum, clip.motion, clip.ref
 
 
-def _prepare_clip(motion: Motion, ground: bool) -> Any:
+def _prepare_clip(motion: Motion, ground: bool | str) -> Any:
     """``project``'s own preparation (:func:`physproj.projection._prepare_clip`), with the clip's
     contact bodies from its reference in ``.options``."""
     from physproj.projection import _prepare_clip as prepare
@@ -81,7 +81,7 @@ def project_motions_warp(
     *,
     method: str = "qp",
     device: Any = None,
-    ground: bool = True,
+    ground: bool | str = True,
     workers: int = 1,
     timings: dict[str, float] | None = None,
     max_resets: int = 0,
@@ -184,7 +184,7 @@ class WarpMotionProjector:
 
     method: str = "qp"
     device: Any = None
-    ground: bool = True
+    ground: bool | str = True
     workers: int = 1
     options: dict[str, Any] = field(default_factory=dict)
     max_resets: int = 0
