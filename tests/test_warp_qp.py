@@ -333,16 +333,20 @@ def test_qp_tracks_stand_and_walks_longer_than_pd():
 def test_qp_tracking_agrees_with_cpu_qp():
     """The same 1 s procedural walk through the CPU QP (trackers.track, method qp) and the Warp QP:
     both tracked to the end; body positions of the two outputs within 10 mm mean and 40 mm max
-    (measured 5.0 / 23 mm: float32, no angular-momentum task), mean vertical contact force within
+    (measured 5.0 / 23 mm in session 8, 6.3 / 33 mm in session 19: float32, no angular-momentum
+    task), mean vertical contact force within
     2 % (0.06 %), mean |torque| within 15 % (8 %), worst deviation from the reference within 10 mm
     (72 vs 71 mm). On CUDA the max within 80 mm: MuJoCo Warp's atomics make two runs of the same
     walk differ (up to 1.8e-2 in qpos over 2 s, benchmarks/bench_determinism.py), and an H200
-    measured 8.9 / 74 mm (session 8; the first 0.5 s: 3.8 / 18 mm)."""
+    measured 8.9 / 74 mm (session 8; the first 0.5 s: 3.8 / 18 mm).
+    The path homing (QPGains.anchor_home) is off here: its feedback amplifies the float32
+    round-off (8.9 / 46 mm, worst deviation 49 vs 71 mm); test_path_homing_is_the_same_formula_on_both_backends."""
     from physproj.trackers import track
 
     hum, ref = _clip("walk", 1.0)
-    cpu = track(hum.model, ref, method="qp")
-    r = track_batch_warp([hum.model], [ref], method="qp", device=DEV)[0]
+    g = QPGains(anchor_home=0.0)
+    cpu = track(hum.model, ref, method="qp", gains=g)
+    r = track_batch_warp([hum.model], [ref], method="qp", device=DEV, qp_options=dataclasses.replace(QPOptions(), gains=g))[0]
     assert cpu.success and r.success and r.num_steps == cpu.num_steps
     e = np.linalg.norm(hum.body_positions(r.qpos) - hum.body_positions(cpu.qpos), axis=-1)
     assert e.mean() < 0.010 and e.max() < (0.080 if wp.get_device(DEV).is_cuda else 0.040), (e.mean(), e.max())
@@ -351,6 +355,33 @@ def test_qp_tracking_agrees_with_cpu_qp():
     assert abs(np.abs(r.torques).mean() - np.abs(cpu.torques).mean()) < 0.15 * np.abs(cpu.torques).mean()
     assert abs(r.worst_deviation - cpu.worst_deviation) < 0.010
     assert r.residual_force_max == 0.0
+
+
+def test_path_homing_is_the_same_formula_on_both_backends():
+    """QPGains.anchor_home: the offset ``anchor (a - h)``, ``h`` the anchor low-passed over
+    ``anchor_home``. Homing within one control step (h = a) is no anchoring at all: bit for bit
+    ``anchor=0`` on the CPU QP and on the Warp QP; with the default 2 s both backends track the
+    walk to the end within 10 mm mean of each other (measured 8.9 mm), and the homing changes each
+    (CPU 2.4 mm mean, Warp 7.3 mm: the feedback on float32 round-off)."""
+    from physproj.trackers import track
+
+    hum, ref = _clip("walk", 1.0)
+
+    def both(g):
+        cpu = track(hum.model, ref, method="qp", gains=g)
+        warp = track_batch_warp([hum.model], [ref], method="qp", device=DEV, qp_options=dataclasses.replace(QPOptions(), gains=g))[0]
+        return cpu, warp
+
+    step = 3 * ref.dt  # one control step: the low-pass factor 1
+    inst, none = both(QPGains(anchor_home=step)), both(QPGains(anchor=0.0, anchor_home=0.0))
+    np.testing.assert_array_equal(inst[0].qpos, none[0].qpos)
+    np.testing.assert_array_equal(inst[1].qpos, none[1].qpos)
+    cpu, warp = both(QPGains())
+    assert QPGains().anchor_home == 2.0 and cpu.success and warp.success
+    e = np.linalg.norm(hum.body_positions(warp.qpos) - hum.body_positions(cpu.qpos), axis=-1)
+    assert e.mean() < 0.010, (e.mean(), e.max())
+    off = both(QPGains(anchor_home=0.0))
+    assert np.abs(off[0].qpos - cpu.qpos).max() > 1e-4  # the homing acts
 
 
 @wp.kernel
@@ -631,12 +662,14 @@ def test_device_replanning_after_drift():
     """max_replans: with a tight drift limit (3 cm) the Warp QP fails on drift without re-planning;
     with it, each drift moves the rest of the reference to the humanoid and the run goes on in one
     continuous simulation (no jump of the root between steps), here to the end of the clip. (At
-    2 cm the walk drifts again in its last 25 steps, too soon after a re-plan for another one.)"""
+    2 cm the walk drifts again in its last 25 steps, too soon after a re-plan for another one.)
+    Without the path homing (QPGains.anchor_home), which keeps this walk within 3 cm."""
     hum, ref = _clip("walk", 2.0)
     crit = FailureCriteria(max_root_drift=0.03)
-    plain = track_batch_warp([hum.model], [ref], method="qp", criteria=crit, device=DEV)[0]
+    qo = dataclasses.replace(QPOptions(), gains=QPGains(anchor_home=0.0))
+    plain = track_batch_warp([hum.model], [ref], method="qp", criteria=crit, device=DEV, qp_options=qo)[0]
     assert not plain.success and plain.fail_reason.startswith("drift"), plain.fail_reason
-    r = track_batch_warp([hum.model], [ref], method="qp", criteria=crit, max_replans=25, device=DEV)[0]
+    r = track_batch_warp([hum.model], [ref], method="qp", criteria=crit, max_replans=25, device=DEV, qp_options=qo)[0]
     assert r.info["replans"] >= 1
     assert r.success and r.frames_tracked > plain.frames_tracked, (r.fail_reason, r.frames_tracked, plain.frames_tracked)
     step = np.linalg.norm(np.diff(r.qpos[:, :3], axis=0), axis=1)

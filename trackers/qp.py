@@ -40,7 +40,9 @@ level, ``a* = a_ref + w^2 e + 2 zeta w e_dot`` with ``w = 2 pi f`` from :class:`
   positions, so the targets stay consistent with where the humanoid actually stands; the
   swing-foot targets by ``anchor_swing`` (0.8) of it, so each step homes toward the reference.
   Without it a few centimetres of foot-placement error made the world-frame CoM target
-  unreachable within a stance and Bandai walks fell backward after 2-3 s;
+  unreachable within a stance and Bandai walks fell backward after 2-3 s. The offset is given
+  back to the reference's path over ``anchor_home`` (2 s) so the humanoid does not keep a lag
+  for the rest of the clip;
 * optional stance-foot orientation task (``QPWeights.stance_rot``, off by default);
 * small regularisation of ``tau / limit``, ``beta`` and ``qacc`` (also makes the Hessian
   positive definite, which DAQP requires).
@@ -189,6 +191,16 @@ class QPGains:
     fraction / mean deviation of the tracked ones: 1.0: 16-17 / 0.66 / 107 mm; 0.9: 21 / 0.70 /
     101 mm; 0.8: 20 / 0.70 / 95-97 mm (twice); 0.65: 17 / 0.69 / 84 mm; 0.5: 18 / 0.71 / 96 mm;
     0: 16 / 0.69 / 74 mm.
+    ``anchor_home`` (s; 0: off): the anchor is given back to the reference's path with this time
+    constant, ``offset = anchor (a - h)`` with ``h`` the anchor ``a`` low-passed over
+    ``anchor_home``: a step that lands off is followed at once (balance), and the body walks back
+    onto the reference's path over the next seconds instead of keeping the offset for the rest
+    of the clip (a Bandai walk that fell 0.6 m behind at 1 s: 371 mm deviation without, 25 mm
+    with 2 s). Session 19, sweep sets a / b / c (tracked to the end, mean fraction, deviation of
+    the tracked): 0: 34 / 27 / 8, 0.851 / 0.939 / 0.901, 98 / 78 / 138 mm; **2 s**: 32 / 27 / 9,
+    0.851 / 0.950 / 0.916, 69 / 63 / 127 mm; 4 s: 32 on set a, 70 mm; 0.5 and 1 s oscillate (91,
+    47 mm on that walk). ``anchor`` 0.7 instead (the same fraction of the offset given back at
+    every time scale): 32 on a, 66 mm; 0.5: 31, 76 mm.
     ``pose_ff``: scale of the reference joint accelerations in the pose task (1: full
     feed-forward). Session 4 (sets a / b, tracked to the end; 64 samples of the example diffusion
     model, ``examples/diffusion_physdiff.py``): 1.0: 27/50, 23/34, 8/64; 0.5: 29/50, 21/34, 10/64;
@@ -220,6 +232,7 @@ class QPGains:
     anchor: float = 1.0
     anchor_tau: float = 0.1
     anchor_swing: float = 0.8
+    anchor_home: float = 2.0
     early_contact: float = 0.1
     flight_adjust: bool = True
     pose_ff: float = 1.0
@@ -233,13 +246,15 @@ class QPGains:
         """Gains for generated (diffusion) motion: ``pose_ff=0`` (its reference accelerations are
         noise) and swing feet at 8 Hz instead of 4 (a generated stance foot often hovers a
         centimetre or two up and slides; landing it fast keeps the body from falling over the
-        other foot). Session 6, the 64 samples of ``examples/diffusion_physdiff.py``, tracked to
+        other foot); no path homing (``anchor_home=0``: a generated clip's path need not be one its
+        steps can walk; set g, 26 generated clips: 2 tracked without, 1 with 2 s). Session 6, the
+        64 samples of ``examples/diffusion_physdiff.py``, tracked to
         the end post hoc: 9 with ``pose_ff=0`` alone, 17 / 27 / 24 with swing 6 / 8 / 10 Hz; the
         PhysDiff schedule's Phys-Err -9.3 % instead of -6.9 %. On mocap the default stays: swing
         8 Hz tracked 28/50 + 25/34 sweep clips against 27/50 + 24/34 but moved the tracked clips'
         mean deviation from 89 / 89 to 142 / 128 mm; on the shared MDM outputs (48 clips of up
         to 6 s) 1 against 0 tracked. ``changes`` override fields."""
-        return replace(cls(pose_ff=0.0, swing=8.0), **changes)
+        return replace(cls(pose_ff=0.0, swing=8.0, anchor_home=0.0), **changes)
 
 
 @dataclass(frozen=True, eq=False)
@@ -376,6 +391,9 @@ class QPController:
         self._anchor: np.ndarray | None = None
         # the anchor's low-pass factor per control step (QPGains.anchor_tau)
         self._anchor_alpha = min(1.0, self.ctrl_every * reference.dt / max(self.g.anchor_tau, 1e-9))
+        # the part of the anchor given back to the reference's path (QPGains.anchor_home)
+        self._home = np.zeros(2)
+        self._home_alpha = min(1.0, self.ctrl_every * reference.dt / self.g.anchor_home) if self.g.anchor_home > 0 else 0.0
         self._com_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._bounds_cache: dict[int, tuple[np.ndarray, ...]] = {}
         self.nb = len(schedule.body_ids)
@@ -487,6 +505,9 @@ class QPController:
                 self._anchor += self._anchor_alpha * (meas - self._anchor)
         if self._anchor is None:
             return np.zeros(2)
+        if self._home_alpha:
+            self._home += self._home_alpha * (self._anchor - self._home)
+            return g.anchor * (self._anchor - self._home)
         return g.anchor * self._anchor
 
     # ------------------------------------------------------------------ one QP

@@ -30,7 +30,7 @@ each body's floor-plane convex hull vertices as in the CPU QP (:func:`_hull_filt
 reference quantity is read through the world's re-anchoring transform ``shift`` (yaw, tx, ty; the
 monitor's re-plans, :func:`._kernels._xf_point`). As in the CPU QP: the CoM and root targets move by
 the low-passed offset of the stance feet from their reference positions (support anchoring, state
-``anchor``); the swing targets by ``anchor_swing`` of it plus the capture-point shift (sideways
+``anchor``), less its part given back to the reference's path (``anchor_home``, state ``home``); the swing targets by ``anchor_swing`` of it plus the capture-point shift (sideways
 ``step_adjust``, forward ``step_forward``, or ``step_forward_run`` where ``sup_bits``' bit
 ``RUN_BIT`` marks the reference running, capped at ``step_max``; also in flight with
 ``flight_adjust``),
@@ -612,6 +612,7 @@ def _qp_setup(
     anchor_gain: float,
     anchor_alpha: float,
     anchor_swing: float,
+    anchor_home_alpha: float,
     shift_in: wp.array(dtype=wp.vec4),
     touch_in: wp.array2d(dtype=int),
     # Out:
@@ -623,6 +624,7 @@ def _qp_setup(
     tr_out: wp.array2d(dtype=float),
     need_out: wp.array(dtype=wp.vec3),
     anchor_out: wp.array(dtype=wp.vec3),
+    home_out: wp.array(dtype=wp.vec2),
     ctrl_out: wp.array2d(dtype=float),
     rec_force_out: wp.array3d(dtype=float),
 ):
@@ -697,18 +699,24 @@ def _qp_setup(
             meas += xpos_in[w, b] - _xf_point(xf, ref_body_in[row, kc, k, 0])
             nm += 1
     an = anchor_out[w]
+    hm = home_out[w]
     if nm > 0:
         mm = meas / float(nm)
         if an[2] == 0.0:
             an = wp.vec3(mm[0], mm[1], 1.0)
+            hm = wp.vec2(0.0, 0.0)  # a new run or re-anchoring: the homing starts anew too
         else:
             an = wp.vec3(an[0] + anchor_alpha * (mm[0] - an[0]), an[1] + anchor_alpha * (mm[1] - an[1]), 1.0)
         anchor_out[w] = an
     offx = float(0.0)
     offy = float(0.0)
     if an[2] != 0.0:
-        offx = anchor_gain * an[0]
-        offy = anchor_gain * an[1]
+        # anchor_home: the part of the anchor given back to the reference's path (QPGains)
+        if anchor_home_alpha > 0.0:
+            hm = wp.vec2(hm[0] + anchor_home_alpha * (an[0] - hm[0]), hm[1] + anchor_home_alpha * (an[1] - hm[1]))
+        home_out[w] = hm
+        offx = anchor_gain * (an[0] - hm[0])
+        offy = anchor_gain * (an[1] - hm[1])
     # ---- centre of mass
     m = mass_in[row]
     com = subtree_com_in[w, root_body]

@@ -294,6 +294,7 @@ class DeviceQP:
         self.fwd_axis = wp.array(np.array([t.fwd_axis for t in tables], np.int32), dtype=int)
         self.fwd_sign = wp.array(np.array([t.fwd_sign for t in tables], f32), dtype=float)
         self.anchor = wp.zeros(nworld, dtype=wp.vec3)
+        self.home = wp.zeros(nworld, dtype=wp.vec2)
         self.touch = wp.zeros((nworld, B), dtype=int)
         self.w_dof = wp.array(np.stack([t.w_dof for t in tables]).astype(f32), dtype=float)
         self.kp_dof = wp.array(np.stack([t.kp_dof for t in tables]).astype(f32), dtype=float)
@@ -345,12 +346,14 @@ class DeviceQP:
         self.com_kp, self.com_kd = g.kp_kd(g.com)
         dt = float(tables[0].dt)
         self.anchor_alpha = min(1.0, opts.ctrl_every * dt / max(g.anchor_tau, 1e-9))
+        self.home_alpha = min(1.0, opts.ctrl_every * dt / g.anchor_home) if g.anchor_home > 0 else 0.0
 
     def reset(self) -> None:
         """Forget the warm start (forces, limit rows) and the anchor (a new run)."""
         self.beta.zero_()
         self.nsat.zero_()
         self.anchor.zero_()
+        self.home.zero_()
 
     def launch(self, dm, dd, mjm, root_body, root_dofadr, step, nstep, done, ref_row, ref_qpos, sched_bits, act_coef, ctrl_lo, ctrl_hi, force_per_ctrl, rec_force, shift=None, body_col=None, control=None) -> None:  # noqa: ANN001
         """:func:`._touching` (one thread per contact), then the QP's phase kernels (module
@@ -415,10 +418,10 @@ class DeviceQP:
                 float(w.stance), float(g.pose_ff), float(o.contact_tol), int(bool(o.hull)), int(o.ctrl_every), float(w.swing),
                 float(ksp), float(ksd), float(g.step_adjust), float(g.step_adjust_forward),
                 float(g.step_adjust_forward_run), float(g.step_adjust_max),
-                int(bool(g.flight_adjust)), float(g.anchor), float(self.anchor_alpha), float(g.anchor_swing),
+                int(bool(g.flight_adjust)), float(g.anchor), float(self.anchor_alpha), float(g.anchor_swing), float(self.home_alpha),
                 shift if shift is not None else wp.zeros(nworld, dtype=wp.vec4), self.touch,
             ],
-            outputs=[self.act, self.Xp, self.U, self.tw, self.tt, self.tr, self.need, self.anchor, dd.ctrl, rec_force],
+            outputs=[self.act, self.Xp, self.U, self.tw, self.tt, self.tr, self.need, self.anchor, self.home, dd.ctrl, rec_force],
             block_dim=int(o.block_dim),
         )
 
