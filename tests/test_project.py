@@ -110,7 +110,7 @@ def test_qp_mpc_hybrid_is_one_forward_simulation_and_never_worse_than_the_qp(run
     model, ref = run_reference
     # session-2 gains, under which the premise holds (the QP falls and the MPC's hand-over
     # carries it further); the stitching is what is tested, not the gains (the defaults track it)
-    opts = {"gains": QPGains(step_adjust=0.5, step_adjust_max=0.25, step_adjust_forward=0.0, step_adjust_forward_run=0.0, flight_adjust=False)}
+    opts = {"gains": QPGains(step_adjust=0.5, step_adjust_max=0.25, step_adjust_forward=0.0, step_adjust_forward_run=0.0, flight_adjust=False, anchor_home=0.0)}
     qp = track(model, ref, method="qp", **opts)
     assert not qp.success  # the premise: the QP alone falls on this run
     hy = track_hybrid(model, ref, 0, opts)
@@ -419,8 +419,11 @@ def test_hybrid_keeps_the_earliest_mpc_start_that_tracks_its_span_on_the_spin(sh
     MPC from 0.3 s before the fall tracks its whole span and the clip to the end. The hand-over
     keeps the earliest start whose MPC tracks its span, not merely the first that beats the QP
     (which lost this clip in an intermediate version of session 13). The reference is grounded
-    with the root foot lock it was written for (the premise; with the leg lock of session 19 no
-    hand-over tracks the spin to the end)."""
+    with the root foot lock, and tracked without the path homing (QPGains.anchor_home), as it was
+    written for (the premise; with session 19's leg lock or homing no hand-over tracks the spin
+    to the end)."""
+    from physproj.trackers.qp import QPGains
+
     from physproj.io import load
     from physproj.projection import _prepare_clip, track_with_replanning
 
@@ -428,7 +431,7 @@ def test_hybrid_keeps_the_earliest_mpc_start_that_tracks_its_span_on_the_spin(sh
     if not f.is_file():
         pytest.skip(f"{f} not in the shared data")
     m = load(f)[0]
-    opts: dict = {}
+    opts: dict = {"gains": QPGains(anchor_home=0.0)}
     clip = _prepare_clip(m, "auto", "root", 0.0, opts)
     tr, _ = track_with_replanning("qp+mpc", clip.model, clip.ref, 0, dict(opts))
     assert tr.success, tr.fail_reason
