@@ -714,8 +714,8 @@ def test_running_steps_reach_the_device_as_bit_30_of_the_support_bits():
     schedule and the root's horizontal speed (the run forward gain's switch in ``_qp_setup``), and
     the contact bodies' bits below it are unchanged; a procedural run (3 m/s) runs, a walk not."""
     from physproj.trackers import contact_schedule, model_layout
-    from physproj.trackers.qp import running_steps
-    from physproj.warp.qp import RUN_BIT, qp_tables
+    from physproj.trackers.qp import running_steps, travelling_steps
+    from physproj.warp.qp import HOME_BIT, RUN_BIT, qp_tables
 
     for kind, runs in (("run", True), ("walk", False)):
         hum, ref = _clip(kind, 1.0)
@@ -727,9 +727,13 @@ def test_running_steps_reach_the_device_as_bit_30_of_the_support_bits():
         want = running_steps(sched.steps, ref.dt, opts.gains.run_window, speed, opts.gains.run_speed)
         assert bool(want.any()) == runs
         np.testing.assert_array_equal((qt.sup_bits >> RUN_BIT) & 1, want.astype(np.int64))
-        body_bits = qt.sup_bits & ((1 << RUN_BIT) - 1)
+        # bit 29: where the path homing acts (the root travels at >= home_speed): both clips, throughout
+        home = travelling_steps(speed, ref.dt, opts.gains.run_window, opts.gains.home_speed)
+        np.testing.assert_array_equal((qt.sup_bits >> HOME_BIT) & 1, home.astype(np.int64))
+        assert home[len(home) // 4 : -len(home) // 4].all()
+        body_bits = qt.sup_bits & ((1 << HOME_BIT) - 1)
         bit = 1 << np.arange(sched.steps.shape[1])
-        assert np.all((body_bits & (bit.sum())) == body_bits)  # nothing between the bodies' bits and bit 30
+        assert np.all((body_bits & (bit.sum())) == body_bits)  # nothing between the bodies' bits and bit 29
         assert np.all(((body_bits[:, None] & bit) != 0) >= sched.steps)  # scheduled bodies are set
 
 

@@ -191,8 +191,10 @@ class QPGains:
     fraction / mean deviation of the tracked ones: 1.0: 16-17 / 0.66 / 107 mm; 0.9: 21 / 0.70 /
     101 mm; 0.8: 20 / 0.70 / 95-97 mm (twice); 0.65: 17 / 0.69 / 84 mm; 0.5: 18 / 0.71 / 96 mm;
     0: 16 / 0.69 / 74 mm.
-    ``anchor_home`` (s; 0: off): the anchor is given back to the reference's path with this time
-    constant, ``offset = anchor (a - h)`` with ``h`` the anchor ``a`` low-passed over
+    ``anchor_home`` (s; 0: off): where the reference travels (its root's horizontal speed over
+    ``run_window`` either side at least ``home_speed``, m/s; not in get-ups, kicks or turns on the
+    spot, where the offset is the body's place over its supports), the anchor is given back to
+    the reference's path with this time constant, ``offset = anchor (a - h)`` with ``h`` the anchor ``a`` low-passed over
     ``anchor_home``: a step that lands off is followed at once (balance), and the body walks back
     onto the reference's path over the next seconds instead of keeping the offset for the rest
     of the clip (a Bandai walk that fell 0.6 m behind at 1 s: 371 mm deviation without, 25 mm
@@ -233,6 +235,7 @@ class QPGains:
     anchor_tau: float = 0.1
     anchor_swing: float = 0.8
     anchor_home: float = 2.0
+    home_speed: float = 0.5
     early_contact: float = 0.1
     flight_adjust: bool = True
     pose_ff: float = 1.0
@@ -304,6 +307,19 @@ def running_steps(steps: np.ndarray, dt: float, window: float, speed: np.ndarray
     return out
 
 
+def travelling_steps(speed: np.ndarray, dt: float, window: float, min_speed: float) -> np.ndarray:
+    """``(N,)`` bool: the reference root's horizontal ``speed (N,)`` (m/s), averaged over
+    ``window`` seconds either side of each step, is at least ``min_speed``: where the reference
+    goes somewhere (walks, runs), as opposed to getting up, kicking or turning on the spot."""
+    sp = np.asarray(speed, float)
+    L = int(round(window / dt)) if window > 0 else 0
+    if L:
+        from scipy.ndimage import uniform_filter1d
+
+        sp = uniform_filter1d(sp, size=2 * L + 1, mode="nearest")
+    return sp >= min_speed
+
+
 def _rot_err(q_ref: np.ndarray, q: np.ndarray, R: np.ndarray) -> np.ndarray:
     """World-frame rotation vector taking orientation ``q`` to ``q_ref``."""
     res = np.zeros(3)
@@ -355,10 +371,10 @@ class QPController:
         self.sched = schedule
         self.w = weights or QPWeights()
         self.g = gains or QPGains()
-        self.running = running_steps(
-            schedule.steps, reference.dt, self.g.run_window,
-            np.linalg.norm(np.asarray(reference.qvel)[:, list(layout.root_dofs[:2])], axis=1), self.g.run_speed,
-        )
+        root_speed = np.linalg.norm(np.asarray(reference.qvel)[:, list(layout.root_dofs[:2])], axis=1)
+        self.running = running_steps(schedule.steps, reference.dt, self.g.run_window, root_speed, self.g.run_speed)
+        # where the path homing acts (QPGains.anchor_home, home_speed): the reference travels
+        self.homing = travelling_steps(root_speed, reference.dt, self.g.run_window, self.g.home_speed)
         self.solver = solver
         self.tol = float(contact_tol)
         self.ctrl_every = int(ctrl_every)
@@ -489,7 +505,7 @@ class QPController:
         out[col[col < self.nb]] = True
         return out
 
-    def _anchor_offset(self, d: mujoco.MjData, stance: np.ndarray, kc: int) -> np.ndarray:
+    def _anchor_offset(self, d: mujoco.MjData, stance: np.ndarray, kc: int, i: int) -> np.ndarray:
         """``(2,)`` horizontal offset added to the CoM, root and swing-foot targets: ``anchor`` x the
         low-passed offset of the stance feet from their reference positions."""
         g = self.g
@@ -506,7 +522,8 @@ class QPController:
         if self._anchor is None:
             return np.zeros(2)
         if self._home_alpha:
-            self._home += self._home_alpha * (self._anchor - self._home)
+            if self.homing[i]:
+                self._home += self._home_alpha * (self._anchor - self._home)
             return g.anchor * (self._anchor - self._home)
         return g.anchor * self._anchor
 
@@ -541,7 +558,7 @@ class QPController:
         stance[pgrp] = True
         # the anchor measures where scheduled stance feet stand against the reference's; a foot
         # that landed early is still moving in the reference and would drag the targets along
-        off = self._anchor_offset(d, stance & self.sched.steps[i], kc)
+        off = self._anchor_offset(d, stance & self.sched.steps[i], kc, i)
 
         # Objective over z = [beta (4P), qacc (nv)], written in place into one matrix: Hq/fq (the
         # qacc block) and Hb/fb (the beta block) are views; the torque term (diagonal, weights

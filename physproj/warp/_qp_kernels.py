@@ -95,9 +95,11 @@ from ._kernels import (
     _xf_quat,
     _xf_vec,
 )
+from .qp import HOME_BIT as _HOME_BIT
 from .qp import RUN_BIT as _RUN_BIT
 
 RUN_BIT = wp.constant(_RUN_BIT)  # the bit of ``sup_bits`` that marks the reference running
+HOME_BIT = wp.constant(_HOME_BIT)  # the bit of ``sup_bits`` that marks where the path homing acts
 
 @wp.func
 def _cholesky(A: wp.array3d(dtype=float), w: int, n: int):
@@ -712,7 +714,7 @@ def _qp_setup(
     offy = float(0.0)
     if an[2] != 0.0:
         # anchor_home: the part of the anchor given back to the reference's path (QPGains)
-        if anchor_home_alpha > 0.0:
+        if anchor_home_alpha > 0.0 and (sbits >> HOME_BIT) & 1 != 0:
             hm = wp.vec2(hm[0] + anchor_home_alpha * (an[0] - hm[0]), hm[1] + anchor_home_alpha * (an[1] - hm[1]))
         home_out[w] = hm
         offx = anchor_gain * (an[0] - hm[0])

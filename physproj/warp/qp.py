@@ -16,7 +16,8 @@ the device tables each; ``K`` control steps, ``B`` contact bodies)::
                                    acceleration (world); ref_quat (K, B, 4) their orientation
     ref_low (N, B)                 their lowest geom point in the reference (grounding of swing targets)
     sup_bits (N,)                  bit k: body k scheduled down or landing within early_contact; bit
-                                   RUN_BIT (30): the reference runs there (QPController.running)
+                                   RUN_BIT (30): the reference runs there (QPController.running);
+                                   HOME_BIT (29): the path homing acts there (QPController.homing)
     cb_body (B,)                   their body ids
     w_dof, kp_dof, kd_dof (nv,)    pose-task weight and PD gains per dof (root rows: root task)
     pts_body (P,), pts_local (P, 3), pts_col (P,), pts_kind (P,), pts_geom (P,)   candidate support
@@ -41,7 +42,8 @@ from physproj.trackers.pd import floor_friction
 from physproj.trackers.qp import QPController, QPGains, QPWeights, flags_within
 from physproj.trackers.reference import Reference
 
-RUN_BIT = 30  # sup_bits: the bit after the contact bodies' (at most 30) that marks running steps
+RUN_BIT = 30  # sup_bits: the bit that marks running steps (QPController.running)
+HOME_BIT = 29  # sup_bits: the bit that marks the path homing's steps (QPController.homing); contact bodies below it
 
 __all__ = ["QPOptions", "QPTables", "qp_tables", "DeviceQP"]
 
@@ -199,8 +201,8 @@ def _sole_corners(model: mujoco.MjModel, ref: Reference, geo: Any, steps: np.nda
 
 def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: ContactSchedule, opts: QPOptions) -> QPTables:
     """The tables of one clip (module docstring), from the CPU controller's own setup."""
-    if len(sched.body_ids) > RUN_BIT:
-        raise UsageError(f"the Warp QP takes at most {RUN_BIT} contact bodies, got {len(sched.body_ids)}")
+    if len(sched.body_ids) > HOME_BIT:
+        raise UsageError(f"the Warp QP takes at most {HOME_BIT} contact bodies, got {len(sched.body_ids)}")
     ctl = QPController(
         model, lay, ref, sched, weights=opts.weights, gains=opts.gains, contact_tol=opts.contact_tol,
         mu_scale=opts.mu_scale, ctrl_every=opts.ctrl_every,
@@ -228,7 +230,7 @@ def qp_tables(model: mujoco.MjModel, lay: ModelLayout, ref: Reference, sched: Co
     c = ctl.cache
     sup = steps | flags_within(steps, int(round(g.early_contact / ref.dt)))
     bit = np.int64(1) << np.arange(steps.shape[1], dtype=np.int64)
-    run = ctl.running.astype(np.int64) << RUN_BIT
+    run = (ctl.running.astype(np.int64) << RUN_BIT) | (ctl.homing.astype(np.int64) << HOME_BIT)
     return QPTables(
         ref_qvel=np.clip(vr, -SAFE_QVEL[1], SAFE_QVEL[1]),
         ref_qacc=np.where(wild, 0.0, np.asarray(ref.qacc, float)),
