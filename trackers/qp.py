@@ -197,8 +197,9 @@ class QPGains:
     the reference's path with this time constant, ``offset = anchor (a - h)`` with ``h`` the anchor ``a`` low-passed over
     ``anchor_home``: a step that lands off is followed at once (balance), and the body walks back
     onto the reference's path over the next seconds instead of keeping the offset for the rest
-    of the clip (a Bandai walk that fell 0.6 m behind at 1 s: 371 mm deviation without, 25 mm
-    with 2 s). Session 19, sweep sets a / b / c (tracked to the end, mean fraction, deviation of
+    of the clip (a Bandai walk that fell 0.6 m behind at 1 s: over its first 4 s 371 mm deviation
+    without, 25 mm with 2 s; single clips go both ways, the whole 5.5 s of that walk 51 mm
+    without and 122 mm with, the homing overshooting by up to 0.13 m: judge it on the sets). Session 19, sweep sets a / b / c (tracked to the end, mean fraction, deviation of
     the tracked): 0: 34 / 27 / 8, 0.851 / 0.939 / 0.901, 98 / 78 / 138 mm; **2 s**: 32 / 27 / 9,
     0.851 / 0.950 / 0.916, 69 / 63 / 127 mm; 4 s: 32 on set a, 70 mm; 0.5 and 1 s oscillate (91,
     47 mm on that walk). ``anchor`` 0.7 instead (the same fraction of the offset given back at
