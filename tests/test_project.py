@@ -264,16 +264,19 @@ def test_hybrid_backs_up_across_drift_reanchoring_on_the_cartwheel(shared_data):
     and falls soon after; the MPC now starts 0.3 s before the first of those drifts and the clip
     is tracked to the end (session 13; before, the back-up stopped at the last re-anchoring and
     ``qp+mpc`` fell at 2.24 s of 2.73, the MPC alone at 1.84 s). The result is one forward
-    simulation of its torques, residual-free."""
+    simulation of its torques, residual-free. Pinned to what it was written for: the
+    pre-session-18 solver's optimum, the root foot lock and the QP without path homing (session
+    19's gated homing moves the drift this tests)."""
     from physproj.io import load
     from physproj.solvers import SpacetimeOptions
+    from physproj.trackers.qp import QPGains
 
     f = shared_data / "deepmimic" / "humanoid3d_cartwheel.txt"
     if not f.is_file():
         pytest.skip(f"{f} not in the shared data")
     # the pre-session-18 solver's optimum (the tracker hand-over is what this tests, on that optimum)
     legacy = SpacetimeOptions(w_dforce=0.0, com_balance=False, angular_balance=False, guard_geoms=False, body_contacts=False)
-    res = project(load(f)[0], method="trajopt+track", spacetime=legacy, metrics=False)
+    res = project(load(f)[0], method="trajopt+track", spacetime=legacy, metrics=False, ground="root", gains=QPGains(anchor_home=0.0))
     assert res.success, res.fail_reason
     assert res.residual_force_max == 0.0 and res.residual_torque_max == 0.0
     assert np.abs(_replayed_root(res, 300) - res.qpos[300, :3]).max() < 2e-3
