@@ -104,18 +104,17 @@ def stance_offsets(slide: np.ndarray, planted: np.ndarray, blend: int) -> np.nda
 
 def leg_dofs(model: mujoco.MjModel, body: int) -> np.ndarray:
     """Dof addresses of the joints from ``body`` up to (not including) the free-jointed root."""
+
+    def free(b: int) -> bool:
+        j0, n = int(model.body_jntadr[b]), int(model.body_jntnum[b])
+        return any(model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE for j in range(j0, j0 + n))
+
     dofs: list[int] = []
     b = int(body)
-    while b > 0:
-        for j in range(model.njnt):
-            if int(model.jnt_bodyid[j]) == b and model.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE:
-                n = {mujoco.mjtJoint.mjJNT_BALL: 3, mujoco.mjtJoint.mjJNT_HINGE: 1, mujoco.mjtJoint.mjJNT_SLIDE: 1}[int(model.jnt_type[j])]
-                adr = int(model.jnt_dofadr[j])
-                dofs.extend(range(adr, adr + n))
-        parent = int(model.body_parentid[b])
-        if any(int(model.jnt_bodyid[j]) == parent and model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE for j in range(model.njnt)):
-            break
-        b = parent
+    while b > 0 and not free(b):
+        adr = int(model.body_dofadr[b])
+        dofs.extend(range(adr, adr + int(model.body_dofnum[b])))
+        b = int(model.body_parentid[b])
     return np.array(sorted(dofs), dtype=int)
 
 

@@ -196,16 +196,9 @@ def ground_reference(
 
 
 def _top_body(model: mujoco.MjModel, geoms: tuple[int, ...]) -> int:
-    """The body of ``geoms`` nearest the root (the foot, when the group also holds toe geoms)."""
-
-    def depth(b: int) -> int:
-        n = 0
-        while b > 0:
-            b = int(model.body_parentid[b])
-            n += 1
-        return n
-
-    return min((int(model.geom_bodyid[g]) for g in geoms), key=depth)
+    """The body of ``geoms`` nearest the root (the foot, when the group also holds toe geoms):
+    MuJoCo numbers bodies parents first, so the lowest id."""
+    return int(min(model.geom_bodyid[g] for g in geoms))
 
 
 def hover_drop(feet: np.ndarray, com_z: np.ndarray, fps: float, *, height: float = 0.03, min_s: float = 0.2, min_gravity: float = 0.5) -> np.ndarray:

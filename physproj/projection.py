@@ -539,7 +539,6 @@ def prepare_reference(motion: Motion, *, ground: bool | str = True, smooth_hz: f
 
     if not (ground is True or ground is False or (isinstance(ground, str) and ground in SKATE_LOCKS)):
         raise UsageError(f"ground must be True, False or a foot lock ({', '.join(SKATE_LOCKS)}), got {ground!r}")
-    lock = ground if isinstance(ground, str) else "legs"
     smooth_hz = smooth_option(smooth_hz)  # before the (slow) retargeting
     hum, motion, ref_qpos = retarget_to_humanoid(motion)
     model = hum.model
@@ -553,7 +552,8 @@ def prepare_reference(motion: Motion, *, ground: bool | str = True, smooth_hz: f
     grounded = ground_reference(
         model, track_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
         root_qpos=int(model.jnt_qposadr[0]), fix_floor=bool(ground), fix_skate=bool(ground),
-        stance_floor=bool(ground) and motion.meta.get("format") in _FLOOR_AT_FOOT_JOINTS, skate_lock=lock,
+        stance_floor=bool(ground) and motion.meta.get("format") in _FLOOR_AT_FOOT_JOINTS,
+        **({"skate_lock": ground} if isinstance(ground, str) else {}),
     )
     return hum, motion, ref_qpos, held, grounded
 

@@ -23,6 +23,19 @@ def shared_data() -> Path:
 
 
 @pytest.fixture(scope="session")
+def retargeted_walk():
+    """The procedural 3 s walk (30 fps) on its humanoid: ``(model, motion, qpos (T, nq), feet)``,
+    ``feet`` the left and right foot geom groups (the grounding and foot-lock tests' clip)."""
+    from physproj.procedural import generate
+    from physproj.projection import retarget_to_humanoid
+
+    clip = generate("walk", duration=3.0, fps=30)
+    hum, motion, q = retarget_to_humanoid(clip.motion)
+    feet = [tuple(hum.foot_geoms[s]) for s in ("left", "right")]
+    return hum.model, motion, q, feet
+
+
+@pytest.fixture(scope="session")
 def mdm_joint_batch():
     """``(2, 16, 22, 3)`` float32 torch tensor: the first 0.8 s of two shared MDM joint samples (the
     DDIM-hook tests' batch)."""

@@ -12,14 +12,6 @@ from physproj.procedural import generate
 from physproj.projection import retarget_to_humanoid
 
 
-@pytest.fixture(scope="module")
-def walk():
-    clip = generate("walk", duration=3.0, fps=30)
-    hum, motion, q = retarget_to_humanoid(clip.motion)
-    feet = [tuple(hum.foot_geoms[s]) for s in ("left", "right")]
-    return hum.model, motion, q, feet
-
-
 def test_stance_offsets_hold_the_pivot_and_average_zero_over_the_stance():
     rng = np.random.default_rng(0)
     T = 40
@@ -45,8 +37,8 @@ def test_stance_offsets_hold_the_pivot_and_average_zero_over_the_stance():
     np.testing.assert_allclose(o2[16:19], o2[15] + (o2[19] - o2[15]) * ease[:, None], atol=1e-15)
 
 
-def test_leg_dofs_are_the_chain_from_the_foot_to_the_pelvis(walk):
-    model, _, _, feet = walk
+def test_leg_dofs_are_the_chain_from_the_foot_to_the_pelvis(retargeted_walk):
+    model, _, _, feet = retargeted_walk
     for grp in feet:
         foot = _top_body(model, grp)
         dofs = leg_dofs(model, foot)
@@ -60,8 +52,8 @@ def test_leg_dofs_are_the_chain_from_the_foot_to_the_pelvis(walk):
         assert 6 <= dofs.size <= 9 and 0 not in dofs
 
 
-def test_lock_feet_moves_a_foot_by_its_offset_and_keeps_its_orientation_and_the_rest(walk):
-    model, _, q, feet = walk
+def test_lock_feet_moves_a_foot_by_its_offset_and_keeps_its_orientation_and_the_rest(retargeted_walk):
+    model, _, q, feet = retargeted_walk
     foot_bodies = [_top_body(model, g) for g in feet]
     T = 6
     q = q[1 : T + 1]  # (frame 0 stands on a straight leg: 3 cm more stride is out of its reach)
@@ -116,11 +108,11 @@ def _pivot_slide(model, q, feet, fps):
     return np.stack(out, axis=1)  # (T-1, F), inf where not touching
 
 
-def test_the_leg_lock_stops_a_skating_stance_and_leaves_the_root_and_arms_alone(walk):
+def test_the_leg_lock_stops_a_skating_stance_and_leaves_the_root_and_arms_alone(retargeted_walk):
     """Add a 4 cm, 1 Hz sway of the whole body to the (skate-free) procedural walk: the planted feet
     slide with it. The leg lock puts them back on their footprints (pivot slide per frame back under
     1 mm where the input slid) without moving the root; the root lock removes the slide by moving it."""
-    model, motion, q, feet = walk
+    model, motion, q, feet = retargeted_walk
     t = np.arange(q.shape[0]) / motion.fps
     bad = q.copy()
     bad[:, 0] += 0.04 * np.sin(2 * np.pi * t)
@@ -143,11 +135,11 @@ def test_the_leg_lock_stops_a_skating_stance_and_leaves_the_root_and_arms_alone(
     np.testing.assert_array_equal(root.foot_offset, 0.0)
 
 
-def test_the_leg_lock_leaves_a_clip_that_barely_skates_nearly_as_it_is(walk):
+def test_the_leg_lock_leaves_a_clip_that_barely_skates_nearly_as_it_is(retargeted_walk):
     """The procedural walk's feet slide a little (its pivots: up to 2.4 cm offsets, 1 mm on
     average): the leg lock moves its bodies 0.4 mm on average; the root lock, integrating the same
     slides over the clip, 17 mm (the path drift that moved real mocap 12-53 mm)."""
-    model, motion, q, feet = walk
+    model, motion, q, feet = retargeted_walk
     hum = retarget_to_humanoid(generate("walk", duration=3.0, fps=30).motion)[0]
     legs = ground_reference(model, q, motion.fps, feet, fix_floor=False)
     root = ground_reference(model, q, motion.fps, feet, fix_floor=False, skate_lock="root")
@@ -158,7 +150,7 @@ def test_the_leg_lock_leaves_a_clip_that_barely_skates_nearly_as_it_is(walk):
     np.testing.assert_array_equal(legs.qpos[:, :7], q[:, :7])
 
 
-def test_skate_lock_is_validated(walk):
-    model, motion, q, feet = walk
+def test_skate_lock_is_validated(retargeted_walk):
+    model, motion, q, feet = retargeted_walk
     with pytest.raises(UsageError, match="legs, root"):
         ground_reference(model, q, motion.fps, feet, skate_lock="ik")

@@ -6,15 +6,6 @@ import pytest
 from physproj.metrics.geometry import kinematics, lowest_points
 from physproj.preprocess import GLITCH_SPEED, ground_reference, leading_glitch_frames
 from physproj.procedural import generate
-from physproj.projection import retarget_to_humanoid
-
-
-@pytest.fixture(scope="module")
-def walk():
-    clip = generate("walk", duration=3.0, fps=30)
-    hum, motion, q = retarget_to_humanoid(clip.motion)
-    feet = [tuple(hum.foot_geoms[s]) for s in ("left", "right")]
-    return hum.model, motion, q, feet
 
 
 def _foot_heights(model, q, feet):
@@ -22,8 +13,8 @@ def _foot_heights(model, q, feet):
     return np.stack([lowest_points(model, kin, list(g))[1][..., 2].min(axis=1) for g in feet], axis=1)  # (T, 2)
 
 
-def test_a_floating_clip_is_put_back_on_the_floor(walk):
-    model, motion, q, feet = walk
+def test_a_floating_clip_is_put_back_on_the_floor(retargeted_walk):
+    model, motion, q, feet = retargeted_walk
     up = q.copy()
     up[:, 2] += 0.04
     g = ground_reference(model, up, motion.fps, feet)
@@ -34,10 +25,10 @@ def test_a_floating_clip_is_put_back_on_the_floor(walk):
     assert np.all(g.floor > 0.03)
 
 
-def test_stance_floor_lands_feet_that_float_in_some_stances(walk):
+def test_stance_floor_lands_feet_that_float_in_some_stances(retargeted_walk):
     """Generated clips float in some stances and not others (MDM): raise the body 3 cm while the
     right foot is the lowest, and only the stance floor puts that foot back down."""
-    model, motion, q, feet = walk
+    model, motion, q, feet = retargeted_walk
     h = _foot_heights(model, q, feet)
     right_low = h[:, 1] < h[:, 0] - 0.01
     assert right_low.sum() > 10 and (~right_low).sum() > 10
@@ -55,8 +46,8 @@ def test_stance_floor_lands_feet_that_float_in_some_stances(walk):
     assert hf.min() > -1e-9  # and nothing is pushed below the floor
 
 
-def test_a_spliced_rest_pose_is_counted_and_normal_motion_is_not(walk):
-    _, motion, _, _ = walk
+def test_a_spliced_rest_pose_is_counted_and_normal_motion_is_not(retargeted_walk):
+    _, motion, _, _ = retargeted_walk
     p = motion.positions.copy()
     assert leading_glitch_frames(p, motion.fps) == 0
     t_pose = p[:1].copy()
@@ -114,10 +105,10 @@ def test_deepmimic_stealthy_walk_is_not_lifted_by_its_pointed_foot():
 
 
 # ----------------------------------------------------------------------------- low-pass
-def test_smooth_qpos_is_a_gaussian_with_its_half_power_point_at_the_cutoff(walk):
+def test_smooth_qpos_is_a_gaussian_with_its_half_power_point_at_the_cutoff(retargeted_walk):
     from physproj.preprocess import smooth_qpos
 
-    model, motion, q, feet = walk
+    model, motion, q, feet = retargeted_walk
     fps, fc = 120.0, 8.0
     t = np.arange(1200) / fps
     adr = 0  # the root's x position
@@ -132,11 +123,11 @@ def test_smooth_qpos_is_a_gaussian_with_its_half_power_point_at_the_cutoff(walk)
             assert abs(amp / 0.2 - gain) < 0.01
 
 
-def test_smooth_qpos_keeps_unit_quaternions_and_ignores_sign_flips(walk):
+def test_smooth_qpos_keeps_unit_quaternions_and_ignores_sign_flips(retargeted_walk):
     from physproj.preprocess import smooth_qpos
     from physproj.trackers.reference import quaternion_blocks
 
-    model, motion, q, feet = walk
+    model, motion, q, feet = retargeted_walk
     rng = np.random.default_rng(0)
     noisy = q + rng.normal(0, 0.01, q.shape)
     flipped = noisy.copy()
@@ -194,10 +185,10 @@ def test_hover_drop_tells_a_hover_from_a_flight():
     assert not hover_drop(short, 0.9 + short, fps).any()
 
 
-def test_a_clip_that_hovers_for_half_a_second_stands_on_the_floor(walk):
+def test_a_clip_that_hovers_for_half_a_second_stands_on_the_floor(retargeted_walk):
     """Generated motion lifts the whole body for a while (a diffusion sample floated 0.7 s at
     1 m CoM height): ground_reference lowers those frames onto the floor and leaves the rest."""
-    model, motion, q, feet = walk
+    model, motion, q, feet = retargeted_walk
     bad = q.copy()
     lift = np.zeros(q.shape[0])
     lift[30:50] = 0.12  # 0.67 s, 12 cm up

@@ -301,10 +301,7 @@ def running_steps(steps: np.ndarray, dt: float, window: float, speed: np.ndarray
 
         out = maximum_filter1d(flight.astype(np.uint8), size=2 * L + 1, mode="nearest").astype(bool)
     if speed is not None and min_speed > 0:
-        from scipy.ndimage import uniform_filter1d
-
-        sp = np.asarray(speed, float)
-        out = out & ((uniform_filter1d(sp, size=2 * L + 1, mode="nearest") if L else sp) >= min_speed)
+        out = out & travelling_steps(speed, dt, window, min_speed)
     return out
 
 
