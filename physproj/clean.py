@@ -47,6 +47,9 @@ class CleanOptions:
     gains: str = "auto"
     batch: int = 256
     max_resets: int = 0
+    #: the grounding's foot lock (``--foot-lock``): ``legs`` (leg IK onto one footprint per stance,
+    #: the default), ``root`` (the whole body moved by the planted feet's slide) or ``off`` (no grounding)
+    foot_lock: str = "legs"
     #: the input format (``--from``); None: detected per file
     from_format: str | None = None
 
@@ -129,6 +132,8 @@ def plan_jobs(inputs: Sequence[str | Path], output: str | Path, options: CleanOp
 #: ``generated`` (:meth:`~physproj.trackers.QPGains.generated`, for diffusion output) or ``auto``
 #: (the default: ``generated`` for the formats in :data:`GENERATED_FORMATS`, else ``mocap``)
 GAIN_PRESETS = ("auto", "mocap", "generated")
+#: ``--foot-lock`` choices: the grounding's foot locks (:data:`~physproj.preprocess.SKATE_LOCKS`) and ``off``
+FOOT_LOCKS = ("legs", "root", "off")
 #: input formats that hold generated motion by definition (an MDM ``results.npy`` is a sampler's
 #: output). Session 11, the 4 clips of the shared MDM results (method ``auto``): 3 tracked to the
 #: end with the generated gains, 0 with the mocap ones. ``hml-joints`` / ``hml263`` hold real
@@ -176,6 +181,8 @@ def _projection_options(options: CleanOptions, in_format: str) -> dict[str, Any]
         extra["smooth_hz"] = options.smooth_hz
     if options.max_resets:
         extra["max_resets"] = options.max_resets
+    if options.foot_lock != "legs":  # the default grounding is project's own
+        extra["ground"] = False if options.foot_lock == "off" else options.foot_lock
     extra.update(_gain_options(options, in_format))
     return extra
 
@@ -283,7 +290,7 @@ def _settings(options: CleanOptions) -> dict[str, Any]:
     return {
         "method": options.method, "seed": options.seed, "backend": options.backend, "to": options.to,
         "window_s": options.window_s, "smooth_hz": options.smooth_hz, "keep_failed": options.keep_failed,
-        "gains": options.gains, "max_resets": options.max_resets,
+        "gains": options.gains, "max_resets": options.max_resets, "foot_lock": options.foot_lock,
         # how the input was read decides the output as much (--units mm vs auto moves it by metres)
         "from": options.from_format, "units": options.read.units, "up": options.read.up,
         "skeleton": options.read.skeleton, "mean": options.read.mean, "std": options.read.std,

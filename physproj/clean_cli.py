@@ -16,7 +16,7 @@ __all__ = ["add_clean_parser"]
 
 def add_clean_parser(sub: argparse._SubParsersAction) -> None:
     from .cli import _add_read_options, seed_type
-    from .clean import GAIN_PRESETS
+    from .clean import FOOT_LOCKS, GAIN_PRESETS
     from .projection import METHODS
 
     c = sub.add_parser(
@@ -66,6 +66,12 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
         help="where the humanoid falls, put it back on the clip 0.2 s before the fall and go on, up to N times "
         "(default 0: off). Such a clip covers every frame but is physical only between the resets: it counts as "
         "failed (exit code 3), is written only with --keep-failed, and its report lists the reset frames",
+    )
+    c.add_argument(
+        "--foot-lock", default="legs", choices=FOOT_LOCKS,
+        help="how the reference's planted feet are stopped from sliding before tracking: legs (default: leg IK puts "
+        "each stance foot on one footprint, root and upper body untouched), root (moves the whole body by the planted "
+        "feet's slide: drifts long mocap clips), off (no grounding: floor offset and skating tracked as they are)",
     )
     _add_read_options(c)
     c.set_defaults(func=cmd_clean)
@@ -136,6 +142,7 @@ def cmd_clean(a: argparse.Namespace) -> int:
         gains=a.gains,
         batch=a.batch,
         max_resets=a.max_resets,
+        foot_lock=a.foot_lock,
         from_format=a.from_format,
     )
     summary = clean(

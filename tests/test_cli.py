@@ -241,3 +241,34 @@ def test_clean_max_resets_option(tmp_path, shared_data, capsys):
         assert main(["clean", str(inp), "-o", str(gone), *extra]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "max-resets" in err[0] and not gone.exists()
+
+
+def test_clean_foot_lock_option(tmp_path, walk_npz, capsys):
+    """``--foot-lock`` reaches the grounding: each choice writes what ``project`` gives with that
+    ``ground`` (same qpos to the bit), the three differ, and an unknown lock is one line, exit 2."""
+    from physproj.clean import FOOT_LOCKS
+    from physproj.preprocess import SKATE_LOCKS
+    from physproj.projection import project
+
+    assert FOOT_LOCKS == (*SKATE_LOCKS, "off")
+    motion = load(walk_npz)[0]
+    out = {}
+    for lock, ground in (("legs", True), ("root", "root"), ("off", False)):
+        o = tmp_path / f"{lock}.npz"
+        assert main(["clean", str(walk_npz), "-o", str(o), "--method", "qp", "--foot-lock", lock]) == 0
+        out[lock] = np.load(o)["qpos"]
+        api = project(motion, "qp", ground=ground).motion
+        np.testing.assert_array_equal(out[lock], np.load(_saved(tmp_path / f"api_{lock}.npz", api))["qpos"])
+    assert np.abs(out["legs"] - out["root"]).max() > 1e-3 and np.abs(out["legs"] - out["off"]).max() > 1e-3
+    capsys.readouterr()
+    bad = tmp_path / "bad.npz"
+    with pytest.raises(SystemExit) as e:  # argparse's choice check: one line naming the choices
+        main(["clean", str(walk_npz), "-o", str(bad), "--foot-lock", "hips"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "foot-lock" in err[0] and "legs" in err[0] and not bad.exists()
+
+
+def _saved(path, motion):
+    save([motion], path, "npz")
+    return path
