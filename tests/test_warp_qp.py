@@ -369,7 +369,8 @@ def test_path_homing_is_the_same_formula_on_both_backends():
 
     def both(g):
         cpu = track(hum.model, ref, method="qp", gains=g)
-        warp = track_batch_warp([hum.model], [ref], method="qp", device=DEV, qp_options=dataclasses.replace(QPOptions(), gains=g))[0]
+        # deterministic: on CUDA MuJoCo Warp's atomics otherwise reorder sums from run to run (docs/warp.md)
+        warp = track_batch_warp([hum.model], [ref], method="qp", device=DEV, deterministic=True, qp_options=dataclasses.replace(QPOptions(), gains=g))[0]
         return cpu, warp
 
     step = 3 * ref.dt  # one control step: the low-pass factor 1
@@ -667,10 +668,13 @@ def test_device_replanning_after_drift():
     hum, ref = _clip("walk", 2.0)
     crit = FailureCriteria(max_root_drift=0.03)
     qo = dataclasses.replace(QPOptions(), gains=QPGains(anchor_home=0.0))
-    plain = track_batch_warp([hum.model], [ref], method="qp", criteria=crit, device=DEV, qp_options=qo)[0]
+    # deterministic: on CUDA two runs of one input otherwise part from step 3 (atomics order; an
+    # H100 run of this test lost its drift at 1.28 s in one of three runs, docs/warp.md Determinism)
+    kw = dict(method="qp", criteria=crit, device=DEV, qp_options=qo, deterministic=True)
+    plain = track_batch_warp([hum.model], [ref], **kw)[0]
     assert not plain.success and plain.fail_reason.startswith("drift"), plain.fail_reason
-    r = track_batch_warp([hum.model], [ref], method="qp", criteria=crit, max_replans=25, device=DEV, qp_options=qo)[0]
-    assert r.info["replans"] >= 1
+    r = track_batch_warp([hum.model], [ref], max_replans=25, **kw)[0]
+    assert r.info["replans"] >= 1, (r.success, r.fail_reason, r.frames_tracked, plain.frames_tracked, plain.fail_reason)
     assert r.success and r.frames_tracked > plain.frames_tracked, (r.fail_reason, r.frames_tracked, plain.frames_tracked)
     step = np.linalg.norm(np.diff(r.qpos[:, :3], axis=0), axis=1)
     assert step.max() < 0.02  # 2 ms steps of a walk: millimetres, never a re-anchoring jump

@@ -714,8 +714,13 @@ def _qp_setup(
     offy = float(0.0)
     if an[2] != 0.0:
         # anchor_home: the part of the anchor given back to the reference's path (QPGains)
+        # as a blend (1 - alpha) h + alpha a: exactly a at alpha 1 also where the compiler fuses
+        # multiply-adds (CUDA does; h + alpha (a - h) is then not a, and "homing at once" not "no anchor")
         if anchor_home_alpha > 0.0 and (sbits >> HOME_BIT) & 1 != 0:
-            hm = wp.vec2(hm[0] + anchor_home_alpha * (an[0] - hm[0]), hm[1] + anchor_home_alpha * (an[1] - hm[1]))
+            hm = wp.vec2(
+                (1.0 - anchor_home_alpha) * hm[0] + anchor_home_alpha * an[0],
+                (1.0 - anchor_home_alpha) * hm[1] + anchor_home_alpha * an[1],
+            )
         home_out[w] = hm
         offx = anchor_gain * (an[0] - hm[0])
         offy = anchor_gain * (an[1] - hm[1])
