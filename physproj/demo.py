@@ -50,9 +50,11 @@ def run_demo(folder: Path, *, seed: int = 0, kind: str = "walk", duration: float
     rec = {"input": str(out / "input.npz"), "output": str(out / "output.npz"), "index": 0}
     rec.update(res.report())
     rec["ground_truth_joint_metrics"] = gt
-    rec["deviation_from_ground_truth_mm"] = float(
-        __import__("physproj.metrics", fromlist=["mpjpe"]).mpjpe(res.motion.positions, clip.clean.positions[: res.motion.num_frames])
-    )
+    from .metrics import mpjpe
+
+    n = res.motion.num_frames
+    rec["deviation_from_ground_truth_mm"] = float(mpjpe(res.motion.positions, clip.clean.positions[:n]))
+    rec["input_deviation_from_ground_truth_mm"] = float(mpjpe(clip.motion.positions[:n], clip.clean.positions[:n]))
     written += write_atomic({out / "report.json": (json.dumps({"clips": [rec]}, indent=2) + "\n").encode()})
     try:
         from .plots import diff
@@ -67,6 +69,9 @@ def run_demo(folder: Path, *, seed: int = 0, kind: str = "walk", duration: float
         f"  input low-passed at {DEMO_SMOOTH_HZ:g} Hz before tracking (its jitter; physproj clean --smooth {DEMO_SMOOTH_HZ:g})",
         f"  method: {res.method}  success: {res.success}  frames tracked: {res.frames_tracked}/{res.frames}  wall: {res.wall_s:.2f} s",
         f"  residual root force (max): {res.residual_force_max:.3g} N   deviation from input: {res.deviation_mm:.1f} mm",
+        f"  from the clean walk the artifacts were added to: input {rec['input_deviation_from_ground_truth_mm']:.1f} mm, "
+        f"output {rec['deviation_from_ground_truth_mm']:.1f} mm (MPJPE; the skate artifact moves the whole path "
+        f"{art.skate:g} m/s, which the feet's footprints then follow)",
         "  metric                 before      after",
     ]
     for k in ("penetrate", "float", "skate", "phys_err", "skate_ratio", "geo_penetrate", "geo_float", "geo_skate", "unexplained_force", "unexplained_force_p95"):

@@ -131,6 +131,15 @@ def test_demo(tmp_path):
     assert rep["success"] and rep["after"]["unexplained_force"] < 0.01
     for name in ("input.npz", "output.npz", "output.bvh", "diff.png", "diff.html"):
         assert (tmp_path / "demo" / name).stat().st_size > 0
+    # the deviations from the clean walk, as the written files give them
+    from physproj.metrics import mpjpe
+
+    inp, gt, out = (load(tmp_path / "demo" / f)[0].positions for f in ("input.npz", "ground_truth.npz", "output.npz"))
+    n = len(out)
+    assert rep["input_deviation_from_ground_truth_mm"] == pytest.approx(mpjpe(inp[:n], gt[:n]), rel=1e-6)
+    assert rep["deviation_from_ground_truth_mm"] == pytest.approx(mpjpe(out, gt[:n]), rel=1e-6)
+    # the skate artifact alone moves every joint 0.3 m/s along x: at least its mean offset
+    assert rep["input_deviation_from_ground_truth_mm"] >= 0.3 * np.arange(n).mean() / 30.0 * 1000 - 1
 
 
 def test_clean_window_option(tmp_path, walk_npz, capsys):
