@@ -50,6 +50,9 @@ class CleanOptions:
     #: the grounding's foot lock (``--foot-lock``): ``legs`` (leg IK onto one footprint per stance,
     #: the default), ``root`` (the whole body moved by the planted feet's slide) or ``off`` (no grounding)
     foot_lock: str = "legs"
+    #: ``--deterministic``: MuJoCo Warp's deterministic mode (``--backend warp`` only; the C MuJoCo
+    #: backend and Warp's CPU device reproduce their results without it)
+    deterministic: bool = False
     #: the input format (``--from``); None: detected per file
     from_format: str | None = None
 
@@ -181,6 +184,8 @@ def _projection_options(options: CleanOptions, in_format: str) -> dict[str, Any]
         extra["smooth_hz"] = options.smooth_hz
     if options.max_resets:
         extra["max_resets"] = options.max_resets
+    if options.deterministic:
+        extra["deterministic"] = True
     if options.foot_lock != "legs":  # the default grounding is project's own
         extra["ground"] = False if options.foot_lock == "off" else options.foot_lock
     extra.update(_gain_options(options, in_format))
@@ -290,7 +295,7 @@ def _settings(options: CleanOptions) -> dict[str, Any]:
     return {
         "method": options.method, "seed": options.seed, "backend": options.backend, "to": options.to,
         "window_s": options.window_s, "smooth_hz": options.smooth_hz, "keep_failed": options.keep_failed,
-        "gains": options.gains, "max_resets": options.max_resets, "foot_lock": options.foot_lock,
+        "gains": options.gains, "max_resets": options.max_resets, "foot_lock": options.foot_lock, "deterministic": options.deterministic,
         # how the input was read decides the output as much (--units mm vs auto moves it by metres)
         "from": options.from_format, "units": options.read.units, "up": options.read.up,
         "skeleton": options.read.skeleton, "mean": options.read.mean, "std": options.read.std,

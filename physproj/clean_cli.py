@@ -73,6 +73,13 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
         "each stance foot on one footprint, root and upper body untouched), root (moves the whole body by the planted "
         "feet's slide: drifts long mocap clips), off (no grounding: floor offset and skating tracked as they are)",
     )
+    c.add_argument(
+        "--deterministic", action="store_true",
+        help="--backend warp on a GPU: MuJoCo Warp's deterministic mode, so a rerun gives the same output bit for bit "
+        "(without it the GPU's atomics reorder sums: 256 identical walks ended up to 0.44 apart in qpos over 2 s on an "
+        "H200); its cost at large batches is unmeasured (mujoco-warp 4.0.0 failed at 1024 worlds). The C MuJoCo backend "
+        "and Warp's CPU device are reproducible without it",
+    )
     _add_read_options(c)
     c.set_defaults(func=cmd_clean)
 
@@ -119,6 +126,8 @@ def cmd_clean(a: argparse.Namespace) -> int:
         raise UsageError(f"--max-resets must be >= 0, got {a.max_resets}")
     if a.max_resets and a.method == "trajopt":
         raise UsageError("--max-resets works with the tracking methods, not --method trajopt (an optimum does not fall)")
+    if a.deterministic and a.backend != "warp":
+        raise UsageError("--deterministic is for --backend warp (the mujoco backend is deterministic already)")
     if a.backend == "warp":
         _warp_warnings_only()
     report = Path(a.report) if a.report else None
@@ -143,6 +152,7 @@ def cmd_clean(a: argparse.Namespace) -> int:
         batch=a.batch,
         max_resets=a.max_resets,
         foot_lock=a.foot_lock,
+        deterministic=a.deterministic,
         from_format=a.from_format,
     )
     summary = clean(

@@ -605,7 +605,10 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
             one that strayed least), or one of
             :data:`METHODS`: ``qp``, ``qp+mpc``, ``mpc``, ``pd``, ``trajopt``, ``trajopt+track``
             or the residual baseline ``pd+residual``.
-        seed: random seed (the result is deterministic for a given input and seed).
+        seed: random seed (the result is deterministic for a given input and seed; on the
+            ``warp`` backend's CUDA devices only with ``deterministic=True``, MuJoCo Warp's
+            deterministic mode, passed on to :func:`physproj.warp.track_batch_warp`: without it
+            the GPU's atomics reorder sums from run to run, docs/warp.md "Determinism").
         backend: ``mujoco`` (CPU, C MuJoCo) or ``warp`` (MuJoCo Warp, GPU or Warp's CPU device;
             methods ``qp`` (what ``auto`` runs there), ``pd``, ``pd+residual``; see docs/warp.md and
             :func:`physproj.warp.project_batch_warp` for whole batches).

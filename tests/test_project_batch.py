@@ -157,3 +157,32 @@ def test_clean_on_the_warp_backend_keeps_warps_log_out_of_the_output(tmp_path, c
     for stream in (p.stdout, p.stderr):
         assert "load on device" not in stream and "initialized:" not in stream, stream[:2000]
     assert p.stdout.splitlines() == [str(tmp_path / "o.npz")], p.stdout[:2000]
+
+
+def test_clean_deterministic_reaches_mujoco_warp(tmp_path, clips, monkeypatch, capsys):
+    """``--deterministic`` (``--backend warp``) reaches track_batch_warp, whose result records the
+    mode; on Warp's CPU device both modes write the same output to the bit (docs/warp.md). With
+    the mujoco backend the flag is refused: one line, exit 2, nothing written."""
+    from physproj.cli import main
+
+    seen: list[bool] = []
+    real = pw.track_batch_warp
+
+    def recorded(models, references, **kw):
+        out = real(models, references, **kw)
+        seen.extend(r.info["deterministic"] for r in out)
+        return out
+
+    monkeypatch.setattr(pw, "track_batch_warp", recorded)
+    f = tmp_path / "walk.npz"
+    save([clips[0]], f, "npz")
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    assert main(["clean", str(f), "-o", str(a), "--backend", "warp", "--method", "qp"]) == 0
+    assert main(["clean", str(f), "-o", str(b), "--backend", "warp", "--method", "qp", "--deterministic"]) == 0
+    assert seen == [False, True]
+    np.testing.assert_array_equal(np.load(a)["qpos"], np.load(b)["qpos"])
+    capsys.readouterr()
+    bad = tmp_path / "bad.npz"
+    assert main(["clean", str(f), "-o", str(bad), "--deterministic"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--deterministic is for --backend warp" in err[0] and not bad.exists()

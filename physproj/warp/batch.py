@@ -701,6 +701,7 @@ def track_batch_warp(
             info = {
                 "backend": "warp",
                 "device": dname,
+                "deterministic": bool(deterministic),
                 "kp": c.kp,
                 "kd": c.kd,
                 "setup_s": c.setup_s,
