@@ -333,6 +333,25 @@ def _manifest_line(rec: dict[str, Any], settings: dict[str, Any]) -> dict[str, A
 
 
 # --------------------------------------------------------------------------- engines
+def clip_line(r: dict[str, Any]) -> str:
+    """One clip's record in one line, how physical the result is included: frames tracked,
+    deviation from the input, the root residual and the unexplained force after (body weights)."""
+    state = "ok" if r.get("success") else f"FAILED ({r.get('error')})"
+    parts = [state, f"method={r.get('method')}"]
+    if r.get("frames"):
+        parts.append(f"frames {r.get('frames_tracked')}/{r.get('frames')}")
+    if r.get("deviation_mm") is not None:
+        parts.append(f"deviation {r['deviation_mm']:.0f} mm")
+    if r.get("residual_force_max") is not None:
+        parts.append(f"root residual {r['residual_force_max']:.3g} N")
+    after = r.get("after") or {}
+    if "unexplained_force" in after:
+        parts.append(f"unexplained force {after['unexplained_force']:.4f} BW (p95 {after.get('unexplained_force_p95', float('nan')):.4f})")
+    if r.get("wall_s") is not None:
+        parts.append(f"wall {r['wall_s']:.1f} s")
+    return ", ".join(parts)
+
+
 def _run_local(jobs: list[FileJob], options: CleanOptions, on_done: Callable[[FileJob, FileOutcome | BaseException], None]) -> None:
     if options.workers <= 1 or len(jobs) <= 1:
         for j in jobs:
@@ -520,8 +539,7 @@ def clean(
         records.extend(res.records)
         if log:
             for r in res.records:
-                state = "ok" if r.get("success") else f"FAILED ({r.get('error')})"
-                log(f"{job.input}[{r.get('index', 0)}]: {state} method={r.get('method')} wall={r.get('wall_s')}s")
+                log(f"{job.input}[{r.get('index', 0)}]: {clip_line(r)}")
 
     if options.engine == "ray":
         _run_ray(todo, options, on_done)

@@ -281,3 +281,18 @@ def test_clean_foot_lock_option(tmp_path, walk_npz, capsys):
 def _saved(path, motion):
     save([motion], path, "npz")
     return path
+
+
+def test_clean_log_line_says_how_physical(tmp_path, walk_npz):
+    """The per-clip line a terminal gets (``clean(log=...)``) carries the report's numbers: frames
+    tracked, deviation, the root residual (0 N: the default method) and the unexplained force."""
+    from physproj.clean import CleanOptions, clean
+
+    lines: list[str] = []
+    s = clean([walk_npz], tmp_path / "o.npz", CleanOptions(method="qp"), log=lines.append)
+    (r,) = s.records
+    (line,) = [x for x in lines if x.startswith(str(walk_npz))]
+    assert r["success"] and r["residual_force_max"] == 0.0
+    for part in (f"frames {r['frames_tracked']}/{r['frames']}", f"deviation {r['deviation_mm']:.0f} mm", "root residual 0 N",
+                 f"unexplained force {r['after']['unexplained_force']:.4f} BW (p95 {r['after']['unexplained_force_p95']:.4f})"):
+        assert part in line, (part, line)
