@@ -228,6 +228,13 @@ class PhysicsProjector:
 
         self.project = project
         self.kwargs = {"seed": seed} if method is None else {"method": method, "seed": seed}
+        if "ground" in inspect.signature(project).parameters:
+            try:  # generated motion's grounding (the root foot lock: 25 of the 64 samples tracked, 8 with the leg lock)
+                from physproj.projection import GENERATED_GROUND
+
+                self.kwargs["ground"] = GENERATED_GROUND
+            except ImportError:  # a physproj without it: its own default
+                pass
         if smooth_hz:
             self.kwargs["smooth_hz"] = smooth_hz
         if max_resets:
@@ -406,6 +413,7 @@ def main(argv=None) -> int:
         extra = f", gains=QPGains({', '.join(f'{k}={v:g}' for k, v in changed.items())})" if changed else ""
         extra += f", smooth_hz={args.smooth:g}" if args.smooth else ""
         extra += f", max_resets={args.max_resets}" if args.max_resets else ""
+        extra += f", ground={motion_projector.kwargs['ground']!r}" if "ground" in motion_projector.kwargs else ""
         proj_label = f"{project_name}(method={args.method or 'default'}, seed={args.seed}{extra})"
     else:
         motion_projector = None

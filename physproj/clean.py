@@ -47,9 +47,10 @@ class CleanOptions:
     gains: str = "auto"
     batch: int = 256
     max_resets: int = 0
-    #: the grounding's foot lock (``--foot-lock``): ``legs`` (leg IK onto one footprint per stance,
-    #: the default), ``root`` (the whole body moved by the planted feet's slide) or ``off`` (no grounding)
-    foot_lock: str = "legs"
+    #: the grounding's foot lock (``--foot-lock``): ``legs`` (leg IK onto one footprint per stance),
+    #: ``root`` (the whole body moved by the planted feet's slide), ``off`` (no grounding) or ``auto``
+    #: (the default: ``root`` for generated motion, :func:`resolve_foot_lock`, else ``legs``)
+    foot_lock: str = "auto"
     #: ``--deterministic``: MuJoCo Warp's deterministic mode (``--backend warp`` only; the C MuJoCo
     #: backend and Warp's CPU device reproduce their results without it)
     deterministic: bool = False
@@ -136,7 +137,7 @@ def plan_jobs(inputs: Sequence[str | Path], output: str | Path, options: CleanOp
 #: (the default: ``generated`` for the formats in :data:`GENERATED_FORMATS`, else ``mocap``)
 GAIN_PRESETS = ("auto", "mocap", "generated")
 #: ``--foot-lock`` choices: the grounding's foot locks (:data:`~physproj.preprocess.SKATE_LOCKS`) and ``off``
-FOOT_LOCKS = ("legs", "root", "off")
+FOOT_LOCKS = ("auto", "legs", "root", "off")
 #: input formats that hold generated motion by definition (an MDM ``results.npy`` is a sampler's
 #: output). Session 11, the 4 clips of the shared MDM results (method ``auto``): 3 tracked to the
 #: end with the generated gains, 0 with the mocap ones. ``hml-joints`` / ``hml263`` hold real
@@ -168,6 +169,19 @@ def resolve_gains(preset: str, in_format: str, method: str, backend: str = "mujo
     return "generated" if (in_format in GENERATED_FORMATS and tuned) else "mocap"
 
 
+def resolve_foot_lock(lock: str, in_format: str, gains: str = "auto") -> str:
+    """``legs``, ``root`` or ``off``: what ``--foot-lock lock`` means for an input of ``in_format``.
+    ``auto`` is :data:`physproj.projection.GENERATED_GROUND` (``root``) for generated motion (the
+    formats of :data:`GENERATED_FORMATS`, or any input with ``--gains generated``), else ``legs``."""
+    if lock != "auto":
+        return lock
+    if in_format in GENERATED_FORMATS or gains == "generated":
+        from .projection import GENERATED_GROUND
+
+        return GENERATED_GROUND
+    return "legs"
+
+
 def _gain_options(options: CleanOptions, in_format: str) -> dict[str, Any]:
     """The tracker options of ``options.gains`` for an input of ``in_format`` (none for
     ``mocap``, the defaults)."""
@@ -186,8 +200,9 @@ def _projection_options(options: CleanOptions, in_format: str) -> dict[str, Any]
         extra["max_resets"] = options.max_resets
     if options.deterministic:
         extra["deterministic"] = True
-    if options.foot_lock != "legs":  # the default grounding is project's own
-        extra["ground"] = False if options.foot_lock == "off" else options.foot_lock
+    lock = resolve_foot_lock(options.foot_lock, in_format, options.gains)
+    if lock != "legs":  # the leg lock is project's own default
+        extra["ground"] = False if lock == "off" else lock
     extra.update(_gain_options(options, in_format))
     return extra
 

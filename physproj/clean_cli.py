@@ -68,10 +68,11 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
         "failed (exit code 3), is written only with --keep-failed, and its report lists the reset frames",
     )
     c.add_argument(
-        "--foot-lock", default="legs", choices=FOOT_LOCKS,
-        help="how the reference's planted feet are stopped from sliding before tracking: legs (default: leg IK puts "
-        "each stance foot on one footprint, root and upper body untouched), root (moves the whole body by the planted "
-        "feet's slide: drifts long mocap clips), off (no grounding: floor offset and skating tracked as they are)",
+        "--foot-lock", default="auto", choices=FOOT_LOCKS,
+        help="how the reference's planted feet are stopped from sliding before tracking: legs (leg IK puts each stance "
+        "foot on one footprint, root and upper body untouched), root (moves the whole body by the planted feet's slide: "
+        "drifts long mocap clips, but removes a generated clip's glide), off (no grounding: floor offset and skating "
+        "tracked as they are), auto (default: root for MDM results.npy or --gains generated, legs otherwise)",
     )
     c.add_argument(
         "--deterministic", action="store_true",

@@ -319,6 +319,16 @@ def tracker_options(method: str, options: dict[str, Any]) -> dict[str, Any]:
 GAIN_METHODS = {"mujoco": ("auto", "qp", "qp+mpc", "trajopt+track"), "warp": ("auto", "qp")}
 
 
+#: The grounding's foot lock for generated motion (``project(ground=...)``; what the generated-motion
+#: projectors and ``physproj clean`` on generated inputs use): ``root``, the whole body moved by the
+#: planted feet's slide. A sampler's glide of the root over planted feet is itself the artifact;
+#: the leg lock (``True``, the default for mocap, whose root path is real) keeps the glide and makes
+#: the legs absorb it. Session 20, the 64 samples of ``examples/diffusion_physdiff.py --method qp``
+#: tracked to the end post hoc: 25 with ``root``, 8 with the leg lock (PhysDiff schedule 178 vs 202
+#: of 256 projections failed); the 26 shared MDM outputs of the sweep's set g: 2 and 2.
+GENERATED_GROUND = "root"
+
+
 def generated_gain_options(backend: str = "mujoco") -> dict[str, Any]:
     """The option of :func:`project` that selects :meth:`physproj.trackers.QPGains.generated`
     (the gains for generated motion): ``gains=`` for the CPU trackers, ``qp_options=`` for the

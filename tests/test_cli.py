@@ -162,8 +162,9 @@ def test_clean_window_option(tmp_path, walk_npz, capsys):
 
 
 def test_clean_gains_option(tmp_path, walk_npz, capsys):
-    """``--gains generated`` reaches the QP (the output is project()'s with QPGains.generated(),
-    not the default one's); a method it does not tune is one line, exit 2, nothing written."""
+    """``--gains generated`` reaches the QP (the output is project()'s with QPGains.generated()
+    and, through ``--foot-lock auto``, generated motion's root foot lock; not the default one's); a
+    method it does not tune is one line, exit 2, nothing written."""
     from physproj.io import load
     from physproj.projection import project
     from physproj.trackers import QPGains
@@ -171,7 +172,7 @@ def test_clean_gains_option(tmp_path, walk_npz, capsys):
     g = tmp_path / "g.npz"
     assert main(["clean", str(walk_npz), "-o", str(g), "--method", "qp", "--gains", "generated"]) == 0
     m = load(walk_npz)[0]
-    want = project(m, method="qp", metrics=False, gains=QPGains.generated())
+    want = project(m, method="qp", metrics=False, gains=QPGains.generated(), ground="root")
     mocap = project(m, method="qp", metrics=False)
     q = np.load(g)["qpos"]
     np.testing.assert_allclose(q, want.qpos, atol=1e-9)
@@ -195,6 +196,11 @@ def test_clean_gains_auto_follows_the_input_format(tmp_path, shared_data, walk_n
     assert resolve_gains("auto", "mdm", "auto") == "generated"
     assert resolve_gains("auto", "mdm", "pd") == "mocap"  # pd has no QP gains to tune
     assert resolve_gains("auto", "bvh", "qp") == "mocap" and resolve_gains("mocap", "mdm", "qp") == "mocap"
+    from physproj.clean import resolve_foot_lock
+    from physproj.projection import GENERATED_GROUND
+
+    assert GENERATED_GROUND == "root" and resolve_foot_lock("auto", "mdm") == "root" == resolve_foot_lock("auto", "bvh", "generated")
+    assert resolve_foot_lock("auto", "bvh") == "legs" and resolve_foot_lock("legs", "mdm") == "legs"
     src = load(shared_data / "mdm" / "results" / "running_in_circle.npy")[0].slice(0, 20)  # 1 s
     res = tmp_path / "results.npy"
     res.write_bytes(dump([src], res, "mdm")[res])
@@ -259,7 +265,7 @@ def test_clean_foot_lock_option(tmp_path, walk_npz, capsys):
     from physproj.preprocess import SKATE_LOCKS
     from physproj.projection import project
 
-    assert FOOT_LOCKS == (*SKATE_LOCKS, "off")
+    assert FOOT_LOCKS == ("auto", *SKATE_LOCKS, "off")
     motion = load(walk_npz)[0]
     out = {}
     for lock, ground in (("legs", True), ("root", "root"), ("off", False)):

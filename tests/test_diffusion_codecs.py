@@ -249,8 +249,9 @@ def test_mdm_denoised_fn_in_a_guided_diffusion_loop():
 
 def test_project_each_uses_the_generated_motion_gains():
     """``project_each`` is made for a sampler's output: the QP methods get
-    ``QPGains.generated()`` unless ``gains=`` is given (the same motion as project() with those
-    gains, and not the one with the mocap defaults: the preset changes the result)."""
+    ``QPGains.generated()`` unless ``gains=`` is given, and every method generated motion's root
+    foot lock unless ``ground=`` is (the same motion as project() with those options, and not the
+    one with the mocap defaults: the preset changes the result)."""
     import physproj
     from physproj.diffusion.codecs import project_each
     from physproj.procedural import generate
@@ -258,12 +259,14 @@ def test_project_each_uses_the_generated_motion_gains():
 
     m = generate("walk", duration=1.0).motion
     got = project_each(method="qp")([m])[0].positions
-    want = physproj.project(m, method="qp", metrics=False, gains=QPGains.generated()).motion.positions
+    want = physproj.project(m, method="qp", metrics=False, gains=QPGains.generated(), ground="root").motion.positions
     mocap = physproj.project(m, method="qp", metrics=False).motion.positions
     np.testing.assert_array_equal(got, want)
     assert np.abs(got - mocap).max() > 1e-3
-    explicit = project_each(method="qp", gains=QPGains())([m])[0].positions
+    explicit = project_each(method="qp", gains=QPGains(), ground=True)([m])[0].positions
     np.testing.assert_array_equal(explicit, mocap)
+    root = project_each(method="qp", gains=QPGains())([m])[0].positions  # the gains alone: still the root lock
+    np.testing.assert_array_equal(root, physproj.project(m, method="qp", metrics=False, ground="root").motion.positions)
 
 
 def test_project_each_passes_max_resets_and_covers_every_frame():

@@ -296,7 +296,7 @@ def test_ddim_hook_projects_batch_like_cpu_project(mdm_joint_batch):
     assert y.shape == x.shape and y.dtype == x.dtype
     assert mp.calls == 1 and mp.clips == 2 and mp.failures == 0
     for m, o in zip(codec.decode(x), codec.decode(y)):
-        cpu = physproj.project(m, method="pd", metrics=False)
+        cpu = physproj.project(m, method="pd", metrics=False, ground=mp.ground)  # the projector's grounding (root lock)
         assert cpu.success and cpu.motion.num_frames == o.num_frames
         e = np.linalg.norm(cpu.motion.positions - o.positions, axis=-1)
         assert e.mean() < 2e-3 and e.max() < 10e-3, (e.mean(), e.max())

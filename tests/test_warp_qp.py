@@ -590,14 +590,14 @@ def test_hull_filter_selects_the_cpu_hull_vertices():
 def test_project_each_on_the_warp_backend_uses_the_generated_gains():
     """``project_each(backend="warp")`` selects the generated-motion preset through the Warp QP's
     ``qp_options`` (the CPU trackers' ``gains=`` is not a Warp option): the same output as passing
-    ``QPOptions(gains=QPGains.generated())`` by hand."""
+    ``QPOptions(gains=QPGains.generated())`` and generated motion's root foot lock by hand."""
     import physproj
     from physproj.diffusion.codecs import project_each
 
     m = generate("walk", duration=0.3).motion
     got = project_each(method="qp", backend="warp", device=DEV)([m])[0].positions
     want = physproj.project(m, method="qp", backend="warp", device=DEV, metrics=False,
-                            qp_options=QPOptions(gains=QPGains.generated())).motion.positions
+                            qp_options=QPOptions(gains=QPGains.generated()), ground="root").motion.positions
     if wp.get_device(DEV).is_cuda:  # MuJoCo Warp's atomics: two runs differ slightly (H100: 1.4e-6 m)
         np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-4)
     else:
@@ -698,7 +698,10 @@ def test_ddim_hook_projects_batch_with_the_warp_qp(mdm_joint_batch):
 
     x = mdm_joint_batch
     codec = JointPositionCodec()
-    mp = WarpMotionProjector(device=DEV, ground="root")
+    from physproj.projection import GENERATED_GROUND
+
+    assert WarpMotionProjector().ground == GENERATED_GROUND  # generated motion's foot lock by default
+    mp = WarpMotionProjector(device=DEV)
     assert mp.method == "qp"
     y = MotionTensorProjector(codec, mp)(x, 10)
     assert y.shape == x.shape and y.dtype == x.dtype

@@ -490,13 +490,17 @@ def project_each(**project_kwargs: Any) -> MotionProjector:
     :meth:`physproj.trackers.QPGains.generated` (27 of 64 diffusion samples tracked against 9 with
     the mocap defaults, ``examples/diffusion_physdiff.py``).
 
+    Its grounding is :data:`physproj.projection.GENERATED_GROUND` (the root foot lock) unless
+    ``ground=`` is given: 25 of those 64 samples tracked with it, 8 with the leg lock.
+
     A projection that fails returns the frames tracked before the failure (the sampler's tensor
     keeps its own frames past them). ``max_resets=N`` is a reset-on-fall fail-safe instead: the humanoid
     is put back on the clip and goes on, so every frame is projected, physical only between the
     resets (:func:`physproj.project`)."""
-    from ..projection import generated_gain_options
+    from ..projection import GENERATED_GROUND, generated_gain_options
 
     kwargs = dict(project_kwargs)
+    kwargs.setdefault("ground", GENERATED_GROUND)
     backend = kwargs.get("backend", "mujoco")
     qp_methods = ("auto", "qp") if backend == "warp" else ("auto", "qp", "qp+mpc")
     if kwargs.get("method", "auto") in qp_methods and "gains" not in kwargs and "qp_options" not in kwargs:

@@ -184,7 +184,9 @@ class WarpMotionProjector:
 
     method: str = "qp"
     device: Any = None
-    ground: bool | str = True
+    #: the grounding (``project``'s ``ground``); generated motion's default, the root foot lock
+    #: (:data:`physproj.projection.GENERATED_GROUND`)
+    ground: bool | str = "root"
     workers: int = 1
     options: dict[str, Any] = field(default_factory=dict)
     max_resets: int = 0
