@@ -148,7 +148,9 @@ def main() -> int:
     ap.add_argument("--options", nargs="*", default=[], metavar="NAME=VALUE", help="other tracker keyword arguments (ctrl_every, mu_scale, contact_tol; on the warp backend any QPOptions field)")
     ap.add_argument("--only", default="", metavar="SUBSTRING", help="only the set's clips whose file name contains this (e.g. _run_)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    ap.add_argument("--ground", default="legs", choices=("legs", "root", "off"), help="the reference's grounding: the leg-IK foot lock (default), the root foot lock of sessions 1-18, none")
+    ap.add_argument("--ground", default="auto", choices=("auto", "legs", "root", "off"),
+                    help="the reference's grounding: the leg-IK foot lock, the root foot lock of sessions 1-18, none, "
+                    "or auto (default: as physproj clean, root for set g's generated clips, legs for the rest)")
     ap.add_argument("--feasibility", action="store_true", help="print the contact feasibility of each clip's grounded reference instead of tracking")
     ap.add_argument("--backend", default="mujoco", choices=("mujoco", "warp"), help="warp: MuJoCo Warp on Warp's CPU device, one clip per call (no re-planning)")
     a = ap.parse_args()
@@ -166,13 +168,14 @@ def main() -> int:
         print(f"set {a.set}: reference unexplained force mean {sum(r[1] for r in feas) / n:.3f}, torque mean {sum(r[3] for r in feas) / n:.3f} body weights")
         return 0
     with Pool(a.workers) as pool:
-        ground = {"legs": True, "root": "root", "off": False}[a.ground]
+        lock = ("root" if a.set == "g" else "legs") if a.ground == "auto" else a.ground
+        ground = {"legs": True, "root": "root", "off": False}[lock]
         res = pool.map(_one, [(f, gains, weights, extra, a.method, a.seconds, a.backend, a.set == "g", ground) for f in files], chunksize=1)
     for name, ok, frac, dev, wall, why in res:
         print(f"{name[:45]:45s} {'ok' if ok else '--'} {frac:.2f} {dev:6.0f} mm {wall:5.1f} s  {'' if ok else why[:80]}")
     ok = [r for r in res if r[1]]
     dev = sum(r[3] for r in ok) / max(len(ok), 1)
-    print(f"set {a.set}, ground {a.ground}, method {a.method}, backend {a.backend}, gains {('generated ' if a.set == 'g' else '') + str(gains or 'default')}, weights {weights or 'default'}, options {extra or 'default'}: "
+    print(f"set {a.set}, ground {lock}, method {a.method}, backend {a.backend}, gains {('generated ' if a.set == 'g' else '') + str(gains or 'default')}, weights {weights or 'default'}, options {extra or 'default'}: "
           f"{len(ok)}/{len(res)} tracked to the end, mean tracked fraction {sum(r[2] for r in res) / len(res):.3f}, "
           f"mean deviation of the tracked {dev:.0f} mm")
     return 0
