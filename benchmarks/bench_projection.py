@@ -48,6 +48,14 @@ def bare_sim_seconds(model: mujoco.MjModel, qpos0: np.ndarray, steps: int) -> fl
     return time.perf_counter() - t0
 
 
+def clean_presets(path: Path, method: str) -> dict:
+    """The project() options `physproj clean` adds for this file's format (its --gains / --foot-lock auto)."""
+    from physproj.clean import CleanOptions, _projection_options
+    from physproj.io import detect_format
+
+    return _projection_options(CleanOptions(method=method), detect_format(path))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--per-set", type=int, default=3, help="clips per set (first N, sorted)")
@@ -56,6 +64,9 @@ def main() -> int:
     ap.add_argument("--method", default="auto")
     ap.add_argument("--out", default=None)
     ap.add_argument("--gains", nargs="*", default=[], metavar="NAME=VALUE", help="QPGains fields for the QP tracker (e.g. a same-run baseline of a gain)")
+    ap.add_argument("--as-clean", action="store_true",
+                    help="each file with the presets `physproj clean` picks for its format (--gains auto, --foot-lock auto: "
+                    "generated gains and the root foot lock for MDM results.npy) instead of project()'s defaults")
     a = ap.parse_args()
     if not DATA.is_dir():
         print(f"{DATA} not found: shared data absent; nothing to benchmark")
@@ -65,6 +76,8 @@ def main() -> int:
     from physproj.projection import project
     from physproj.trackers.qp import QPGains
 
+    if a.gains and a.as_clean:
+        ap.error("--gains and --as-clean both set the QP gains; give one")
     gains = {k: float(v) for k, v in (g.split("=", 1) for g in a.gains)}
     opts = {"gains": QPGains(**gains)} if gains else {}
 
@@ -77,7 +90,7 @@ def main() -> int:
             for m in load(f)[:1]:
                 n = min(m.num_frames, int(a.max_seconds * m.fps))
                 m = m.slice(0, n) if n < m.num_frames else m
-                r = project(m, method=a.method, **opts)
+                r = project(m, method=a.method, **opts, **(clean_presets(f, a.method) if a.as_clean else {}))
                 model = mujoco.MjModel.from_xml_string(r.motion.mjcf)
                 steps = r.qpos.shape[0]
                 bare = bare_sim_seconds(model, r.qpos[0], steps)
@@ -119,7 +132,7 @@ def main() -> int:
     head = (
         f"# Projection benchmark\n\nDate: {datetime.date.today()}  \nMachine: {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, Python {platform.python_version()}, mujoco {mujoco.__version__}  \n"
-        f"Method: `{a.method}`{f', QPGains {gains}' if gains else ''}; first {a.per_set} clips per set, trimmed to {a.max_seconds:g} s; one process, one core.\n\n"
+        f"Method: `{a.method}`{f', QPGains {gains}' if gains else ''}{', presets as `physproj clean` (--as-clean)' if a.as_clean else ''}; first {a.per_set} clips per set, trimmed to {a.max_seconds:g} s; one process, one core.\n\n"
         "Columns: success = tracked to the end without a fall; deviation = MPJPE to the input (mm); joint metrics (mm) "
         "and unexplained force (fraction of body weight) before -> after; wall s per clip-second (whole projection: "
         "humanoid, IK, tracking attempts; metrics excluded); tracking time over a bare `mj_step` simulation of the same "
