@@ -50,10 +50,10 @@ def bare_sim_seconds(model: mujoco.MjModel, qpos0: np.ndarray, steps: int) -> fl
 
 def clean_presets(path: Path, method: str) -> dict:
     """The project() options `physproj clean` adds for this file's format (its --gains / --foot-lock auto)."""
-    from physproj.clean import CleanOptions, _projection_options
+    from physproj.clean import CleanOptions, projection_options
     from physproj.io import detect_format
 
-    return _projection_options(CleanOptions(method=method), detect_format(path))
+    return projection_options(CleanOptions(method=method), detect_format(path))
 
 
 def main() -> int:

@@ -169,7 +169,7 @@ def main() -> int:
         return 0
     with Pool(a.workers) as pool:
         lock = ("root" if a.set == "g" else "legs") if a.ground == "auto" else a.ground
-        ground = {"legs": True, "root": "root", "off": False}[lock]
+        ground = False if lock == "off" else lock  # project's ground takes the lock names
         res = pool.map(_one, [(f, gains, weights, extra, a.method, a.seconds, a.backend, a.set == "g", ground) for f in files], chunksize=1)
     for name, ok, frac, dev, wall, why in res:
         print(f"{name[:45]:45s} {'ok' if ok else '--'} {frac:.2f} {dev:6.0f} mm {wall:5.1f} s  {'' if ok else why[:80]}")

@@ -136,7 +136,8 @@ def plan_jobs(inputs: Sequence[str | Path], output: str | Path, options: CleanOp
 #: ``generated`` (:meth:`~physproj.trackers.QPGains.generated`, for diffusion output) or ``auto``
 #: (the default: ``generated`` for the formats in :data:`GENERATED_FORMATS`, else ``mocap``)
 GAIN_PRESETS = ("auto", "mocap", "generated")
-#: ``--foot-lock`` choices: the grounding's foot locks (:data:`~physproj.preprocess.SKATE_LOCKS`) and ``off``
+#: ``--foot-lock`` choices: ``auto`` (:func:`resolve_foot_lock`), the grounding's foot locks
+#: (:data:`~physproj.preprocess.SKATE_LOCKS`) and ``off``
 FOOT_LOCKS = ("auto", "legs", "root", "off")
 #: input formats that hold generated motion by definition (an MDM ``results.npy`` is a sampler's
 #: output). Session 11, the 4 clips of the shared MDM results (method ``auto``): 3 tracked to the
@@ -192,7 +193,9 @@ def _gain_options(options: CleanOptions, in_format: str) -> dict[str, Any]:
     return generated_gain_options(options.backend)
 
 
-def _projection_options(options: CleanOptions, in_format: str) -> dict[str, Any]:
+def projection_options(options: CleanOptions, in_format: str) -> dict[str, Any]:
+    """The keyword arguments ``project`` / ``project_batch`` get for an input of ``in_format``
+    beyond method, seed and backend (window, smoothing, resets, determinism, grounding, gains)."""
     extra: dict[str, Any] = {} if options.window_s is None else {"window_s": options.window_s}
     if options.smooth_hz:
         extra["smooth_hz"] = options.smooth_hz
@@ -210,7 +213,7 @@ def _projection_options(options: CleanOptions, in_format: str) -> dict[str, Any]
 def _project_clip(motion: Any, options: CleanOptions, in_format: str) -> Any:
     from .projection import project
 
-    return project(motion, method=options.method, seed=options.seed, backend=options.backend, **_projection_options(options, in_format))
+    return project(motion, method=options.method, seed=options.seed, backend=options.backend, **projection_options(options, in_format))
 
 
 def run_job(job: FileJob, options: CleanOptions) -> FileOutcome:
@@ -417,7 +420,7 @@ def _run_warp(
             log(f"warp: tracking {n} clip{'s' * (n != 1)} of {k} file{'s' * (k != 1)} in one run")
         try:
             results = project_batch(
-                motions, method=options.method, seed=options.seed, backend="warp", workers=options.workers, **_projection_options(options, fmt)
+                motions, method=options.method, seed=options.seed, backend="warp", workers=options.workers, **projection_options(options, fmt)
             )
         except PhysProjError as e:
             if len(batch) == 1:

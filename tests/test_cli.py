@@ -273,7 +273,7 @@ def test_clean_foot_lock_option(tmp_path, walk_npz, capsys):
         assert main(["clean", str(walk_npz), "-o", str(o), "--method", "qp", "--foot-lock", lock]) == 0
         out[lock] = np.load(o)["qpos"]
         api = project(motion, "qp", ground=ground).motion
-        np.testing.assert_array_equal(out[lock], np.load(_saved(tmp_path / f"api_{lock}.npz", api))["qpos"])
+        np.testing.assert_array_equal(out[lock], np.load(save([api], tmp_path / f"api_{lock}.npz", "npz")[0])["qpos"])
     assert np.abs(out["legs"] - out["root"]).max() > 1e-3 and np.abs(out["legs"] - out["off"]).max() > 1e-3
     capsys.readouterr()
     bad = tmp_path / "bad.npz"
@@ -282,11 +282,6 @@ def test_clean_foot_lock_option(tmp_path, walk_npz, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "foot-lock" in err[0] and "legs" in err[0] and not bad.exists()
-
-
-def _saved(path, motion):
-    save([motion], path, "npz")
-    return path
 
 
 def test_clean_log_line_says_how_physical(tmp_path, walk_npz):
