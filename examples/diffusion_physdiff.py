@@ -71,6 +71,9 @@ def parse_args(argv=None):
                     help="reset-on-fall fail-safe: where the humanoid falls, put it back on the clip and go on, up to N times "
                          "per projection (physproj.project's max_resets; 0: off, a failed projection keeps the unprojected clip)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--save-samples", type=Path, default=None, metavar="DIR",
+                    help="also write the unprojected samples that get projected (the first --projected-samples) as "
+                    "DIR/sample_NNN.npz, e.g. for `physproj clean DIR --gains generated`")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: on a shared 2-core machine more threads oversubscribe and run slower)")
     ap.add_argument("--stand-in", choices=["floor-snap"], default=None, help="replace the physics projection by a kinematic stand-in (NOT physics), to exercise the plumbing")
     ap.add_argument("--retrain", action="store_true", help="ignore cached weights")
@@ -432,6 +435,13 @@ def main(argv=None) -> int:
     t_plain = time.time() - t0
     plain = [m.positions for m in codec.decode(x_plain)]
     log(f"sampled {args.num_samples} clips without projection in {t_plain:.1f} s")
+    if args.save_samples is not None:
+        from physproj.io import save
+
+        args.save_samples.mkdir(parents=True, exist_ok=True)
+        for k, m in enumerate(codec.decode(x_plain[:args.projected_samples])):
+            save([m], args.save_samples / f"sample_{k:03d}.npz")
+        log(f"wrote the first {args.projected_samples} unprojected samples to {args.save_samples}")
 
     results = {}
     failed = {}

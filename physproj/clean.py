@@ -51,7 +51,8 @@ class CleanOptions:
     #: ``root`` (the whole body moved by the planted feet's slide), ``off`` (no grounding) or ``auto``
     #: (the default: ``root`` for generated motion, :func:`resolve_foot_lock`, else ``legs``)
     foot_lock: str = "auto"
-    #: ``--deterministic``: MuJoCo Warp's deterministic mode (``--backend warp`` only; the C MuJoCo
+    #: ``--deterministic``: MuJoCo Warp's ``opt.deterministic`` (``--backend warp`` only; on CUDA it
+    #: does not make runs reproducible with mujoco-warp 4.0.0, see track_batch_warp; the C MuJoCo
     #: backend and Warp's CPU device reproduce their results without it)
     deterministic: bool = False
     #: the input format (``--from``); None: detected per file

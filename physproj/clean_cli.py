@@ -76,10 +76,10 @@ def add_clean_parser(sub: argparse._SubParsersAction) -> None:
     )
     c.add_argument(
         "--deterministic", action="store_true",
-        help="--backend warp on a GPU: MuJoCo Warp's deterministic mode, so a rerun gives the same output bit for bit "
-        "(without it the GPU's atomics reorder sums: 256 identical walks ended up to 0.44 apart in qpos over 2 s on an "
-        "H200); its cost at large batches is unmeasured (mujoco-warp 4.0.0 failed at 1024 worlds). The C MuJoCo backend "
-        "and Warp's CPU device are reproducible without it",
+        help="--backend warp: MuJoCo Warp's opt.deterministic (order-invariant float sums). It does not make a GPU run "
+        "reproducible: mujoco-warp 4.0.0 still orders contacts and constraint rows as the GPU's atomics land (256 identical "
+        "2 s walks ended 0.49 apart in qpos with it, 0.57 without, on an H200) and the step loop took 5.4x as long. "
+        "The C MuJoCo backend (the default) and Warp's CPU device are reproducible bit for bit without it",
     )
     _add_read_options(c)
     c.set_defaults(func=cmd_clean)

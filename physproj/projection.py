@@ -615,10 +615,11 @@ def project(motion: Motion, method: str = "auto", *, seed: int = 0, backend: str
             one that strayed least), or one of
             :data:`METHODS`: ``qp``, ``qp+mpc``, ``mpc``, ``pd``, ``trajopt``, ``trajopt+track``
             or the residual baseline ``pd+residual``.
-        seed: random seed (the result is deterministic for a given input and seed; on the
-            ``warp`` backend's CUDA devices only with ``deterministic=True``, MuJoCo Warp's
-            deterministic mode, passed on to :func:`physproj.warp.track_batch_warp`: without it
-            the GPU's atomics reorder sums from run to run, docs/warp.md "Determinism").
+        seed: random seed (the result is deterministic for a given input and seed on the
+            ``mujoco`` backend and on Warp's CPU device; NOT on the ``warp`` backend's CUDA
+            devices, with or without ``deterministic=True``: mujoco-warp 4.0.0 orders contacts and
+            constraint rows as the GPU's atomics land, docs/warp.md "Determinism" and
+            :func:`physproj.warp.track_batch_warp`).
         backend: ``mujoco`` (CPU, C MuJoCo) or ``warp`` (MuJoCo Warp, GPU or Warp's CPU device;
             methods ``qp`` (what ``auto`` runs there), ``pd``, ``pd+residual``; see docs/warp.md and
             :func:`physproj.warp.project_batch_warp` for whole batches).

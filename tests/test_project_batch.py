@@ -161,8 +161,10 @@ def test_clean_on_the_warp_backend_keeps_warps_log_out_of_the_output(tmp_path, c
 
 def test_clean_deterministic_reaches_mujoco_warp(tmp_path, clips, monkeypatch, capsys):
     """``--deterministic`` (``--backend warp``) reaches track_batch_warp, whose result records the
-    mode; on Warp's CPU device both modes write the same output to the bit (docs/warp.md). With
-    the mujoco backend the flag is refused: one line, exit 2, nothing written."""
+    mode; on Warp's CPU device each mode reproduces its output to the bit, and the two agree to
+    round-off at the start (the mode's dense Jacobian sums in another order; a walk's contacts then
+    amplify it, docs/warp.md). With the mujoco backend the flag is refused: one line, exit 2,
+    nothing written."""
     from physproj.cli import main
 
     seen: list[bool] = []
@@ -176,11 +178,16 @@ def test_clean_deterministic_reaches_mujoco_warp(tmp_path, clips, monkeypatch, c
     monkeypatch.setattr(pw, "track_batch_warp", recorded)
     f = tmp_path / "walk.npz"
     save([clips[0]], f, "npz")
-    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    a, b, c = tmp_path / "a.npz", tmp_path / "b.npz", tmp_path / "c.npz"
     assert main(["clean", str(f), "-o", str(a), "--backend", "warp", "--method", "qp"]) == 0
     assert main(["clean", str(f), "-o", str(b), "--backend", "warp", "--method", "qp", "--deterministic"]) == 0
-    assert seen == [False, True]
-    np.testing.assert_array_equal(np.load(a)["qpos"], np.load(b)["qpos"])
+    assert main(["clean", str(f), "-o", str(c), "--backend", "warp", "--method", "qp", "--deterministic"]) == 0
+    assert seen == [False, True, True]
+    np.testing.assert_array_equal(np.load(b)["qpos"], np.load(c)["qpos"])
+    qa, qb = np.load(a)["qpos"], np.load(b)["qpos"]
+    assert qa.shape == qb.shape
+    np.testing.assert_array_equal(qa[0], qb[0])
+    assert 0 < np.abs(qa[1:3] - qb[1:3]).max() < 1e-6
     capsys.readouterr()
     bad = tmp_path / "bad.npz"
     assert main(["clean", str(f), "-o", str(bad), "--deterministic"]) == 2

@@ -42,7 +42,7 @@ from physproj.procedural import generate  # noqa: E402
 from physproj.trackers import FailureCriteria, Reference, track_pd  # noqa: E402
 from physproj.warp import project_batch_warp, track_batch_warp  # noqa: E402
 from physproj.warp import _kernels as K  # noqa: E402
-from physproj.warp.backend import make_batch_data, put_batched_model, structure_key  # noqa: E402
+from physproj.warp.backend import dense_jacobian, make_batch_data, put_batched_model, structure_key  # noqa: E402
 from physproj.warp.batch import _pd_default, _prepare  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
@@ -81,10 +81,17 @@ def test_batched_model_matches_per_model(clips):
                     np.testing.assert_array_equal(getattr(M, f).numpy()[k], getattr(Mk, f).numpy()[0], err_msg=f)
 
 
-def test_step_matches_c_mujoco(clips):
+@pytest.mark.parametrize("dense", [False, True], ids=["model-jacobian", "dense-jacobian"])
+def test_step_matches_c_mujoco(clips, dense):
     """Two humanoids in one batched Model, 20 steps from the CPU tracker's state at step 100 with
-    its ctrl: each world follows C MuJoCo's mj_step of its own model."""
+    its ctrl: each world follows C MuJoCo's mj_step of its own model. ``dense``: the device model
+    takes :func:`dense_jacobian` (what ``deterministic=True`` uses), the C reference the models'
+    own (AUTO: MuJoCo Warp goes sparse past nv 32), and the input models are left as they were."""
     models = [c[1].model for c in clips]
+    dev_models = [dense_jacobian(m) for m in models] if dense else models
+    if dense:
+        assert all(m.opt.jacobian == mujoco.mjtJacobian.mjJAC_AUTO for m in models)
+        assert all(d.opt.jacobian == mujoco.mjtJacobian.mjJAC_DENSE and d is not m for d, m in zip(dev_models, models))
     trs = [c[3] for c in clips]
     S, n = 100, 20
     ds = []
@@ -93,8 +100,8 @@ def test_step_matches_c_mujoco(clips):
         d.qpos[:], d.qvel[:] = tr.qpos[S], tr.qvel[S]
         ds.append(d)
     with wp.ScopedDevice(DEV):
-        M, _ = put_batched_model(models)
-        D = make_batch_data(models[0], 2)
+        M, _ = put_batched_model(dev_models)
+        D = make_batch_data(dev_models[0], 2)
         D.qpos.assign(np.stack([t.qpos[S] for t in trs]).astype(np.float32))
         D.qvel.assign(np.stack([t.qvel[S] for t in trs]).astype(np.float32))
         ncon = 0

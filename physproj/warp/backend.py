@@ -34,6 +34,7 @@ and the state is reset afterwards. On the CPU device the kernels are launched st
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 from collections.abc import Callable, Sequence
@@ -54,6 +55,7 @@ __all__ = [
     "structure_key",
     "group_by_structure",
     "put_batched_model",
+    "dense_jacobian",
     "make_batch_data",
     "StepLoop",
 ]
@@ -140,6 +142,22 @@ def group_by_structure(models: Sequence[mujoco.MjModel]) -> list[list[int]]:
             k = keys[id(m)] = structure_key(m)
         groups.setdefault(k, []).append(i)
     return list(groups.values())
+
+
+def dense_jacobian(model: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of ``model`` with ``opt.jacobian = mjJAC_DENSE`` (``model`` itself is not changed).
+
+    Why: for ``nv > 32`` MuJoCo Warp picks its sparse path, whose deterministic mode sorts every
+    atomic contribution to the Newton Hessian (``nworld * njmax * nv (nv + 1) / 2`` records); for
+    this humanoid (nv 66, njmax 128) the sort's workspace passes Warp's 32-bit array limit at 256
+    worlds (3.8e9 bytes, measured on an H200). The dense path builds the Hessian with tiled
+    products, no atomics. C MuJoCo's results do not depend on the choice beyond round-off.
+    """
+    if model.opt.jacobian == mujoco.mjtJacobian.mjJAC_DENSE:
+        return model
+    out = copy.copy(model)
+    out.opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
+    return out
 
 
 def put_batched_model(models: Sequence[mujoco.MjModel]) -> tuple[Any, tuple[str, ...]]:

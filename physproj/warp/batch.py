@@ -308,7 +308,7 @@ def _run_group(
     import mujoco_warp as mjw
     import warp as wp
 
-    from .backend import StepLoop, make_batch_data, put_batched_model
+    from .backend import StepLoop, dense_jacobian, make_batch_data, put_batched_model
 
     tim: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -321,7 +321,12 @@ def _run_group(
     every = int(criteria.check_every)
     f32 = np.float32
     with wp.ScopedDevice(device):
-        dm, batched = put_batched_model([clips[r].model for r in world_rows])
+        models = [clips[r].model for r in world_rows]
+        if deterministic:  # the sparse path's deterministic sort outgrows Warp's arrays (dense_jacobian)
+            dense = {id(m): dense_jacobian(m) for m in models}
+            models = [dense[id(m)] for m in models]
+            mjm = models[0]
+        dm, batched = put_batched_model(models)
         dm.opt.warn_overflow = 0  # overflow is reported per world by the monitor instead
         # MuJoCo Warp's own switch (track_batch_warp's docstring says what it costs)
         dm.opt.deterministic = bool(deterministic)
@@ -599,17 +604,19 @@ def track_batch_warp(
             heading and moved on the floor to where it stands and goes on, as
             :func:`physproj.projection.track_with_replanning` does, but in one continuous
             simulation. ``info["replans"]``.
-        deterministic: MuJoCo Warp's deterministic mode (``opt.deterministic``: contacts sorted
-            after the narrow phase, canonical constraint rows, order-invariant reductions). Off
-            (the default), a CUDA run accumulates in the order the GPU's atomics land: measured
-            on an H200 (benchmarks/results/warp_h100.md), 64 worlds holding the same 2 s walk
-            differed by 3.7e-9 in qpos after one step and 1.6e-5 over the clip (a rerun likewise),
-            and in a 10 s QP walk by the outcome (29 of 32 identical worlds tracked to the end).
-            On, with mujoco-warp 4.0.0 on the same GPU, the bare step at 1024 worlds failed: its
-            order-invariant reductions asked for an 11 GB workspace (beyond a 32-bit array);
-            smaller batches were not measured, hence opt-in. Physproj's own kernels are
-            order-invariant either way; on Warp's CPU device both modes give identical,
-            reproducible results.
+        deterministic: MuJoCo Warp's ``opt.deterministic`` (order-invariant float atomics; the
+            device model then takes the dense Jacobian, :func:`~physproj.warp.backend.dense_jacobian`,
+            whose sparse-path workspace failed past ~128 worlds). It does NOT make a CUDA run
+            reproducible with mujoco-warp 4.0.0: its contact sort and canonical constraint-row
+            order are unimplemented there (``collision_driver._sort_contacts`` and
+            ``constraint._sort_constraints`` are no-ops), so contacts and their constraint rows
+            come in the order the GPU's atomics land. Measured on an H200 (docs/warp.md,
+            Determinism; ``benchmarks/probe_determinism.py``): 8 identical worlds of a QP walk
+            agree bit for bit until the contact set changes (step 65; ``pd``: step 14) and then
+            part as without the mode; 256 identical 2 s QP walks end 0.49 apart in qpos (0.57
+            without the mode), a rerun 0.43 from the first run, and the step loop takes 5.4x as
+            long. Off by default for that reason. Physproj's own kernels are order-invariant
+            either way; on Warp's CPU device both modes give identical, reproducible results.
 
     Returns:
         One :class:`~physproj.trackers.TrackResult` per input, in order, with ``info["backend"]
