@@ -516,9 +516,24 @@ def _perp(d: np.ndarray) -> np.ndarray:
 
 
 def _rest_foot_axes(plan: anth.BodyPlan, sk: Skeleton, leg: anth.Limb) -> tuple[np.ndarray, np.ndarray]:
-    """Down and forward of a foot frame without data: the rest pose's, turned into standing if needed."""
+    """Down and forward of a foot frame without data: the rest pose's, turned into standing if needed.
+
+    A standing rest pose's feet take the leg's own rest direction (hip to ankle) as down, not the
+    body plan's up axis (mid-hip to chest): the two differ where the rest spine leans, and the sole
+    must be level when the legs stand, not square to the trunk. HumanML3D's rest chest is 9 degrees
+    in front of its hips, so its soles pitched 9 degrees toe-down: a generated clip then stood with
+    its heels 3 cm up, on the boxes' front edges, its CoM behind them, and fell backward while
+    standing still (session 21; the diffusion example's 64 samples, ``--method qp`` post hoc:
+    tracked to the end 25 -> 34 with level soles). Rotation data sets its feet from the planted
+    frames instead (:func:`_foot_frames`).
+    """
     U, L, F = plan.up, plan.left, plan.forward
     if plan.anatomical_rest:
+        leg_dir = sk.offsets[leg.middle] + sk.offsets[leg.distal]  # hip -> knee -> ankle, rest frame
+        n = float(np.linalg.norm(leg_dir))
+        if n > 1e-6 and float(np.dot(leg_dir / n, -U)) > math.cos(math.radians(25.0)):
+            down = leg_dir / n
+            return down, anth._unit(F - np.dot(F, down) * down, F)
         return -U, F
     # A rest pose that is not standing (e.g. Bandai's, bones along local x): stand the foot up by
     # the rotation about the body's left axis that takes its bone to the body's forward. Only a

@@ -500,3 +500,35 @@ def test_principal_inertia_frame_is_canonical():
         for _ in range(5):
             w1, q1 = _principal(I + 1e-15 * rng.normal(size=(3, 3)), 1.0)
             np.testing.assert_allclose(q1, q0, atol=1e-9)
+
+
+def test_soles_are_level_in_a_standing_rest_pose_whose_spine_leans():
+    """HumanML3D's rest chest leans 9 degrees forward of its hips. The feet take the legs' rest
+    direction as down, so in the rest pose (legs hanging along -z) each foot box's sole is level:
+    its four bottom corners at one height (they pitched 9 degrees toe-down with the trunk's axis,
+    3 cm from heel to toe, before session 21)."""
+    from physproj.skeletons import hml22_skeleton
+    from physproj.trackers.contacts import _box_corners
+
+    base = hml22_skeleton()
+    # the fitted skeleton of a generated clip (fit_branch_offsets): the trunk 9 degrees forward
+    c, s = math.cos(math.radians(9.0)), math.sin(math.radians(9.0))
+    lean = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # about +x: up tips toward -y (forward)
+    upper = [j for j, n in enumerate(base.names) if not any(k in n for k in ("hip", "knee", "ankle", "foot", "pelvis"))]
+    off = base.offsets.copy()
+    off[upper] = off[upper] @ lean.T
+    sk = Skeleton(base.names, base.parents, off, base.end_site)
+    plan = anth.body_plan(sk)
+    assert plan.anatomical_rest and math.degrees(math.acos(plan.up[2])) > 5.0  # the case this covers
+    h = build_humanoid(sk)
+    m = h.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = m.qpos0
+    mujoco.mj_kinematics(m, d)
+    for side in ("left", "right"):
+        box = h.foot_geoms[side][0]
+        b = m.geom_bodyid[box]
+        corners = d.xpos[b] + _box_corners(m, box) @ d.xmat[b].reshape(3, 3).T
+        bottom = np.sort(corners[:, 2])[:4]
+        assert bottom[3] - bottom[0] < 1e-9, (side, bottom)
+        assert abs(d.geom_xmat[box].reshape(3, 3)[2, 2] - 1.0) < 1e-12
