@@ -529,11 +529,14 @@ def _rest_foot_axes(plan: anth.BodyPlan, sk: Skeleton, leg: anth.Limb) -> tuple[
     """
     U, L, F = plan.up, plan.left, plan.forward
     if plan.anatomical_rest:
-        leg_dir = sk.offsets[leg.middle] + sk.offsets[leg.distal]  # hip -> knee -> ankle, rest frame
-        n = float(np.linalg.norm(leg_dir))
-        if n > 1e-6 and float(np.dot(leg_dir / n, -U)) > math.cos(math.radians(25.0)):
-            down = leg_dir / n
-            return down, anth._unit(F - np.dot(F, down) * down, F)
+        # hip -> knee -> ankle of both legs, averaged: a rest pose with its legs a little apart
+        # would otherwise roll each sole outward by the leg's own slant
+        dirs = [sk.offsets[lg.middle] + sk.offsets[lg.distal] for lg in plan.legs.values()]
+        dirs = [v / np.linalg.norm(v) for v in dirs if np.linalg.norm(v) > 1e-6]
+        if dirs:
+            down = anth._unit(np.sum(dirs, axis=0), -U)
+            if float(np.dot(down, -U)) > math.cos(math.radians(25.0)):
+                return down, anth._unit(F - np.dot(F, down) * down, F)
         return -U, F
     # A rest pose that is not standing (e.g. Bandai's, bones along local x): stand the foot up by
     # the rotation about the body's left axis that takes its bone to the body's forward. Only a

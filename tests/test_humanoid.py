@@ -502,11 +502,13 @@ def test_principal_inertia_frame_is_canonical():
             np.testing.assert_allclose(q1, q0, atol=1e-9)
 
 
-def test_soles_are_level_in_a_standing_rest_pose_whose_spine_leans():
+@pytest.mark.parametrize("spread", [0.0, 4.0])
+def test_soles_are_level_in_a_standing_rest_pose_whose_spine_leans(spread):
     """HumanML3D's rest chest leans 9 degrees forward of its hips. The feet take the legs' rest
-    direction as down, so in the rest pose (legs hanging along -z) each foot box's sole is level:
-    its four bottom corners at one height (they pitched 9 degrees toe-down with the trunk's axis,
-    3 cm from heel to toe, before session 21)."""
+    direction (both legs' mean) as down, so in the rest pose each foot box's sole is level: its
+    four bottom corners at one height (they pitched 9 degrees toe-down with the trunk's axis, 3 cm
+    from heel to toe, before session 21), also with the legs ``spread`` degrees apart each (one
+    leg's own direction would roll its sole outward by that much)."""
     from physproj.skeletons import hml22_skeleton
     from physproj.trackers.contacts import _box_corners
 
@@ -517,6 +519,12 @@ def test_soles_are_level_in_a_standing_rest_pose_whose_spine_leans():
     upper = [j for j, n in enumerate(base.names) if not any(k in n for k in ("hip", "knee", "ankle", "foot", "pelvis"))]
     off = base.offsets.copy()
     off[upper] = off[upper] @ lean.T
+    for side, sign in (("left", 1.0), ("right", -1.0)):  # abduct each leg about the forward axis (-y)
+        a = math.radians(spread) * sign
+        ca, sa = math.cos(a), math.sin(a)
+        abduct = np.array([[ca, 0.0, -sa], [0.0, 1.0, 0.0], [sa, 0.0, ca]])  # about +y: -z tips toward +x for a > 0
+        leg = [j for j, n in enumerate(base.names) if n.startswith(side) and any(k in n for k in ("knee", "ankle", "foot"))]
+        off[leg] = off[leg] @ abduct.T
     sk = Skeleton(base.names, base.parents, off, base.end_site)
     plan = anth.body_plan(sk)
     assert plan.anatomical_rest and math.degrees(math.acos(plan.up[2])) > 5.0  # the case this covers
