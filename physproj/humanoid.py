@@ -518,8 +518,8 @@ def _perp(d: np.ndarray) -> np.ndarray:
 def _rest_foot_axes(plan: anth.BodyPlan, sk: Skeleton, leg: anth.Limb) -> tuple[np.ndarray, np.ndarray]:
     """Down and forward of a foot frame without data: the rest pose's, turned into standing if needed.
 
-    A standing rest pose's feet take the leg's own rest direction (hip to ankle) as down, not the
-    body plan's up axis (mid-hip to chest): the two differ where the rest spine leans, and the sole
+    A standing rest pose's feet take the legs' rest direction (hip to ankle, both legs' mean) as
+    down, not the body plan's up axis (mid-hip to chest): the two differ where the rest spine leans, and the sole
     must be level when the legs stand, not square to the trunk. HumanML3D's rest chest is 9 degrees
     in front of its hips, so its soles pitched 9 degrees toe-down: a generated clip then stood with
     its heels 3 cm up, on the boxes' front edges, its CoM behind them, and fell backward while
