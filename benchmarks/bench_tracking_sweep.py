@@ -157,6 +157,8 @@ def main() -> int:
     if not DATA.is_dir():
         print(f"{DATA} not found: shared data absent; nothing to run")
         return 0
+    from physproj.clean import resolve_foot_lock
+
     files = [f for f in clips(a.set) if a.only in f.name]
     gains, weights, extra = _parse(a.gains), _parse(a.weights), _parse(a.options)
     if a.feasibility:
@@ -168,7 +170,7 @@ def main() -> int:
         print(f"set {a.set}: reference unexplained force mean {sum(r[1] for r in feas) / n:.3f}, torque mean {sum(r[3] for r in feas) / n:.3f} body weights")
         return 0
     with Pool(a.workers) as pool:
-        lock = ("root" if a.set == "g" else "legs") if a.ground == "auto" else a.ground
+        lock = resolve_foot_lock(a.ground, "", "generated" if a.set == "g" else "auto")  # as physproj clean
         ground = False if lock == "off" else lock  # project's ground takes the lock names
         res = pool.map(_one, [(f, gains, weights, extra, a.method, a.seconds, a.backend, a.set == "g", ground) for f in files], chunksize=1)
     for name, ok, frac, dev, wall, why in res:

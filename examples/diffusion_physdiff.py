@@ -433,15 +433,16 @@ def main(argv=None) -> int:
     t0 = time.time()
     x_plain = sample(model, x_T)
     t_plain = time.time() - t0
-    plain = [m.positions for m in codec.decode(x_plain)]
+    decoded = codec.decode(x_plain)
+    plain = [m.positions for m in decoded]
     log(f"sampled {args.num_samples} clips without projection in {t_plain:.1f} s")
     if args.save_samples is not None:
         from physproj.io import save
 
         args.save_samples.mkdir(parents=True, exist_ok=True)
-        for k, m in enumerate(codec.decode(x_plain[:args.projected_samples])):
+        for k, m in enumerate(decoded[:P]):
             save([m], args.save_samples / f"sample_{k:03d}.npz")
-        log(f"wrote the first {args.projected_samples} unprojected samples to {args.save_samples}")
+        log(f"wrote the first {P} unprojected samples to {args.save_samples}")
 
     results = {}
     failed = {}

@@ -29,6 +29,7 @@ import numpy as np
 
 from physproj.errors import UsageError
 from physproj.motion import Motion
+from physproj.projection import GENERATED_GROUND
 from physproj.trackers.base import TrackResult
 
 from .batch import METHODS, track_batch_warp
@@ -185,8 +186,7 @@ class WarpMotionProjector:
     method: str = "qp"
     device: Any = None
     #: the grounding (``project``'s ``ground``); generated motion's default, the root foot lock
-    #: (:data:`physproj.projection.GENERATED_GROUND`)
-    ground: bool | str = "root"
+    ground: bool | str = GENERATED_GROUND
     workers: int = 1
     options: dict[str, Any] = field(default_factory=dict)
     max_resets: int = 0
