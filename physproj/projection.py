@@ -534,16 +534,19 @@ def smooth_option(value: Any) -> float:
     return hz
 
 
-def prepare_reference(motion: Motion, *, ground: bool | str = True, smooth_hz: float = 0.0) -> tuple[Any, Motion, np.ndarray, int, Any]:
+def prepare_reference(motion: Motion, *, ground: bool | str = True, smooth_hz: float = 0.0, level_feet: bool | None = None) -> tuple[Any, Motion, np.ndarray, int, Any]:
     """``(humanoid, motion, ref_qpos (T, nq), held, grounded)``: what tracking starts from.
 
     :func:`retarget_to_humanoid`, then a rest pose spliced before the take (CMU frame 0,
     :func:`~physproj.preprocess.leading_glitch_frames`: ``held`` frames) is held at the take's
     first frame instead of being tracked as a jump, then (``smooth_hz > 0``) a low-pass
-    (:func:`~physproj.preprocess.smooth_qpos`), then :func:`~physproj.preprocess.ground_reference`
-    (floor and planted-foot slide when ``ground``: ``True`` with its default foot lock, leg IK;
-    a name of :data:`~physproj.preprocess.SKATE_LOCKS` for that lock, e.g. ``"root"``, the
-    lock of sessions 1-18). ``ref_qpos`` is the untouched retargeted clip.
+    (:func:`~physproj.preprocess.smooth_qpos`), then (``level_feet``; None: when ``ground`` and
+    the clip has no joint rotations, i.e. joint positions whose feet are only an ankle -> toe bone)
+    planted feet levelled (:func:`~physproj.footlevel.level_planted_feet`), then
+    :func:`~physproj.preprocess.ground_reference` (floor and planted-foot slide when ``ground``:
+    ``True`` with its default foot lock, leg IK; a name of :data:`~physproj.preprocess.SKATE_LOCKS`
+    for that lock, e.g. ``"root"``, the lock of sessions 1-18). ``ref_qpos`` is the untouched
+    retargeted clip.
     """
     from .preprocess import SKATE_LOCKS, ground_reference, leading_glitch_frames, smooth_qpos
 
@@ -559,6 +562,12 @@ def prepare_reference(motion: Motion, *, ground: bool | str = True, smooth_hz: f
         track_qpos[:held] = ref_qpos[held]
     if smooth_hz:
         track_qpos = smooth_qpos(model, track_qpos, motion.fps, smooth_hz)
+    if level_feet is None:
+        level_feet = bool(ground) and not motion.has_rotations
+    if level_feet:
+        from .footlevel import level_planted_feet
+
+        track_qpos = level_planted_feet(model, track_qpos, motion.fps, hum.foot_geoms).qpos
     grounded = ground_reference(
         model, track_qpos, motion.fps, [tuple(hum.foot_geoms[s]) for s in ("left", "right") if s in hum.foot_geoms],
         root_qpos=int(model.jnt_qposadr[0]), fix_floor=bool(ground), fix_skate=bool(ground),
