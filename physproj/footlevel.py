@@ -34,7 +34,6 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from .errors import UsageError
-from .metrics.geometry import kinematics as geom_kinematics
 from .metrics.geometry import lowest_points
 from .trackers.reference import kinematics
 
@@ -103,12 +102,11 @@ def level_planted_feet(
     tilt = np.zeros((T, F))
     if T == 0 or F == 0:
         return LevelledFeet(q, weight, tilt)
-    kin = kinematics(model, q)
-    gk = geom_kinematics(model, q)
+    kin = kinematics(model, q)  # body frames, and the geom frames lowest_points reads: one pass
     feet = []
     for f, geoms in enumerate(groups):
         a = _ankle(model, geoms)
-        low = lowest_points(model, gk, np.asarray(geoms, dtype=int))[1][..., 2].min(axis=1)
+        low = lowest_points(model, kin, np.asarray(geoms, dtype=int))[1][..., 2].min(axis=1)
         feet.append((f, a, low))
     floor = float(np.percentile(np.concatenate([low for _, _, low in feet]), 5.0))
     up = np.array([0.0, 0.0, 1.0])
