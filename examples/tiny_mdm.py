@@ -73,15 +73,18 @@ def mirror(p: np.ndarray) -> np.ndarray:
     return q
 
 
-def load_clips(data: Path, min_frames: int) -> tuple[list[Clip], dict[str, str]]:
-    """Every usable clip of the shared data (at least ``min_frames`` frames at 20 fps).
+def load_clips(data: Path, min_frames: int, sources=("mdm-rhythmic", "bvh-bandai", "bvh-cmu")) -> tuple[list[Clip], dict[str, str]]:
+    """Every usable clip of the shared data's ``sources`` (at least ``min_frames`` frames at 20 fps).
 
-    Returns the clips and, per source, a note of what was used or skipped.
+    Returns the clips and, per source, a note of what was used or skipped (or left out).
     """
     clips: list[Clip] = []
     notes: dict[str, str] = {}
 
     def add(source: str, files: list[Path], to_pos) -> None:
+        if source not in sources:
+            notes[source] = "not used (--sources)"
+            return
         used = skipped = 0
         for i, f in enumerate(sorted(files)):
             p = to_pos(f)

@@ -52,3 +52,26 @@ def test_with_resets_the_projection_is_used_but_not_counted_as_tracked(example, 
     assert pp.tracked == [False]  # but not one forward simulation to the end
     assert pp.resets >= 1 and pp.reset_clips == 1 and 0 < pp.continuous[0] < 1
     assert out.num_frames == m.num_frames and np.abs(out.positions - m.positions).max() > 1e-3
+
+
+def test_sources_default_to_mocap_and_unknown_ones_are_refused(example, capsys):
+    assert example.parse_args([]).source_names == ("bvh-bandai", "bvh-cmu")
+    assert example.parse_args(["--sources", "all"]).source_names == example.SOURCES
+    assert example.parse_args(["--sources", "bvh-cmu, mdm-rhythmic"]).source_names == ("mdm-rhythmic", "bvh-cmu")
+    with pytest.raises(SystemExit) as e:
+        example.parse_args(["--sources", "bvh-cmu,amass"])
+    assert e.value.code == 2
+    assert "unknown source 'amass'" in capsys.readouterr().err
+
+
+def test_load_clips_leaves_out_unlisted_sources(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(EXAMPLE.parent))
+    from tiny_mdm import load_clips
+
+    (tmp_path / "mdm" / "rhythmic").mkdir(parents=True)
+    np.save(tmp_path / "mdm" / "rhythmic" / "x.npy", np.zeros((80, 263), dtype=np.float32))
+    clips, notes = load_clips(tmp_path, 64, sources=("bvh-bandai",))
+    assert clips == [] and notes["mdm-rhythmic"] == "not used (--sources)"
+    assert notes["bvh-bandai"].startswith("0 clips used")
