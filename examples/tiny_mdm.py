@@ -73,8 +73,9 @@ def mirror(p: np.ndarray) -> np.ndarray:
     return q
 
 
-def load_clips(data: Path, min_frames: int, sources=("mdm-rhythmic", "bvh-bandai", "bvh-cmu")) -> tuple[list[Clip], dict[str, str]]:
-    """Every usable clip of the shared data's ``sources`` (at least ``min_frames`` frames at 20 fps).
+def load_clips(data: Path, min_frames: int, *, sources: tuple[str, ...]) -> tuple[list[Clip], dict[str, str]]:
+    """Every usable clip of the shared data's ``sources`` (at least ``min_frames`` frames at 20 fps;
+    names as ``diffusion_physdiff.SOURCES``).
 
     Returns the clips and, per source, a note of what was used or skipped (or left out).
     """

@@ -64,11 +64,8 @@ def test_sources_default_to_mocap_and_unknown_ones_are_refused(example, capsys):
     assert "unknown source 'amass'" in capsys.readouterr().err
 
 
-def test_load_clips_leaves_out_unlisted_sources(tmp_path):
-    import sys
-
-    sys.path.insert(0, str(EXAMPLE.parent))
-    from tiny_mdm import load_clips
+def test_load_clips_leaves_out_unlisted_sources(example, tmp_path):
+    from tiny_mdm import load_clips  # importable once the example module is loaded (it adds examples/ to sys.path)
 
     (tmp_path / "mdm" / "rhythmic").mkdir(parents=True)
     np.save(tmp_path / "mdm" / "rhythmic" / "x.npy", np.zeros((80, 263), dtype=np.float32))
