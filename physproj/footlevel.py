@@ -37,7 +37,7 @@ from .errors import UsageError
 from .metrics.geometry import lowest_points
 from .trackers.reference import kinematics
 
-__all__ = ["LevelledFeet", "level_planted_feet"]
+__all__ = ["LevelledFeet", "level_planted_feet", "DroppedFeet", "drop_standing_feet"]
 
 
 class LevelledFeet(NamedTuple):
@@ -140,3 +140,94 @@ def level_planted_feet(
             mujoco.mju_mulQuat(out, q[t, adr : adr + 4], dq)
             q[t, adr : adr + 4] = out / np.linalg.norm(out)
     return LevelledFeet(q, weight, tilt)
+
+
+class DroppedFeet(NamedTuple):
+    """Result of :func:`drop_standing_feet`.
+
+    Attributes:
+        qpos: ``(T, nq)`` the clip with its standing feet on the floor.
+        drop: ``(T, F)`` how far each foot was lowered, m (>= 0; feet in ``foot_geoms`` order).
+        residual: ``(T, F)`` foot position error the leg inverse kinematics left, m.
+    """
+
+    qpos: np.ndarray
+    drop: np.ndarray
+    residual: np.ndarray
+
+
+def drop_standing_feet(
+    model: mujoco.MjModel,
+    qpos: np.ndarray,
+    fps: float,
+    foot_geoms: Mapping[str, Sequence[int]] | Sequence[Sequence[int]],
+    *,
+    height: float = 0.05,
+    speed: float = 0.5,
+    blend_s: float = 0.05,
+) -> DroppedFeet:
+    """Lower each standing foot that hovers above the floor (z = 0) onto it by leg inverse kinematics.
+
+    The floor fix of :func:`~physproj.preprocess.ground_reference` moves the whole body, so it
+    can put one standing foot on the floor, not two: in generated motion the other foot of a
+    double stance often hovers 2-5 cm up (MDM's "float"), and the simulated humanoid, which
+    cannot stand on air, stands on one leg and topples (the diffusion example's samples,
+    session 24). Here a foot whose lowest point is within ``height`` of the floor and whose
+    ankle is slower than ``speed`` counts as standing; its ankle body is translated down by its
+    lowest point's height, weighted by that flag blended over ``blend_s`` seconds (Gaussian),
+    with the leg's joints re-solved (:func:`~physproj.footlock.lock_feet`, orientation kept); the
+    root and every other joint keep their values. A foot below the floor is not raised; a leg
+    that cannot reach (straight: the solve misses by more than a quarter of the drop + 2 mm)
+    keeps its pose in that frame (``drop`` 0 there).
+    """
+    for name, v in (("height", height), ("speed", speed), ("blend_s", blend_s), ("fps", fps)):
+        if not (np.isfinite(v) and v >= 0) or (name == "fps" and v <= 0):
+            raise UsageError(f"drop_standing_feet: {name} must be {'> 0' if name == 'fps' else '>= 0'}, got {v}")
+    q = np.asarray(qpos, dtype=float)
+    if q.ndim != 2 or q.shape[1] != model.nq:
+        raise UsageError(f"drop_standing_feet: qpos must be (T, {model.nq}), got {q.shape}")
+    from .footlock import leg_dofs, lock_feet
+
+    groups = list(foot_geoms.values()) if isinstance(foot_geoms, Mapping) else list(foot_geoms)
+    T, F = q.shape[0], len(groups)
+    kin = kinematics(model, q)  # body frames, and the geom frames lowest_points reads
+    drop = np.zeros((T, F))
+    bodies = []
+    for f, grp in enumerate(groups):
+        g = np.asarray(grp, dtype=int)
+        z = lowest_points(model, kin, g)[1][..., 2].min(axis=1)
+        body = int(model.geom_bodyid[g[0]])
+        bodies.append(body)
+        p = kin.xpos[:, body, :2]
+        v = np.zeros(T)
+        if T > 2:
+            v[1:-1] = np.linalg.norm(p[2:] - p[:-2], axis=1) * fps / 2.0
+            v[0], v[-1] = v[1], v[-2]
+        w = ((z < height) & (v < speed)).astype(float)
+        if blend_s > 0 and T > 1:
+            w = np.clip(gaussian_filter1d(w, blend_s * fps, mode="nearest"), 0.0, 1.0)
+        drop[:, f] = np.clip(z, 0.0, None) * w
+    offsets = np.zeros((T, F, 3))
+    offsets[..., 2] = -drop
+    lock = lock_feet(model, q, bodies, offsets)
+    out, residual = lock.qpos, lock.residual.copy()
+    # A straight leg cannot lower its foot (and damped least squares at that singularity wanders):
+    # where the inverse kinematics missed by more than a quarter of the drop, the leg keeps its pose.
+    missed = residual > 0.25 * drop + 0.002
+    for f in np.flatnonzero(missed.any(axis=0)):
+        cols = _joint_qpos(model, leg_dofs(model, bodies[f]))
+        rows = np.flatnonzero(missed[:, f])
+        out[np.ix_(rows, cols)] = q[np.ix_(rows, cols)]
+        drop[rows, f] = 0.0
+        residual[rows, f] = 0.0
+    return DroppedFeet(out, drop, residual)
+
+
+def _joint_qpos(model: mujoco.MjModel, dofs: np.ndarray) -> np.ndarray:
+    """qpos addresses of the joints that own ``dofs``."""
+    width = {int(mujoco.mjtJoint.mjJNT_FREE): 7, int(mujoco.mjtJoint.mjJNT_BALL): 4}
+    cols: set[int] = set()
+    for j in {int(model.dof_jntid[d]) for d in dofs}:
+        a = int(model.jnt_qposadr[j])
+        cols.update(range(a, a + width.get(int(model.jnt_type[j]), 1)))
+    return np.array(sorted(cols), dtype=int)

@@ -35,7 +35,7 @@ class FootLock(NamedTuple):
 
     Attributes:
         qpos: ``(T, nq)`` the clip with the legs re-solved (root and other joints untouched).
-        offset: ``(T, F, 2)`` horizontal foot offsets asked for, m (``foot_bodies`` order).
+        offset: ``(T, F, 2)`` horizontal (or ``(T, F, 3)``) foot offsets asked for, m (``foot_bodies`` order).
         residual: ``(T, F)`` foot position error left by the inverse kinematics, m.
     """
 
@@ -128,7 +128,8 @@ def lock_feet(
     tol: float = 1e-4,
     damping: float = 1e-2,
 ) -> FootLock:
-    """Translate each foot body horizontally by ``offsets (T, F, 2)`` keeping its orientation.
+    """Translate each foot body by ``offsets (T, F, 2)`` (horizontal) or ``(T, F, 3)`` keeping
+    its orientation.
 
     The leg dofs (:func:`leg_dofs`) are solved per frame by damped least squares on the foot's
     6-D pose error (position and orientation), Gauss-Newton steps from the input pose, at most
@@ -138,7 +139,9 @@ def lock_feet(
     q = np.array(qpos, dtype=float)
     T = q.shape[0]
     F = len(foot_bodies)
-    offsets = np.asarray(offsets, dtype=float).reshape(T, F, 2)
+    offsets = np.asarray(offsets, dtype=float)
+    dim = offsets.shape[-1] if offsets.ndim == 3 else 2
+    offsets = offsets.reshape(T, F, dim)
     residual = np.zeros((T, F))
     data = mujoco.MjData(model)
     chains = [leg_dofs(model, b) for b in foot_bodies]
@@ -150,7 +153,7 @@ def lock_feet(
             continue
         data.qpos[:] = q[t]
         mujoco.mj_kinematics(model, data)
-        targets = [(data.xpos[b] + np.r_[offsets[t, f], 0.0], data.xmat[b].reshape(3, 3).copy()) for f, b in enumerate(foot_bodies)]
+        targets = [(data.xpos[b] + np.r_[offsets[t, f], np.zeros(3 - dim)], data.xmat[b].reshape(3, 3).copy()) for f, b in enumerate(foot_bodies)]
         for f, b in enumerate(foot_bodies):
             if not np.any(np.abs(offsets[t, f]) > 1e-6) or chains[f].size == 0:
                 continue

@@ -545,7 +545,9 @@ def prepare_reference(motion: Motion, *, ground: bool | str = True, smooth_hz: f
     planted feet levelled (:func:`~physproj.footlevel.level_planted_feet`), then
     :func:`~physproj.preprocess.ground_reference` (floor and planted-foot slide when ``ground``:
     ``True`` with its default foot lock, leg IK; a name of :data:`~physproj.preprocess.SKATE_LOCKS`
-    for that lock, e.g. ``"root"``, the lock of sessions 1-18). ``ref_qpos`` is the untouched
+    for that lock, e.g. ``"root"``, the lock of sessions 1-18), then (``level_feet`` and
+    ``ground``) standing feet that still hover lowered onto the floor
+    (:func:`~physproj.footlevel.drop_standing_feet`). ``ref_qpos`` is the untouched
     retargeted clip.
     """
     from .preprocess import SKATE_LOCKS, ground_reference, leading_glitch_frames, smooth_qpos
@@ -574,6 +576,10 @@ def prepare_reference(motion: Motion, *, ground: bool | str = True, smooth_hz: f
         stance_floor=bool(ground) and motion.meta.get("format") in _FLOOR_AT_FOOT_JOINTS,
         **({"skate_lock": ground} if isinstance(ground, str) else {}),
     )
+    if level_feet and ground:
+        from .footlevel import drop_standing_feet
+
+        grounded = grounded._replace(qpos=drop_standing_feet(model, grounded.qpos, motion.fps, hum.foot_geoms).qpos)
     return hum, motion, ref_qpos, held, grounded
 
 

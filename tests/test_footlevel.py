@@ -5,7 +5,9 @@ import numpy as np
 import pytest
 
 from physproj.errors import UsageError
-from physproj.footlevel import level_planted_feet
+from physproj.footlevel import drop_standing_feet, level_planted_feet
+from physproj.footlock import lock_feet
+from physproj.metrics.geometry import kinematics, lowest_points
 from physproj.motion import Motion
 from physproj.procedural import generate
 from physproj.projection import prepare_reference, retarget_to_humanoid
@@ -113,3 +115,113 @@ def test_bad_options_are_refused(standing_joints):
         level_planted_feet(hum.model, q, motion.fps, hum.foot_geoms, ramp=0.0)
     with pytest.raises(UsageError, match=r"qpos must be \(T, "):
         level_planted_feet(hum.model, q[:, :5], motion.fps, hum.foot_geoms)
+
+
+def _foot_low(m, q, geoms):
+    """``(T,)`` lowest point of a foot's geoms."""
+    return lowest_points(m, kinematics(m, q), np.asarray(geoms))[1][..., 2].min(axis=1)
+
+
+def _on_floor(hum, q):
+    """``q`` translated vertically so that the lower foot's lowest point is at z = 0 in every frame."""
+    m = hum.model
+    low = np.minimum(*(_foot_low(m, q, hum.foot_geoms[s]) for s in ("left", "right")))
+    q = q.copy()
+    q[:, int(m.jnt_qposadr[0]) + 2] -= low
+    return q
+
+
+def _leg_dofs_mask(m, body):
+    """qpos mask of the joints from ``body`` up to (not including) the root."""
+    mask = np.zeros(m.nq, bool)
+    b = body
+    while b > 0 and int(m.body_jntadr[b]) >= 0 and int(m.jnt_type[m.body_jntadr[b]]) != int(mujoco.mjtJoint.mjJNT_FREE):
+        j = int(m.body_jntadr[b])
+        n = {int(mujoco.mjtJoint.mjJNT_BALL): 4, int(mujoco.mjtJoint.mjJNT_HINGE): 1, int(mujoco.mjtJoint.mjJNT_SLIDE): 1}[int(m.jnt_type[j])]
+        for k in range(int(m.body_jntnum[b])):
+            a = int(m.jnt_qposadr[j + k])
+            mask[a : a + (4 if int(m.jnt_type[j + k]) == int(mujoco.mjtJoint.mjJNT_BALL) else 1)] = True
+        b = int(m.body_parentid[b])
+    return mask
+
+
+def test_a_hovering_standing_foot_is_lowered_onto_the_floor_by_its_leg_alone(standing_joints):
+    hum, motion, q = standing_joints
+    m = hum.model
+    q = _on_floor(hum, q)
+    left = hum.foot_geoms["left"]
+    body = int(m.geom_bodyid[left[0]])
+    # lift the left foot 3 cm by the leg (lock_feet's 3-D offsets): the foot moves exactly that much
+    off = np.zeros((q.shape[0], 1, 3))
+    off[..., 2] = 0.03
+    lifted = lock_feet(m, q, [body], off)
+    assert lifted.residual.max() < 1e-4
+    low0 = _foot_low(m, q, left)
+    np.testing.assert_allclose(_foot_low(m, lifted.qpos, left), low0 + 0.03, atol=2e-4)
+    out = drop_standing_feet(m, lifted.qpos, motion.fps, hum.foot_geoms, blend_s=0.0)
+    np.testing.assert_allclose(out.drop[:, 0], low0 + 0.03, atol=2e-4)  # lowered by its height
+    assert np.abs(_foot_low(m, out.qpos, left)).max() < 5e-4  # on the floor in every frame
+    assert out.residual.max() < 1e-4
+    np.testing.assert_allclose(out.drop[:, 1], _foot_low(m, q, hum.foot_geoms["right"]).clip(0), atol=1e-12)
+    # the root and everything but the legs keep their values bit for bit; the right foot stood
+    # already (its drop is round-off), so its leg barely moves
+    right = _leg_dofs_mask(m, int(m.geom_bodyid[hum.foot_geoms["right"][0]]))
+    keep = ~(_leg_dofs_mask(m, body) | right)
+    np.testing.assert_array_equal(out.qpos[:, keep], lifted.qpos[:, keep])
+    assert keep[:7].all()
+    np.testing.assert_allclose(out.qpos[:, right], lifted.qpos[:, right], atol=1e-3)
+
+
+def test_high_fast_or_sunken_feet_are_left_alone(standing_joints):
+    hum, motion, q = standing_joints
+    m = hum.model
+    q = _on_floor(hum, q)
+    left = hum.foot_geoms["left"]
+    body = int(m.geom_bodyid[left[0]])
+    T = q.shape[0]
+    off = np.zeros((T, 1, 3))
+    off[..., 2] = 0.08  # above height (5 cm): a swing foot
+    high = lock_feet(m, q, [body], off).qpos
+    out = drop_standing_feet(m, high, motion.fps, hum.foot_geoms, blend_s=0.0)
+    np.testing.assert_array_equal(out.drop[:, 0], 0.0)
+    # 2 cm up and sliding forward at 0.1 m/s: standing below speed 0.2 m/s, not below 0.05 m/s
+    off[..., 2] = 0.02
+    off[:, 0, 0] = 0.1 * np.arange(T) / motion.fps
+    slide = lock_feet(m, q, [body], off)
+    assert slide.residual.max() < 1e-3
+    out = drop_standing_feet(m, slide.qpos, motion.fps, hum.foot_geoms, blend_s=0.0, speed=0.05)
+    np.testing.assert_array_equal(out.drop[:, 0], 0.0)
+    out = drop_standing_feet(m, slide.qpos, motion.fps, hum.foot_geoms, blend_s=0.0, speed=0.2)
+    assert np.all(out.drop[:, 0] > 0.015) and np.abs(_foot_low(m, out.qpos, left)).max() < 5e-4
+    # 1 cm under the floor: not raised
+    sunk = q.copy()
+    sunk[:, int(m.jnt_qposadr[0]) + 2] -= 0.01
+    out = drop_standing_feet(m, sunk, motion.fps, hum.foot_geoms)
+    np.testing.assert_array_equal(out.drop, 0.0)
+    np.testing.assert_array_equal(out.qpos, sunk)
+    with pytest.raises(UsageError, match="height must be >= 0"):
+        drop_standing_feet(m, q, motion.fps, hum.foot_geoms, height=-1.0)
+
+
+def test_prepare_reference_drops_the_feet_of_position_only_clips_after_grounding(monkeypatch):
+    """Wiring: the grounded reference of joint positions is drop_standing_feet's output (a spy
+    around the real function); clips with joint rotations are not dropped."""
+    import physproj.footlevel as fl
+
+    calls = []
+    real = fl.drop_standing_feet
+
+    def spy(model, qpos, fps, foot_geoms, **kw):
+        out = real(model, qpos, fps, foot_geoms, **kw)
+        calls.append((np.array(qpos), out))
+        return out
+
+    monkeypatch.setattr(fl, "drop_standing_feet", spy)
+    clip = generate("stand", duration=1.0, fps=20.0).clean
+    joints = Motion.from_positions(clip.skeleton, clip.fps, clip.positions, meta={"format": "npz"})
+    g = prepare_reference(joints, ground="root")[4]
+    assert len(calls) == 1
+    np.testing.assert_array_equal(g.qpos, calls[0][1].qpos)
+    prepare_reference(clip, ground="root")
+    prepare_reference(joints, ground=False)
+    assert len(calls) == 1
