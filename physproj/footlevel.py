@@ -118,15 +118,8 @@ def level_planted_feet(
         n = np.einsum("tij,j->ti", R, n0)  # sole normal, world
         ang = np.arccos(np.clip(n[:, 2], -1.0, 1.0))
         tilt[:, f] = np.degrees(ang)
-        p = kin.xpos[:, body]
-        v = np.zeros(T)
-        if T > 2:
-            v[1:-1] = np.linalg.norm(p[2:] - p[:-2], axis=1) * fps / 2.0
-            v[0], v[-1] = v[1], v[-2]
-        planted = ((low - floor) < height) & (v < speed)
-        w = planted * np.clip((max_tilt - tilt[:, f]) / ramp, 0.0, 1.0)
-        if blend_s > 0 and T > 1:
-            w = np.clip(gaussian_filter1d(w, blend_s * fps, mode="nearest"), 0.0, 1.0)
+        planted = ((low - floor) < height) & (_speed(kin.xpos[:, body], fps) < speed)
+        w = _blend(planted * np.clip((max_tilt - tilt[:, f]) / ramp, 0.0, 1.0), blend_s, fps)
         weight[:, f] = w
         axis_w = np.cross(n, up)
         nrm = np.linalg.norm(axis_w, axis=1)
@@ -140,6 +133,23 @@ def level_planted_feet(
             mujoco.mju_mulQuat(out, q[t, adr : adr + 4], dq)
             q[t, adr : adr + 4] = out / np.linalg.norm(out)
     return LevelledFeet(q, weight, tilt)
+
+
+def _speed(p: np.ndarray, fps: float) -> np.ndarray:
+    """``(T,)`` speed of positions ``p (T, k)`` by central differences (the ends copy their neighbours')."""
+    T = p.shape[0]
+    v = np.zeros(T)
+    if T > 2:
+        v[1:-1] = np.linalg.norm(p[2:] - p[:-2], axis=1) * fps / 2.0
+        v[0], v[-1] = v[1], v[-2]
+    return v
+
+
+def _blend(w: np.ndarray, blend_s: float, fps: float) -> np.ndarray:
+    """Weights ``w (T,)`` blended by a Gaussian of ``blend_s`` seconds, kept in [0, 1] (0 s: as they are)."""
+    if blend_s > 0 and w.shape[0] > 1:
+        return np.clip(gaussian_filter1d(w, blend_s * fps, mode="nearest"), 0.0, 1.0)
+    return w
 
 
 class DroppedFeet(NamedTuple):
@@ -198,19 +208,12 @@ def drop_standing_feet(
         z = lowest_points(model, kin, g)[1][..., 2].min(axis=1)
         body = int(model.geom_bodyid[g[0]])
         bodies.append(body)
-        p = kin.xpos[:, body, :2]
-        v = np.zeros(T)
-        if T > 2:
-            v[1:-1] = np.linalg.norm(p[2:] - p[:-2], axis=1) * fps / 2.0
-            v[0], v[-1] = v[1], v[-2]
-        w = ((z < height) & (v < speed)).astype(float)
-        if blend_s > 0 and T > 1:
-            w = np.clip(gaussian_filter1d(w, blend_s * fps, mode="nearest"), 0.0, 1.0)
-        drop[:, f] = np.clip(z, 0.0, None) * w
+        standing = (z < height) & (_speed(kin.xpos[:, body, :2], fps) < speed)
+        drop[:, f] = np.clip(z, 0.0, None) * _blend(standing.astype(float), blend_s, fps)
     offsets = np.zeros((T, F, 3))
     offsets[..., 2] = -drop
     lock = lock_feet(model, q, bodies, offsets)
-    out, residual = lock.qpos, lock.residual.copy()
+    out, residual = lock.qpos, lock.residual
     # A straight leg cannot lower its foot (and damped least squares at that singularity wanders):
     # where the inverse kinematics missed by more than a quarter of the drop, the leg keeps its pose.
     missed = residual > 0.25 * drop + 0.002

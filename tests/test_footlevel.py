@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from physproj.errors import UsageError
-from physproj.footlevel import drop_standing_feet, level_planted_feet
-from physproj.footlock import lock_feet
+from physproj.footlevel import _joint_qpos, drop_standing_feet, level_planted_feet
+from physproj.footlock import leg_dofs, lock_feet
 from physproj.metrics.geometry import kinematics, lowest_points
 from physproj.motion import Motion
 from physproj.procedural import generate
@@ -134,27 +134,29 @@ def _on_floor(hum, q):
 def _leg_dofs_mask(m, body):
     """qpos mask of the joints from ``body`` up to (not including) the root."""
     mask = np.zeros(m.nq, bool)
-    b = body
-    while b > 0 and int(m.body_jntadr[b]) >= 0 and int(m.jnt_type[m.body_jntadr[b]]) != int(mujoco.mjtJoint.mjJNT_FREE):
-        j = int(m.body_jntadr[b])
-        n = {int(mujoco.mjtJoint.mjJNT_BALL): 4, int(mujoco.mjtJoint.mjJNT_HINGE): 1, int(mujoco.mjtJoint.mjJNT_SLIDE): 1}[int(m.jnt_type[j])]
-        for k in range(int(m.body_jntnum[b])):
-            a = int(m.jnt_qposadr[j + k])
-            mask[a : a + (4 if int(m.jnt_type[j + k]) == int(mujoco.mjtJoint.mjJNT_BALL) else 1)] = True
-        b = int(m.body_parentid[b])
+    mask[_joint_qpos(m, leg_dofs(m, body))] = True
     return mask
+
+
+def _move_left_foot(hum, q, dz, dx=None):
+    """``(lock, left geoms, left foot body)``: the left foot of ``q`` moved up by ``dz`` (and
+    forward by ``dx (T,)``) by its leg (lock_feet's 3-D offsets)."""
+    m = hum.model
+    left = hum.foot_geoms["left"]
+    body = int(m.geom_bodyid[left[0]])
+    off = np.zeros((q.shape[0], 1, 3))
+    off[..., 2] = dz
+    if dx is not None:
+        off[:, 0, 0] = dx
+    return lock_feet(m, q, [body], off), left, body
 
 
 def test_a_hovering_standing_foot_is_lowered_onto_the_floor_by_its_leg_alone(standing_joints):
     hum, motion, q = standing_joints
     m = hum.model
     q = _on_floor(hum, q)
-    left = hum.foot_geoms["left"]
-    body = int(m.geom_bodyid[left[0]])
     # lift the left foot 3 cm by the leg (lock_feet's 3-D offsets): the foot moves exactly that much
-    off = np.zeros((q.shape[0], 1, 3))
-    off[..., 2] = 0.03
-    lifted = lock_feet(m, q, [body], off)
+    lifted, left, body = _move_left_foot(hum, q, 0.03)
     assert lifted.residual.max() < 1e-4
     low0 = _foot_low(m, q, left)
     np.testing.assert_allclose(_foot_low(m, lifted.qpos, left), low0 + 0.03, atol=2e-4)
@@ -176,18 +178,11 @@ def test_high_fast_or_sunken_feet_are_left_alone(standing_joints):
     hum, motion, q = standing_joints
     m = hum.model
     q = _on_floor(hum, q)
-    left = hum.foot_geoms["left"]
-    body = int(m.geom_bodyid[left[0]])
-    T = q.shape[0]
-    off = np.zeros((T, 1, 3))
-    off[..., 2] = 0.08  # above height (5 cm): a swing foot
-    high = lock_feet(m, q, [body], off).qpos
-    out = drop_standing_feet(m, high, motion.fps, hum.foot_geoms, blend_s=0.0)
+    high, left, _ = _move_left_foot(hum, q, 0.08)  # above height (5 cm): a swing foot
+    out = drop_standing_feet(m, high.qpos, motion.fps, hum.foot_geoms, blend_s=0.0)
     np.testing.assert_array_equal(out.drop[:, 0], 0.0)
     # 2 cm up and sliding forward at 0.1 m/s: standing below speed 0.2 m/s, not below 0.05 m/s
-    off[..., 2] = 0.02
-    off[:, 0, 0] = 0.1 * np.arange(T) / motion.fps
-    slide = lock_feet(m, q, [body], off)
+    slide = _move_left_foot(hum, q, 0.02, 0.1 * np.arange(q.shape[0]) / motion.fps)[0]
     assert slide.residual.max() < 1e-3
     out = drop_standing_feet(m, slide.qpos, motion.fps, hum.foot_geoms, blend_s=0.0, speed=0.05)
     np.testing.assert_array_equal(out.drop[:, 0], 0.0)
